@@ -1,0 +1,103 @@
+"""Group-relative advantages: the one estimator both trainers share.
+
+This module implements the advantage of Group Relative Policy Optimization as written in the
+project's overview (and in DeepSeekMath, arXiv 2402.03300, "outcome supervision"):
+
+    A_i = (R_i - mean_G(R)) / (std_G(R) + eps)
+
+where the mean and std are taken over the G samples of the group that R_i belongs to. A "sample"
+is whatever the caller groups: G completions of one prompt in LM mode, G episodes in
+classic-control mode. Nothing here knows about models, tokens or environments; the functions take
+a flat 1-D tensor of N*G returns whose groups are contiguous and give back a tensor of the same
+shape.
+
+Choices and departures, each on purpose:
+
+* **Population std (1/G) by default**, as in the overview's formula. TRL uses the sample std
+  (``torch.std``, 1/(G-1)); pass ``unbiased_std=True`` to get that. With G=2 and rewards {0, 1}
+  the population std is 0.5 and the sample std is 0.707, so the choice changes the scale.
+* **eps = 1e-4** outside the square root, as TRL does, so a group of equal rewards gives exactly
+  0/(0+eps) = 0 rather than NaN.
+* ``scale="batch"`` divides by the std of the whole batch (TRL's ``scale_rewards="batch"``), and
+  ``scale="none"`` only centres, which is Dr. GRPO (arXiv 2503.20783).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+
+Scale = Literal["group", "batch", "none"]
+SCALES: tuple[str, ...] = ("group", "batch", "none")
+
+
+def _check_groups(rewards: torch.Tensor, group_size: int) -> int:
+    """Validate the flat layout and return the number of groups N."""
+    if rewards.dim() != 1:
+        raise ValueError(f"rewards must be a 1-D tensor of N*G values, got shape {tuple(rewards.shape)}")
+    if group_size < 2:
+        raise ValueError(f"group_size must be >= 2 for a group baseline to exist, got {group_size}")
+    if rewards.numel() % group_size != 0:
+        raise ValueError(
+            f"rewards has {rewards.numel()} values, which is not a multiple of group_size={group_size}; "
+            "groups must be contiguous and complete"
+        )
+    return rewards.numel() // group_size
+
+
+def group_stats(rewards: torch.Tensor, group_size: int, *, unbiased_std: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-group mean and std, each broadcast back to the flat shape [N*G].
+
+    >>> m, s = group_stats(torch.tensor([1.0, 0.0, 0.0, 1.0]), 4)
+    >>> m.tolist(), s.tolist()
+    ([0.5, 0.5, 0.5, 0.5], [0.5, 0.5, 0.5, 0.5])
+    """
+    n_groups = _check_groups(rewards, group_size)
+    grouped = rewards.float().view(n_groups, group_size)  # [N, G]
+    mean = grouped.mean(dim=1, keepdim=True)  # [N, 1]
+    std = grouped.std(dim=1, unbiased=unbiased_std, keepdim=True)  # [N, 1]
+    return mean.expand_as(grouped).reshape(-1), std.expand_as(grouped).reshape(-1)
+
+
+def group_advantages(
+    rewards: torch.Tensor,
+    group_size: int,
+    *,
+    scale: Scale = "group",
+    eps: float = 1e-4,
+    unbiased_std: bool = False,
+) -> torch.Tensor:
+    """Group-relative advantages for N contiguous groups of ``group_size`` returns.
+
+    Args:
+        rewards: 1-D float tensor of N*G returns; samples ``[k*G, (k+1)*G)`` form group k.
+        group_size: G, the number of samples per group (>= 2).
+        scale: ``"group"`` divides by each group's std, ``"batch"`` by the std of all N*G rewards,
+            ``"none"`` only subtracts the group mean (Dr. GRPO).
+        eps: added to the std before dividing, so a zero-std group gives exactly 0.
+        unbiased_std: use the sample std (1/(G-1)) instead of the population std (1/G).
+
+    Returns:
+        A float32 tensor of shape [N*G]; every sample of a group of equal rewards gets 0.
+
+    >>> group_advantages(torch.tensor([1.0, 0.0, 0.0, 1.0]), 4).tolist()
+    [0.9998000264167786, -0.9998000264167786, -0.9998000264167786, 0.9998000264167786]
+    >>> group_advantages(torch.tensor([3.0, 3.0, 1.0, 2.0]), 2, scale="none").tolist()
+    [0.0, 0.0, -0.5, 0.5]
+    """
+    if scale not in SCALES:
+        raise ValueError(f"scale must be one of {', '.join(SCALES)}; got {scale!r}")
+    mean, group_std = group_stats(rewards, group_size, unbiased_std=unbiased_std)
+    grouped = rewards.float().view(-1, group_size)  # [N, G]
+    # Float rounding can leave (R - mean) at ~1e-9 for a group of equal rewards such as
+    # [0.1, 0.1, 0.1]; such a group carries no signal, so it is pinned to exactly 0.
+    all_equal = (grouped.amax(dim=1) == grouped.amin(dim=1)).repeat_interleave(group_size)  # [N*G]
+    centred = torch.where(all_equal, torch.zeros_like(mean), rewards.float() - mean)  # [N*G]
+    if scale == "none":
+        return centred
+    if scale == "group":
+        std = group_std
+    else:
+        std = rewards.float().std(unbiased=unbiased_std).expand_as(centred)
+    return centred / (std + eps)

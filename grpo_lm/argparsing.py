@@ -1,0 +1,234 @@
+"""One set of option names for YAML files and command-line flags, built from a config dataclass.
+
+A config is a dataclass whose every field has a docstring written under it, CleanRL-style. That
+docstring is the field's ``--help`` text. Values are resolved in this order, later wins:
+
+    dataclass defaults  <  ``--config FILE.yaml``  <  ``--key value`` flags
+
+Every problem (bad YAML, an unknown key, a value of the wrong type) raises :class:`ConfigError`,
+which names the field or file and says what would be valid; the CLI prints it as one line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import difflib
+import inspect
+import json
+import textwrap
+import types
+import typing
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from grpo_lm.errors import ConfigError
+
+T = TypeVar("T")
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """Map each field of a dataclass to the docstring written under it in the class body."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        body = tree.body[0].body  # type: ignore[attr-defined]
+        for node, nxt in zip(body, body[1:]):
+            if (
+                isinstance(node, ast.AnnAssign)
+                and isinstance(node.target, ast.Name)
+                and isinstance(nxt, ast.Expr)
+                and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)
+            ):
+                docs[node.target.id] = " ".join(nxt.value.value.split())
+    return docs
+
+
+def _describe(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is typing.Literal:
+        return " | ".join(str(a) for a in typing.get_args(tp))
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in typing.get_args(tp))
+    if origin is list:
+        return f"list of {_describe(typing.get_args(tp)[0])}"
+    if origin is dict:
+        return "mapping"
+    if tp is type(None):
+        return "null"
+    return getattr(tp, "__name__", str(tp))
+
+
+def coerce(name: str, value: Any, tp: Any) -> Any:
+    """Convert ``value`` (from YAML or a flag string) to the annotated type ``tp``, or raise."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    bad = ConfigError(f"{name}: expected {_describe(tp)}, got {value!r}")
+    if origin in (typing.Union, types.UnionType):
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            if type(None) in args:
+                return None
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return coerce(name, value, arg)
+            except ConfigError:
+                continue
+        raise bad
+    if origin is typing.Literal:
+        for arg in args:
+            if value == arg or (isinstance(value, str) and str(arg) == value):
+                return arg
+        raise ConfigError(f"{name}: must be one of {', '.join(map(str, args))}; got {value!r}")
+    if origin is list:
+        if isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()] if value.strip() else []
+        if not isinstance(value, (list, tuple)):
+            raise bad
+        return [coerce(name, v, args[0]) for v in value]
+    if origin is dict:
+        if isinstance(value, str):
+            try:
+                value = json.loads(value) if value.strip() else {}
+            except json.JSONDecodeError as exc:
+                raise ConfigError(f"{name}: expected a JSON object such as '{{\"k\": 1}}' ({exc.msg})") from None
+        if not isinstance(value, dict):
+            raise bad
+        return dict(value)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "1", "yes", "on"):
+            return True
+        if isinstance(value, str) and value.lower() in ("false", "0", "no", "off"):
+            return False
+        raise ConfigError(f"{name}: expected true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool):
+            raise bad
+        if isinstance(value, int):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, str):
+            try:
+                return int(value)
+            except ValueError:
+                try:
+                    f = float(value)
+                except ValueError:
+                    raise bad from None
+                if f.is_integer():
+                    return int(f)
+        raise bad
+    if tp is float:
+        if isinstance(value, bool):
+            raise bad
+        if isinstance(value, (int, float)):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                raise bad from None
+        raise bad
+    if tp is str:
+        if isinstance(value, (str, int, float)) and not isinstance(value, bool):
+            return str(value)
+        raise bad
+    return value
+
+
+def _unknown_key(key: str, valid: list[str], where: str) -> ConfigError:
+    close = difflib.get_close_matches(key, valid, n=1, cutoff=0.6)
+    hint = f"; did you mean '{close[0]}'?" if close else "; run with --help to list the options"
+    return ConfigError(f"{where}: unknown option '{key}'{hint}")
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    """Read a YAML mapping of option names to values; errors name the file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"--config: no such file '{p}'")
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or "invalid YAML"
+        raise ConfigError(f"{p}: malformed YAML{where}: {problem}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: expected a mapping of option names to values, got {type(data).__name__}")
+    return data
+
+
+def build_parser(cls: type, prog: str, description: str) -> argparse.ArgumentParser:
+    """An argparse parser with one ``--name`` per field; every value arrives as a string."""
+    parser = argparse.ArgumentParser(prog=prog, description=description, allow_abbrev=False)
+    parser.add_argument("--config", metavar="FILE.yaml", default=None, help="YAML file of options; flags given here override it")
+    docs = field_docs(cls)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        tp = hints[f.name]
+        help_text = f"{docs.get(f.name, '')} [{_describe(tp)}; default: {default}]".replace("%", "%%")
+        if tp is bool:
+            # `--flag` alone means true; `--flag false` is accepted too, as in YAML.
+            parser.add_argument(f"--{f.name}", nargs="?", const="true", default=argparse.SUPPRESS, metavar="BOOL", help=help_text)
+        else:
+            parser.add_argument(f"--{f.name}", default=argparse.SUPPRESS, metavar=f.name.upper(), help=help_text)
+    return parser
+
+
+def resolve(cls: type[T], yaml_values: dict[str, Any], flag_values: dict[str, Any], yaml_name: str = "config") -> T:
+    """Defaults < YAML < flags, each value coerced to its field's type; then the dataclass is built."""
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls) if f.init]
+    values: dict[str, Any] = {}
+    for key, value in yaml_values.items():
+        if key not in hints:
+            raise _unknown_key(str(key), names, yaml_name)
+        values[key] = coerce(key, value, hints[key])
+    for key, value in flag_values.items():
+        values[key] = coerce(key, value, hints[key])
+    return cls(**values)
+
+
+def _glue_negative_numbers(argv: list[str]) -> list[str]:
+    """``--lr -1e-3`` -> ``--lr=-1e-3``: argparse would take ``-1e-3`` for an option."""
+    out: list[str] = []
+    for token in argv:
+        if out and out[-1].startswith("--") and "=" not in out[-1] and len(token) > 1 and token[0] == "-" and (token[1].isdigit() or token[1] == "."):
+            out[-1] = f"{out[-1]}={token}"
+        else:
+            out.append(token)
+    return out
+
+
+def parse_args(cls: type[T], argv: list[str] | None, prog: str, description: str) -> T:
+    """Parse ``argv`` into ``cls``; raises :class:`ConfigError` for anything a user got wrong."""
+    parser = build_parser(cls, prog, description)
+    names = [f.name for f in dataclasses.fields(cls) if f.init]
+
+    def fail(message: str) -> typing.NoReturn:
+        if "unrecognized arguments" in message:
+            token = message.split(":", 1)[1].split()[0]
+            raise _unknown_key(token.lstrip("-").split("=")[0], names, "command line")
+        raise ConfigError(message)
+
+    parser.error = fail  # type: ignore[method-assign]
+    ns = vars(parser.parse_args(_glue_negative_numbers(list(argv or []))))
+    config_path = ns.pop("config")
+    yaml_values = load_yaml(config_path) if config_path else {}
+    return resolve(cls, yaml_values, ns, yaml_name=str(config_path))

@@ -1,0 +1,110 @@
+"""``grpo-lm``: train, evaluate and sample from causal LMs with GRPO.
+
+    grpo-lm train    [--config FILE.yaml] [--key value ...]   fine-tune with GRPO
+    grpo-lm eval     [--config FILE.yaml] [--key value ...]   greedy held-out accuracy of a model
+    grpo-lm generate [--config FILE.yaml] [--key value ...]   print completions
+    grpo-lm rewards                                           list the registered reward functions
+
+Each command's ``--help`` lists every option with its documentation. A problem the user can fix is
+reported as one line naming the option or file, with exit status 2; ``--debug`` shows the traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from typing import Any, Callable
+
+from grpo_lm.argparsing import parse_args
+from grpo_lm.config import EvalConfig, GenerateConfig, GRPOConfig
+from grpo_lm.errors import ConfigError
+
+USAGE = __doc__.split("\n\n")[1]
+
+
+def train(argv: list[str]) -> int:
+    cfg = parse_args(GRPOConfig, argv, "grpo-lm train", "Fine-tune a causal LM with GRPO.")
+    from grpo_lm.lm.trainer import GRPOTrainer
+
+    GRPOTrainer(cfg).train()
+    return 0
+
+
+def _model_and_data(cfg: Any) -> tuple[Any, Any, Any]:
+    from grpo_lm.lm.trainer import check_prompt_lengths, load_data, prepare_model
+
+    data, key = load_data(cfg)
+    model, tokenizer, _ = prepare_model(cfg, data, key, log=lambda m: print(m, file=sys.stderr))
+    check_prompt_lengths(tokenizer, data, cfg.max_prompt_length)
+    return model, tokenizer, data
+
+
+def evaluate(argv: list[str]) -> int:
+    cfg = parse_args(EvalConfig, argv, "grpo-lm eval", "Greedy accuracy and mean reward of a model on a task's held-out split.")
+    from grpo_lm.lm.evaluation import evaluate as run_eval
+    from grpo_lm.lm.scoring import RewardSet
+    from grpo_lm.lm.trainer import reward_names
+
+    model, tokenizer, data = _model_and_data(cfg)
+    rows = data["test"].select(range(min(cfg.num_eval_prompts, len(data["test"])))).to_list()
+    result = run_eval(model, tokenizer, rows, max_completion_length=cfg.max_completion_length,
+                      rewards=RewardSet.from_names(reward_names(cfg), cfg.reward_weights))
+    result = {"model": cfg.model_name_or_path, "task": cfg.dataset_name or cfg.task, "num_prompts": len(rows), **result}
+    print(json.dumps(result))
+    if cfg.output_json:
+        from grpo_lm.outputs import write_json
+
+        write_json(cfg.output_json, result)
+    return 0
+
+
+def generate(argv: list[str]) -> int:
+    cfg = parse_args(GenerateConfig, argv, "grpo-lm generate", "Print completions of a model for some prompts.")
+    from grpo_lm.lm.generation import sample
+
+    model, tokenizer, data = _model_and_data(cfg)
+    prompts = cfg.prompts or list(data["test"]["prompt"])[: cfg.num_prompts]
+    greedy = cfg.greedy and cfg.num_samples == 1
+    rollout = sample(model, tokenizer, [p for p in prompts for _ in range(cfg.num_samples)], greedy=greedy,
+                     max_completion_length=cfg.max_completion_length, temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k)
+    for i, text in enumerate(rollout.texts):
+        print(f"{prompts[i // cfg.num_samples]}{text}")
+    return 0
+
+
+def rewards(argv: list[str]) -> int:
+    from reward_fns import REWARD_FUNCS
+
+    for name, fn in sorted(REWARD_FUNCS.items()):
+        print(f"{name:16s} {(fn.__doc__ or '').strip().splitlines()[0]}")
+    return 0
+
+
+COMMANDS: dict[str, Callable[[list[str]], int]] = {"train": train, "eval": evaluate, "generate": generate, "rewards": rewards}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
+    if not argv or argv[0] in ("-h", "--help"):
+        print(USAGE)
+        return 0 if argv else 2
+    command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        print(f"grpo-lm: unknown command '{command}'; commands: {', '.join(COMMANDS)}", file=sys.stderr)
+        return 2
+    try:
+        return COMMANDS[command](rest)
+    except ConfigError as exc:
+        if debug:
+            raise
+        print(f"grpo-lm {command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"grpo-lm {command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,233 @@
+"""Every option of ``grpo-lm train``, ``eval`` and ``generate``.
+
+The options shared by the commands live in small base dataclasses (model, task, sampling), so a
+name means the same thing everywhere and is documented once; each command's config combines them.
+
+The names follow TRL's ``GRPOConfig`` wherever the concept is the same, so a TRL user can carry a
+config over. The defaults are the project's offline preset: the built-in tiny model on two-digit
+addition, which finishes in a few minutes on two CPU cores. The algorithmic defaults are the
+overview's GRPO (group-std scaling, per-sequence token mean, symmetric clip 0.2, no KL); the
+variants are opt-in.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from grpo_lm.advantages import SCALES
+from grpo_lm.errors import ConfigError
+from grpo_lm.losses import LOSS_TYPES
+
+
+@dataclass
+class ModelConfig:
+    """Which model to load, and where."""
+
+    model_name_or_path: str = "builtin:tiny"
+    """A local directory or hub id loadable by AutoModelForCausalLM, or `builtin:tiny` for the offline character-level model, built and warm-started on the task on first use and cached."""
+    trust_remote_code: bool = False
+    """Allow a model or tokenizer to run code shipped with its files. Off unless you trust the source."""
+    dtype: Literal["float32", "bfloat16", "float16"] = "float32"
+    """Weights dtype. bfloat16 halves memory on recent GPUs and CPUs; float32 is exact and the CPU default."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """Where to run: `auto` takes a GPU when one is visible, else the CPU."""
+
+    seed: int = 0
+    """Seed for data order, sampling and initialisation; the same seed gives the same run on CPU."""
+
+    warmstart_target_accuracy: float = 0.2
+    """The built-in model's supervised warm start stops once greedy accuracy on a validation slice reaches this, leaving room for RL to show a gain."""
+    warmstart_max_steps: int = 3000
+    """Upper bound on supervised warm-start steps for the built-in model."""
+
+    def __post_init__(self) -> None:
+        if self.warmstart_max_steps < 1:
+            raise ConfigError(f"warmstart_max_steps: must be >= 1, got {self.warmstart_max_steps}")
+        if not 0 < self.warmstart_target_accuracy <= 1:
+            raise ConfigError(f"warmstart_target_accuracy: must be in (0, 1], got {self.warmstart_target_accuracy}")
+
+
+@dataclass
+class TaskConfig:
+    """What the model is asked, how its answers are scored, how long they may be."""
+
+    task: str = "addition"
+    """Built-in toy task (addition, reversal, sorting). Its data, correctness check and default rewards are used unless dataset_name is set."""
+    dataset_name: str | None = None
+    """A local .jsonl/.json/.csv/.parquet file, a local dataset directory, or a hub dataset id, with prompt and answer columns. Overrides the built-in task's data."""
+    dataset_train_split: str = "train"
+    """Split of dataset_name to train on."""
+    dataset_test_split: str = "test"
+    """Held-out split of dataset_name; when it is missing, eval_fraction of the train split is held out."""
+    eval_fraction: float = 0.1
+    """Fraction of a dataset without a test split held out for evaluation."""
+    prompt_column: str = "prompt"
+    """Column of the dataset holding the prompt text."""
+    answer_column: str = "answer"
+    """Column holding the reference answer that the correctness check compares against."""
+    num_eval_prompts: int = 500
+    """Held-out prompts scored, greedily, at each evaluation (the first N of the held-out split)."""
+
+    reward_funcs: list[str] = field(default_factory=list)
+    """Reward functions by registered name (see `grpo-lm rewards`); empty means the task's default."""
+    reward_weights: list[float] | None = None
+    """One weight per reward function for their weighted sum; default all 1."""
+
+    max_completion_length: int = 8
+    """Most new tokens sampled per completion; a completion that hits it without EOS counts as clipped."""
+    max_prompt_length: int = 64
+    """Prompts longer than this many tokens are refused before training starts."""
+
+    def __post_init__(self) -> None:
+        for name in ("max_completion_length", "max_prompt_length", "num_eval_prompts"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.eval_fraction < 1:
+            raise ConfigError(f"eval_fraction: must be in (0, 1), got {self.eval_fraction}")
+        if self.reward_weights is not None and self.reward_funcs and len(self.reward_weights) != len(self.reward_funcs):
+            raise ConfigError(
+                f"reward_weights: {len(self.reward_weights)} weights for {len(self.reward_funcs)} reward_funcs; give one per function"
+            )
+
+
+@dataclass
+class SamplingConfig:
+    """How completions are sampled."""
+
+    temperature: float = 1.0
+    """Sampling temperature for rollouts (evaluation is greedy)."""
+    top_p: float = 1.0
+    """Nucleus sampling: keep the smallest set of tokens whose probability reaches top_p."""
+    top_k: int = 0
+    """Keep only the k most likely tokens when sampling; 0 turns it off."""
+
+    def __post_init__(self) -> None:
+        if self.temperature <= 0:
+            raise ConfigError(f"temperature: must be > 0 (use greedy decoding instead), got {self.temperature}")
+        if not 0 < self.top_p <= 1:
+            raise ConfigError(f"top_p: must be in (0, 1], got {self.top_p}")
+        if self.top_k < 0:
+            raise ConfigError(f"top_k: must be >= 0, got {self.top_k}")
+
+
+@dataclass
+class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
+    """Options of ``grpo-lm train``."""
+
+    num_generations: int = 8
+    """G: completions sampled per prompt, the group whose rewards are normalised together."""
+    prompts_per_step: int = 16
+    """Distinct prompts per generation step; the step's batch is prompts_per_step * num_generations completions."""
+    scale_rewards: Literal["group", "batch", "none"] = "group"
+    """Divide centred rewards by the std of each group (GRPO), of the whole batch, or not at all (Dr. GRPO)."""
+    unbiased_std: bool = False
+    """Use the sample std (1/(G-1), as TRL) instead of the population std (1/G, as the overview)."""
+    loss_type: Literal["grpo", "dapo", "dr_grpo"] = "grpo"
+    """Token aggregation: grpo = mean of per-sequence token means; dapo = token mean over the batch; dr_grpo = token sum / (sequences * max_completion_length)."""
+    epsilon: float = 0.2
+    """Lower clip of the ratio, 1 - epsilon (and the upper one unless epsilon_high is set)."""
+    epsilon_high: float | None = None
+    """Upper clip 1 + epsilon_high (DAPO's clip-higher uses 0.28); default epsilon."""
+    beta: float = 0.0
+    """Weight of the k3 KL to a frozen copy of the starting model (DeepSeekMath used 0.04). 0 loads no reference model."""
+    num_iterations: int = 1
+    """mu: optimizer updates on each generated batch. Above 1 the old log-probs are computed once before the first update."""
+    micro_batch_size: int = 0
+    """Completions per forward/backward pass; gradients are accumulated over the batch, so it changes memory, not the maths. 0 = the whole batch."""
+
+    learning_rate: float = 2e-3
+    """AdamW peak learning rate."""
+    lr_scheduler_type: Literal["constant", "constant_with_warmup", "linear", "cosine"] = "constant_with_warmup"
+    """Learning-rate schedule over max_steps * num_iterations optimizer updates."""
+    warmup_steps: int = 10
+    """Optimizer updates of linear warm-up from 0 to learning_rate."""
+    weight_decay: float = 0.0
+    """AdamW decoupled weight decay."""
+    max_grad_norm: float = 1.0
+    """Clip the global gradient norm to this value; 0 turns clipping off."""
+    max_steps: int = 150
+    """Generation steps to train for."""
+    output_dir: str | None = None
+    """Where the run writes metrics, plots, checkpoints and the final model; default runs/<task>-<date>-<time>."""
+    eval_steps: int = 25
+    """Evaluate on the held-out split every N steps (and always before the first and after the last)."""
+    save_steps: int = 50
+    """Save a checkpoint every N steps; 0 saves only the final model."""
+    save_total_limit: int = 2
+    """Checkpoints kept; older ones are deleted."""
+    log_completions_steps: int = 25
+    """Every N steps, append a sample of prompts, completions, rewards and advantages to completions.jsonl."""
+    num_completions_to_log: int = 8
+    """Completions written to completions.jsonl each time."""
+    report_to: Literal["none", "tensorboard", "wandb", "trackio"] = "none"
+    """Also send metrics to this tracker through accelerate (metrics.jsonl is always written)."""
+    resume: bool = False
+    """Continue the run in output_dir from its last checkpoint."""
+    overwrite: bool = False
+    """Replace a finished or partial run already in output_dir."""
+
+    def __post_init__(self) -> None:
+        ModelConfig.__post_init__(self)
+        TaskConfig.__post_init__(self)
+        SamplingConfig.__post_init__(self)
+        for name in ("num_generations", "prompts_per_step", "num_iterations", "max_steps"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        for name in ("eval_steps", "save_steps", "log_completions_steps", "warmup_steps", "micro_batch_size",
+                     "save_total_limit", "num_completions_to_log"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if self.num_generations < 2:
+            raise ConfigError(f"num_generations: a group needs at least 2 completions, got {self.num_generations}")
+        if self.learning_rate <= 0:
+            raise ConfigError(f"learning_rate: must be > 0, got {self.learning_rate}")
+        if self.epsilon <= 0:
+            raise ConfigError(f"epsilon: must be > 0, got {self.epsilon}")
+        if self.epsilon_high is not None and self.epsilon_high <= 0:
+            raise ConfigError(f"epsilon_high: must be > 0 or null, got {self.epsilon_high}")
+        if self.beta < 0:
+            raise ConfigError(f"beta: must be >= 0, got {self.beta}")
+        if self.max_grad_norm < 0:
+            raise ConfigError(f"max_grad_norm: must be >= 0, got {self.max_grad_norm}")
+        if self.resume and self.overwrite:
+            raise ConfigError("resume and overwrite: choose one")
+        assert self.scale_rewards in SCALES and self.loss_type in LOSS_TYPES
+
+    @property
+    def batch_size(self) -> int:
+        """Completions per generation step, N * G."""
+        return self.prompts_per_step * self.num_generations
+
+
+@dataclass
+class EvalConfig(TaskConfig, ModelConfig):
+    """Options of ``grpo-lm eval``: greedy accuracy of a model on a task's held-out split."""
+
+    output_json: str | None = None
+    """Also write the results to this JSON file."""
+
+    def __post_init__(self) -> None:
+        ModelConfig.__post_init__(self)
+        TaskConfig.__post_init__(self)
+
+
+@dataclass
+class GenerateConfig(SamplingConfig, TaskConfig, ModelConfig):
+    """Options of ``grpo-lm generate``: print completions for some prompts."""
+
+    prompts: list[str] = field(default_factory=list)
+    """Prompts to complete (comma-separated on the command line); empty takes the first num_prompts held-out prompts of the task."""
+    num_prompts: int = 5
+    """Held-out prompts to show when no prompts are given."""
+    num_samples: int = 1
+    """Completions per prompt; with greedy decoding they would all be equal, so above 1 they are sampled."""
+    greedy: bool = True
+    """Greedy decoding; false samples with temperature, top_p and top_k."""
+
+    def __post_init__(self) -> None:
+        ModelConfig.__post_init__(self)
+        TaskConfig.__post_init__(self)
+        SamplingConfig.__post_init__(self)
+        if self.num_samples < 1 or self.num_prompts < 1:
+            raise ConfigError("num_samples and num_prompts: must be >= 1")

@@ -1,0 +1,5 @@
+"""The one exception type the CLI turns into a one-line message instead of a traceback."""
+
+
+class ConfigError(ValueError):
+    """A problem the user can fix (a config value, a file, a dataset); the message names it and the fix."""

@@ -1,0 +1,134 @@
+"""Sampling completions and scoring their tokens: the two model calls of an LM GRPO step.
+
+Sampling goes through ``model.generate`` (KV cache on, left-padded prompts). Everything after a
+completion's first EOS is masked out, and the EOS itself is kept, so the policy learns to stop.
+Log-probs are recomputed with a plain forward pass over prompt + completion, with the logits
+divided by the sampling temperature so that the ratio in the loss compares the distributions that
+were actually sampled from. Position ids are counted over the unpadded tokens in both calls, so a
+left-padded prompt sees the same positions as it would alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from transformers import PreTrainedModel, PreTrainedTokenizerBase
+
+
+@dataclass
+class Rollout:
+    """A batch of B = len(prompts) sequences. Token tensors are on the model's device."""
+
+    prompt_ids: torch.Tensor
+    """[B, P] left-padded prompt tokens."""
+    prompt_mask: torch.Tensor
+    """[B, P] 1 on real prompt tokens."""
+    completion_ids: torch.Tensor
+    """[B, T] sampled tokens, T = max_completion_length, pad after EOS."""
+    completion_mask: torch.Tensor
+    """[B, T] 1 on tokens up to and including the first EOS."""
+    texts: list[str]
+    """Decoded completions without special tokens."""
+    clipped: torch.Tensor
+    """[B] bool, True where the completion reached T tokens without an EOS."""
+
+    @property
+    def lengths(self) -> torch.Tensor:
+        """[B] number of completion tokens that count (EOS included)."""
+        return self.completion_mask.sum(dim=1)
+
+
+def completion_mask(completion_ids: torch.Tensor, eos_token_id: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mask [B, T] that is 1 up to and including the first EOS, and a [B] flag for "no EOS".
+
+    >>> m, clipped = completion_mask(torch.tensor([[5, 1, 7], [5, 6, 7]]), eos_token_id=1)
+    >>> m.tolist(), clipped.tolist()
+    ([[1, 1, 0], [1, 1, 1]], [False, True])
+    """
+    is_eos = completion_ids == eos_token_id  # [B, T]
+    has_eos = is_eos.any(dim=1)  # [B]
+    first_eos = torch.where(has_eos, is_eos.int().argmax(dim=1), completion_ids.shape[1])  # [B]
+    positions = torch.arange(completion_ids.shape[1], device=completion_ids.device).unsqueeze(0)  # [1, T]
+    mask = (positions <= first_eos.unsqueeze(1)).long()
+    return mask, ~has_eos
+
+
+def position_ids_from_mask(attention_mask: torch.Tensor) -> torch.Tensor:
+    """Positions 0, 1, ... over the attended tokens; padding gets 0. Shape as the mask, [B, L]."""
+    return (attention_mask.long().cumsum(dim=1) - 1).clamp(min=0)
+
+
+@torch.no_grad()
+def sample(
+    model: PreTrainedModel,
+    tokenizer: PreTrainedTokenizerBase,
+    prompts: list[str],
+    *,
+    max_completion_length: int,
+    greedy: bool = False,
+    temperature: float = 1.0,
+    top_p: float = 1.0,
+    top_k: int = 0,
+) -> Rollout:
+    """Sample (or greedily decode) one completion per prompt; repeat prompts for a group."""
+    device = next(model.parameters()).device
+    tokenizer.padding_side = "left"
+    enc = tokenizer(prompts, return_tensors="pt", padding=True, add_special_tokens=False).to(device)
+    was_training = model.training
+    model.eval()
+    sampling = {} if greedy else {"temperature": temperature, "top_p": top_p, "top_k": top_k}  # top_k=0 disables it; None would mean generation_config default of 50
+    out = model.generate(
+        input_ids=enc["input_ids"],
+        attention_mask=enc["attention_mask"],
+        max_new_tokens=max_completion_length,
+        min_new_tokens=1,  # an empty completion would have no tokens to learn from
+        do_sample=not greedy,
+        pad_token_id=tokenizer.pad_token_id,
+        eos_token_id=tokenizer.eos_token_id,
+        use_cache=True,
+        **sampling,
+    )
+    model.train(was_training)
+    completion_ids = out[:, enc["input_ids"].shape[1]:]  # [B, <=T]; generate stops once all hit EOS
+    pad = max_completion_length - completion_ids.shape[1]
+    if pad > 0:
+        completion_ids = F.pad(completion_ids, (0, pad), value=tokenizer.pad_token_id)
+    mask, clipped = completion_mask(completion_ids, tokenizer.eos_token_id)
+    completion_ids = completion_ids.masked_fill(mask == 0, tokenizer.pad_token_id)
+    texts = tokenizer.batch_decode(completion_ids, skip_special_tokens=True)
+    return Rollout(enc["input_ids"], enc["attention_mask"], completion_ids, mask, texts, clipped)
+
+
+def token_logprobs(
+    model: PreTrainedModel,
+    prompt_ids: torch.Tensor,
+    prompt_mask: torch.Tensor,
+    completion_ids: torch.Tensor,
+    completion_mask: torch.Tensor,
+    *,
+    temperature: float = 1.0,
+    with_entropy: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Log-probs [B, T] of the completion tokens (and their entropies [B, T] if asked).
+
+    The forward pass sees prompt + completion, [B, P + T]; only the T logits that predict
+    completion tokens are kept, so the [B, T, V] float tensor is the largest one made.
+    """
+    input_ids = torch.cat([prompt_ids, completion_ids], dim=1)  # [B, P+T]
+    attention_mask = torch.cat([prompt_mask, completion_mask], dim=1)
+    t = completion_ids.shape[1]
+    logits = model(
+        input_ids=input_ids,
+        attention_mask=attention_mask,
+        position_ids=position_ids_from_mask(attention_mask),
+        use_cache=False,
+    ).logits  # [B, P+T, V]
+    logits = logits[:, -t - 1:-1, :].float() / temperature  # [B, T, V]: position i predicts token i+1
+    logp_all = torch.log_softmax(logits, dim=-1)
+    logp = logp_all.gather(-1, completion_ids.unsqueeze(-1)).squeeze(-1)  # [B, T]
+    entropy = None
+    if with_entropy:
+        entropy = -(logp_all.exp() * logp_all).sum(dim=-1).detach()  # [B, T]
+    return logp, entropy

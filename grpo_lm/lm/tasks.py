@@ -1,0 +1,149 @@
+"""Toy tasks and user datasets, both as ``datasets.Dataset`` pairs with prompt and answer columns.
+
+A built-in task is a deterministic generator of (prompt, answer) rows plus the task's correctness
+check and default rewards. Its held-out split is disjoint from the train split (for addition, no
+(a, b) pair appears in both), so held-out accuracy measures generalisation, not recall.
+
+Any other dataset works through ``dataset_name``: a local JSONL/JSON/CSV/Parquet file, a directory
+written by ``Dataset.save_to_disk``, or a hub id. Its prompt and answer columns are renamed to
+``prompt`` and ``answer``; every other column is kept and reaches the reward functions as a keyword.
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from datasets import Dataset, DatasetDict
+
+from reward_fns.correctness import normalize
+from grpo_lm.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class Task:
+    """A toy task: how to build its rows, how to judge an answer, which rewards it trains on."""
+
+    name: str
+    description: str
+    make_rows: Callable[[random.Random], tuple[list[dict[str, str]], list[dict[str, str]]]]
+    """Given a seeded RNG, return (train rows, held-out rows)."""
+    default_rewards: tuple[str, ...]
+
+
+def is_correct(completion: str, answer: str) -> bool:
+    """The correctness check of every built-in task and of user datasets: exact match, stripped."""
+    return normalize(completion) == normalize(str(answer))
+
+
+def _addition_rows(rng: random.Random) -> tuple[list[dict[str, str]], list[dict[str, str]]]:
+    # All 10,000 ordered pairs of two-digit-or-less operands, split once: 1,000 held out.
+    pairs = [(a, b) for a in range(100) for b in range(100)]
+    rng.shuffle(pairs)
+    rows = [{"prompt": f"{a}+{b}=", "answer": str(a + b)} for a, b in pairs]
+    return rows[1000:], rows[:1000]
+
+
+def _unique_strings(rng: random.Random, alphabet: str, lengths: tuple[int, int], count: int) -> list[str]:
+    seen: set[str] = set()
+    while len(seen) < count:
+        seen.add("".join(rng.choice(alphabet) for _ in range(rng.randint(*lengths))))
+    out = sorted(seen)
+    rng.shuffle(out)
+    return out
+
+
+def _reversal_rows(rng: random.Random) -> tuple[list[dict[str, str]], list[dict[str, str]]]:
+    words = _unique_strings(rng, "abcdefghijklmnopqrstuvwxyz", (3, 6), 21000)
+    rows = [{"prompt": f"rev:{w}=", "answer": w[::-1]} for w in words]
+    return rows[1000:], rows[:1000]
+
+
+def _sorting_rows(rng: random.Random) -> tuple[list[dict[str, str]], list[dict[str, str]]]:
+    words = _unique_strings(rng, "0123456789", (4, 6), 21000)
+    rows = [{"prompt": f"sort:{w}=", "answer": "".join(sorted(w))} for w in words]
+    return rows[1000:], rows[:1000]
+
+
+TASKS: dict[str, Task] = {
+    t.name: t
+    for t in (
+        Task("addition", "a+b= for 0 <= a, b <= 99, answered in decimal; 1,000 held-out pairs", _addition_rows, ("exact_match",)),
+        Task("reversal", "rev:w= for lowercase words of 3-6 letters, answered reversed", _reversal_rows, ("exact_match",)),
+        Task("sorting", "sort:d= for 4-6 digits, answered sorted; graded per-character credit", _sorting_rows, ("char_credit",)),
+    )
+}
+
+
+def get_task(name: str) -> Task:
+    """Look up a built-in task; the error lists the valid names."""
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise ConfigError(f"task: unknown task '{name}'; built-in tasks: {', '.join(TASKS)} (or set dataset_name)") from None
+
+
+def builtin_task_data(name: str, seed: int = 0) -> DatasetDict:
+    """The train and test splits of a built-in task; the same ``seed`` gives the same rows."""
+    train, test = get_task(name).make_rows(random.Random(seed))
+    return DatasetDict(train=Dataset.from_list(train), test=Dataset.from_list(test))
+
+
+_FILE_BUILDERS = {".jsonl": "json", ".json": "json", ".csv": "csv", ".parquet": "parquet"}
+
+
+def load_user_data(
+    dataset_name: str,
+    *,
+    prompt_column: str = "prompt",
+    answer_column: str = "answer",
+    train_split: str = "train",
+    test_split: str = "test",
+    eval_fraction: float = 0.1,
+    seed: int = 0,
+) -> DatasetDict:
+    """Load a user dataset and return train/test splits with ``prompt`` and ``answer`` columns."""
+    import datasets
+
+    path = Path(dataset_name)
+    if path.suffix in _FILE_BUILDERS:
+        if not path.is_file():
+            raise ConfigError(f"dataset_name: no such file '{dataset_name}'")
+        loaded = datasets.load_dataset(_FILE_BUILDERS[path.suffix], data_files=str(path))
+    elif path.is_dir() and (path / "dataset_dict.json").is_file():
+        loaded = datasets.load_from_disk(str(path))
+    elif path.is_dir() and (path / "dataset_info.json").is_file():
+        loaded = DatasetDict(train=datasets.load_from_disk(str(path)))
+    else:
+        try:
+            loaded = datasets.load_dataset(dataset_name)
+        except Exception as exc:  # noqa: BLE001 - hub and builder errors vary; the message is what matters
+            raise ConfigError(f"dataset_name: could not load '{dataset_name}' as a file, directory or hub id ({type(exc).__name__})") from None
+    if train_split not in loaded:
+        raise ConfigError(f"dataset_train_split: '{dataset_name}' has no split '{train_split}'; it has {', '.join(loaded)}")
+    train = loaded[train_split]
+    _check_columns(train, dataset_name, train_split, prompt_column, answer_column)
+    if test_split in loaded:
+        test = loaded[test_split]
+        _check_columns(test, dataset_name, test_split, prompt_column, answer_column)
+    else:
+        if len(train) < 2:
+            raise ConfigError(f"dataset_name: '{dataset_name}' has {len(train)} row(s); at least 2 are needed to hold one out for evaluation")
+        split = train.train_test_split(test_size=eval_fraction, seed=seed)
+        train, test = split["train"], split["test"]
+    out = {}
+    for split_name, ds in (("train", train), ("test", test)):
+        renames = {c: n for c, n in ((prompt_column, "prompt"), (answer_column, "answer")) if c != n}
+        ds = ds.rename_columns(renames) if renames else ds
+        out[split_name] = ds.cast_column("answer", datasets.Value("string")) if ds.features["answer"].dtype != "string" else ds
+    return DatasetDict(out)
+
+
+def _check_columns(ds: Dataset, dataset_name: str, split: str, prompt_column: str, answer_column: str) -> None:
+    for col, option in ((prompt_column, "prompt_column"), (answer_column, "answer_column")):
+        if col not in ds.column_names:
+            raise ConfigError(f"{option}: '{dataset_name}' has no column '{col}'; its columns are {', '.join(ds.column_names)}")
+    if len(ds) == 0:
+        raise ConfigError(f"dataset_name: the {split} split of '{dataset_name}' is empty")

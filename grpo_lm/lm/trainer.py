@@ -1,0 +1,348 @@
+"""The LM-mode GRPO loop: sample G completions per prompt, score, normalise in the group, update.
+
+One *step* is one generation round over ``prompts_per_step`` prompts (N*G completions), followed
+by ``num_iterations`` optimizer updates on that batch. The maths lives elsewhere and is shared:
+advantages in :mod:`grpo_lm.advantages`, the loss in :mod:`grpo_lm.losses`; this module only moves
+tensors between the model, the reward functions and those functions.
+
+Departures from TRL's GRPOTrainer, on purpose: a step is a generation round, not an optimizer
+update, so ``max_steps`` counts rounds; micro-batching (``micro_batch_size``) splits only the
+forward/backward, and the loss normalisers are those of the whole round, so it never changes the
+update.
+"""
+
+from __future__ import annotations
+
+import copy
+import shutil
+import time
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import torch
+from accelerate import Accelerator
+from accelerate.utils import set_seed
+from datasets import DatasetDict
+from tqdm.auto import tqdm
+from transformers import get_scheduler
+
+from grpo_lm.advantages import group_advantages, group_stats
+from grpo_lm.checkpoints import list_checkpoints, load_trainer_state, save_checkpoint, set_rng_state
+from grpo_lm.config import GRPOConfig
+from grpo_lm.losses import policy_loss
+from grpo_lm.lm.evaluation import evaluate
+from grpo_lm.lm.generation import Rollout, sample, token_logprobs
+from grpo_lm.lm.models import load_model_and_tokenizer, resolve_model_path
+from grpo_lm.lm.scoring import RewardSet
+from grpo_lm.lm.tasks import builtin_task_data, get_task, is_correct, load_user_data
+from grpo_lm.outputs import JsonlWriter, plot_training_curves, read_jsonl, write_json
+from grpo_lm.errors import ConfigError
+
+RUN_MARKERS = ("metrics.jsonl", "summary.json", "final")
+
+
+def load_data(cfg: Any) -> tuple[DatasetDict, str]:
+    """Train/test splits for the config's task or dataset, and a key naming that data."""
+    if cfg.dataset_name:
+        data = load_user_data(cfg.dataset_name, prompt_column=cfg.prompt_column, answer_column=cfg.answer_column,
+                              train_split=cfg.dataset_train_split, test_split=cfg.dataset_test_split,
+                              eval_fraction=cfg.eval_fraction, seed=cfg.seed)
+        return data, f"dataset:{Path(cfg.dataset_name).resolve() if Path(cfg.dataset_name).exists() else cfg.dataset_name}"
+    return builtin_task_data(cfg.task), f"task:{cfg.task}"
+
+
+def reward_names(cfg: Any) -> list[str]:
+    """The configured reward functions, or the task's default ones."""
+    if cfg.reward_funcs:
+        return list(cfg.reward_funcs)
+    return list(get_task(cfg.task).default_rewards) if not cfg.dataset_name else ["exact_match"]
+
+
+def prepare_model(cfg: Any, data: DatasetDict, data_key: str, log: Any = print) -> tuple[Any, Any, str]:
+    """Resolve, build if needed, and load the policy model and tokenizer."""
+    def progress(step: int, acc: float) -> None:
+        log(f"  warm start step {step}: validation accuracy {acc:.3f} (target {cfg.warmstart_target_accuracy})")
+
+    if cfg.model_name_or_path == "builtin:tiny":
+        log("Preparing the built-in tiny model (warm-started once on the task's train split, then cached) ...")
+    path = resolve_model_path(cfg.model_name_or_path, train=data["train"], data_key=data_key,
+                              warmstart_target_accuracy=cfg.warmstart_target_accuracy,
+                              warmstart_max_steps=cfg.warmstart_max_steps,
+                              max_completion_length=cfg.max_completion_length, progress=progress)
+    model, tokenizer = load_model_and_tokenizer(path, dtype=cfg.dtype, trust_remote_code=cfg.trust_remote_code)
+    return model, tokenizer, path
+
+
+def check_prompt_lengths(tokenizer: Any, data: DatasetDict, max_prompt_length: int) -> None:
+    """Refuse, before any training, a prompt longer than max_prompt_length tokens."""
+    for split in ("train", "test"):
+        lengths = [len(ids) for ids in tokenizer(list(data[split]["prompt"]), add_special_tokens=False)["input_ids"]]
+        longest = max(lengths)
+        if longest > max_prompt_length:
+            i = lengths.index(longest)
+            raise ConfigError(f"max_prompt_length: {split} row {i} has a {longest}-token prompt; raise max_prompt_length or shorten it")
+
+
+class GRPOTrainer:
+    """Trains ``cfg.model_name_or_path`` with GRPO on ``cfg.task`` (or ``cfg.dataset_name``)."""
+
+    def __init__(self, cfg: GRPOConfig, log: Any = print):
+        self.cfg = cfg
+        self.log = log
+        # Everything that can be checked cheaply is checked before the output directory is touched.
+        self.rewards = RewardSet.from_names(reward_names(cfg), cfg.reward_weights)
+        self.data, data_key = load_data(cfg)
+        self.output_dir = self._prepare_output_dir()
+        set_seed(cfg.seed)
+        self.accelerator = Accelerator(cpu=cfg.device == "cpu", log_with=None if cfg.report_to == "none" else cfg.report_to,
+                                       project_dir=str(self.output_dir))
+        self.resume_from = list_checkpoints(self.output_dir)[-1] if cfg.resume else None
+        model, self.tokenizer, self.model_path = prepare_model(cfg, self.data, data_key, log)
+        check_prompt_lengths(self.tokenizer, self.data, cfg.max_prompt_length)
+        self.ref_model = None
+        if cfg.beta > 0:
+            # The reference is the starting policy, frozen; beta == 0 never builds it.
+            self.ref_model = copy.deepcopy(model).eval().requires_grad_(False).to(self.accelerator.device)
+        if self.resume_from is not None:
+            model.load_state_dict(type(model).from_pretrained(self.resume_from / "model", dtype=model.dtype).state_dict())
+        optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+        scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.warmup_steps,
+                                  num_training_steps=cfg.max_steps * cfg.num_iterations)
+        self.model, self.optimizer, self.scheduler = self.accelerator.prepare(model, optimizer, scheduler)
+        self.train_rows = self.data["train"]
+        self.eval_rows = self.data["test"].select(range(min(cfg.num_eval_prompts, len(self.data["test"])))).to_list()
+        self.metrics = JsonlWriter(self.output_dir / "metrics.jsonl")
+        self.completions_log = JsonlWriter(self.output_dir / "completions.jsonl")
+        self.step = 0
+        self.completions_sampled = 0
+        self.num_tokens = 0
+        self.initial_eval: dict[str, float] | None = None
+        self._perm_cache: dict[int, list[int]] = {}
+
+    # ----------------------------------------------------------------------------- set-up ----
+    def _prepare_output_dir(self) -> Path:
+        cfg = self.cfg
+        if cfg.output_dir is None:
+            name = Path(cfg.dataset_name).stem if cfg.dataset_name else cfg.task
+            cfg.output_dir = str(Path("runs") / f"{name}-{datetime.now():%Y%m%d-%H%M%S}")
+        out = Path(cfg.output_dir)
+        holds_run = out.is_dir() and (any((out / m).exists() for m in RUN_MARKERS) or list_checkpoints(out))
+        if cfg.resume:
+            if not list_checkpoints(out):
+                raise ConfigError(f"resume: '{out}' has no checkpoint to resume from; drop --resume to start a new run")
+        elif holds_run:
+            if not cfg.overwrite:
+                raise ConfigError(f"output_dir: '{out}' already holds a run; pass --resume to continue it or --overwrite to replace it")
+            for item in out.iterdir():
+                if item.name in RUN_MARKERS or item.name in ("completions.jsonl", "training_curves.png") or item.name.startswith(("checkpoint-", ".checkpoint-")):
+                    shutil.rmtree(item) if item.is_dir() else item.unlink()
+        out.mkdir(parents=True, exist_ok=True)
+        return out
+
+    def _restore(self) -> None:
+        assert self.resume_from is not None
+        state = load_trainer_state(self.resume_from)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.step = state["step"]
+        self.completions_sampled = state["completions_sampled"]
+        self.num_tokens = state["num_tokens"]
+        self.initial_eval = state["initial_eval"]
+        set_rng_state(state["rng"])
+        self.metrics.truncate_after(self.step)
+        self.completions_log.truncate_after(self.step)
+        self.log(f"Resumed from {self.resume_from} at step {self.step}.")
+
+    def _checkpoint(self) -> None:
+        state = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(), "step": self.step,
+                 "completions_sampled": self.completions_sampled, "num_tokens": self.num_tokens,
+                 "initial_eval": self.initial_eval}
+        save_checkpoint(self.output_dir, self.step, self.accelerator.unwrap_model(self.model), self.tokenizer, state,
+                        keep=self.cfg.save_total_limit)
+
+    # ------------------------------------------------------------------------------- data ----
+    def prompt_batch(self, step: int) -> list[dict[str, Any]]:
+        """Rows for generation step ``step`` (0-based): a pure function of (seed, step), so resume needs only the step."""
+        n, size = self.cfg.prompts_per_step, len(self.train_rows)
+        rows = []
+        for pos in range(step * n, (step + 1) * n):
+            epoch, i = divmod(pos, size)
+            if epoch not in self._perm_cache:
+                g = torch.Generator().manual_seed(self.cfg.seed * 100_003 + epoch)
+                self._perm_cache = {epoch: torch.randperm(size, generator=g).tolist()}
+            rows.append(self.train_rows[self._perm_cache[epoch][i]])
+        return rows
+
+    # ------------------------------------------------------------------------------- step ----
+    def generate_and_score(self, rows: list[dict[str, Any]]) -> tuple[Rollout, dict[str, Any]]:
+        """Sample G completions per row, score them and attach advantages to the batch dict."""
+        cfg, g = self.cfg, self.cfg.num_generations
+        prompts = [r["prompt"] for r in rows for _ in range(g)]  # groups are contiguous: [p0]*G + [p1]*G ...
+        columns = {k: [r[k] for r in rows for _ in range(g)] for k in rows[0] if k != "prompt"}
+        policy = self.accelerator.unwrap_model(self.model)
+        rollout = sample(policy, self.tokenizer, prompts, max_completion_length=cfg.max_completion_length,
+                         temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k)
+        state = {"step": self.step, "epoch": self.step * cfg.prompts_per_step / len(self.train_rows)}
+        total, per_func = self.rewards.score(prompts, rollout.texts, rollout.completion_ids, columns, state)
+        abstained = torch.isnan(total)
+        rewards = total.nan_to_num(0.0)  # [B]
+        advantages = group_advantages(rewards, g, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std)
+        advantages[abstained] = 0.0  # no function had an opinion: no push either way
+        correct = torch.tensor([is_correct(c, a) for c, a in zip(rollout.texts, columns["answer"])], dtype=torch.float32)
+        return rollout, {"prompts": prompts, "columns": columns, "rewards": rewards, "per_func": per_func,
+                         "advantages": advantages.to(rollout.completion_ids.device), "correct": correct}
+
+    def optimize(self, rollout: Rollout, advantages: torch.Tensor) -> dict[str, float]:
+        """``num_iterations`` optimizer updates on one generated batch; returns the loss statistics."""
+        cfg = self.cfg
+        b = rollout.completion_ids.shape[0]
+        mb = cfg.micro_batch_size or b
+        slices = [slice(s, min(s + mb, b)) for s in range(0, b, mb)]
+        n_tokens = int(rollout.completion_mask.sum())
+
+        def logps(model: Any, sl: slice, entropy: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+            return token_logprobs(model, rollout.prompt_ids[sl], rollout.prompt_mask[sl], rollout.completion_ids[sl],
+                                  rollout.completion_mask[sl], temperature=cfg.temperature, with_entropy=entropy)
+
+        with torch.no_grad():
+            # On-policy (mu = 1) the old policy *is* the current one: ratio = exp(logp - logp.detach()) = 1,
+            # so there is nothing to recompute. Off-policy, the old log-probs are taken once, before any update.
+            old = torch.cat([logps(self.model, sl)[0] for sl in slices]) if cfg.num_iterations > 1 else None
+            ref = torch.cat([logps(self.ref_model, sl)[0] for sl in slices]) if self.ref_model is not None else None
+        totals: dict[str, float] = {"loss": 0.0, "approx_kl": 0.0, "clip_ratio/low_mean": 0.0, "clip_ratio/high_mean": 0.0,
+                                    "clip_ratio/region_mean": 0.0, "kl": 0.0, "entropy": 0.0, "grad_norm": 0.0}
+        self.model.train()
+        for it in range(cfg.num_iterations):
+            for sl in slices:
+                logp, entropy = logps(self.model, sl, entropy=it == 0)
+                out = policy_loss(
+                    logp, old[sl] if old is not None else logp.detach(), advantages[sl], rollout.completion_mask[sl],
+                    loss_type=cfg.loss_type, epsilon=cfg.epsilon, epsilon_high=cfg.epsilon_high, beta=cfg.beta,
+                    ref_logp=ref[sl] if ref is not None else None, max_completion_length=cfg.max_completion_length,
+                    num_sequences=b, num_tokens=n_tokens,
+                )
+                self.accelerator.backward(out.loss)
+                # Token-weighted means over the whole batch and all iterations.
+                w = float(rollout.completion_mask[sl].sum()) / max(n_tokens, 1) / cfg.num_iterations
+                totals["loss"] += float(out.loss.detach()) / cfg.num_iterations
+                totals["approx_kl"] += out.approx_kl * w
+                totals["clip_ratio/low_mean"] += out.clip_low * w
+                totals["clip_ratio/high_mean"] += out.clip_high * w
+                totals["clip_ratio/region_mean"] += out.clip_region * w
+                totals["kl"] += (out.kl or 0.0) * w
+                if entropy is not None:
+                    m = rollout.completion_mask[sl].float()
+                    totals["entropy"] += float((entropy * m).sum()) / max(n_tokens, 1)
+            max_norm = cfg.max_grad_norm if cfg.max_grad_norm > 0 else float("inf")
+            grad_norm = self.accelerator.clip_grad_norm_(self.model.parameters(), max_norm)
+            totals["grad_norm"] += float(grad_norm) / cfg.num_iterations
+            self.optimizer.step()
+            self.scheduler.step()
+            self.optimizer.zero_grad(set_to_none=True)
+        if self.ref_model is None:
+            del totals["kl"]
+        return totals
+
+    def step_metrics(self, rollout: Rollout, batch: dict[str, Any], losses: dict[str, float], step_time: float) -> dict[str, Any]:
+        """The per-step row of metrics.jsonl (names as TRL's where the concept is the same)."""
+        g = self.cfg.num_generations
+        rewards = batch["rewards"]
+        _, group_std = group_stats(rewards, g, unbiased_std=self.cfg.unbiased_std)
+        zero_std = (group_std.view(-1, g)[:, 0] == 0).float()
+        lengths = rollout.lengths.float()
+        row: dict[str, Any] = {"step": self.step, "completions_sampled": self.completions_sampled, "num_tokens": self.num_tokens,
+                               "reward": float(rewards.mean()), "reward_std": float(group_std.view(-1, g)[:, 0].mean()),
+                               "accuracy": float(batch["correct"].mean())}
+        for name, values in batch["per_func"].items():
+            v = torch.tensor([x for x in values if x is not None], dtype=torch.float32)
+            row[f"rewards/{name}/mean"] = float(v.mean()) if len(v) else None
+            row[f"rewards/{name}/std"] = float(v.std(unbiased=False)) if len(v) else None
+        row.update({
+            "frac_reward_zero_std": float(zero_std.mean()),
+            "completions/mean_length": float(lengths.mean()),
+            "completions/min_length": float(lengths.min()),
+            "completions/max_length": float(lengths.max()),
+            "completions/clipped_ratio": float(rollout.clipped.float().mean()),
+            **losses,
+            "learning_rate": float(self.scheduler.get_last_lr()[0]),
+            "step_time": step_time,
+        })
+        return row
+
+    def log_completions(self, batch: dict[str, Any], rollout: Rollout) -> None:
+        for i in range(min(self.cfg.num_completions_to_log, len(rollout.texts))):
+            self.completions_log.write({
+                "step": self.step, "prompt": batch["prompts"][i], "completion": rollout.texts[i],
+                "answer": batch["columns"]["answer"][i], "reward": float(batch["rewards"][i]),
+                "advantage": float(batch["advantages"][i]), "correct": bool(batch["correct"][i]),
+            })
+
+    def evaluate(self) -> dict[str, float]:
+        policy = self.accelerator.unwrap_model(self.model)
+        return evaluate(policy, self.tokenizer, self.eval_rows, max_completion_length=self.cfg.max_completion_length, rewards=self.rewards)
+
+    # ------------------------------------------------------------------------------- loop ----
+    def train(self) -> dict[str, Any]:
+        cfg = self.cfg
+        start = time.time()
+        if self.resume_from is not None:
+            self._restore()
+        if self.initial_eval is None:
+            self.initial_eval = self.evaluate()
+        self.log(f"Initial held-out accuracy {self.initial_eval['accuracy']:.3f} on {len(self.eval_rows)} prompts; "
+                 f"training {cfg.max_steps} steps of {cfg.prompts_per_step} prompts x {cfg.num_generations} completions -> {self.output_dir}")
+        if cfg.report_to != "none":
+            self.accelerator.init_trackers("grpo-lm", config={k: v for k, v in vars(cfg).items() if isinstance(v, (int, float, str, bool))})
+        last_eval = dict(self.initial_eval)
+        bar = tqdm(total=cfg.max_steps, initial=self.step, desc="grpo", unit="step", dynamic_ncols=True)
+        while self.step < cfg.max_steps:
+            t0 = time.time()
+            rows = self.prompt_batch(self.step)
+            rollout, batch = self.generate_and_score(rows)
+            losses = self.optimize(rollout, batch["advantages"])
+            self.step += 1
+            self.completions_sampled += len(rollout.texts)
+            self.num_tokens += int(rollout.prompt_mask.sum() + rollout.completion_mask.sum())
+            row = self.step_metrics(rollout, batch, losses, time.time() - t0)
+            if (cfg.eval_steps and self.step % cfg.eval_steps == 0) or self.step == cfg.max_steps:
+                last_eval = self.evaluate()
+                row.update({f"eval/{k}": v for k, v in last_eval.items()})
+            self.metrics.write(row)
+            if cfg.report_to != "none":
+                self.accelerator.log({k: v for k, v in row.items() if isinstance(v, (int, float))}, step=self.step)
+            if cfg.log_completions_steps and (self.step % cfg.log_completions_steps == 0 or self.step == 1):
+                self.log_completions(batch, rollout)
+            if cfg.save_steps and self.step % cfg.save_steps == 0 and self.step < cfg.max_steps:
+                self._checkpoint()
+            bar.update(1)
+            bar.set_postfix(reward=f"{row['reward']:.3f}", acc=f"{row['accuracy']:.2f}", eval_acc=f"{last_eval['accuracy']:.2f}")
+        bar.close()
+        return self._finish(time.time() - start)
+
+    def _finish(self, wall_seconds: float) -> dict[str, Any]:
+        cfg = self.cfg
+        rows = read_jsonl(self.output_dir / "metrics.jsonl")
+        final_eval = next((
+            {k[len("eval/"):]: v for k, v in r.items() if k.startswith("eval/")} for r in reversed(rows) if "eval/accuracy" in r
+        ), None) or self.evaluate()
+        policy = self.accelerator.unwrap_model(self.model)
+        policy.save_pretrained(self.output_dir / "final")
+        self.tokenizer.save_pretrained(self.output_dir / "final")
+        summary = {
+            "initial_eval": self.initial_eval, "final_eval": final_eval, "steps": self.step,
+            "completions_sampled": self.completions_sampled, "num_tokens": self.num_tokens,
+            "wall_seconds": round(wall_seconds, 2), "num_eval_prompts": len(self.eval_rows),
+            "model": self.model_path, "rewards": self.rewards.names, "config": vars(cfg),
+        }
+        write_json(self.output_dir / "summary.json", summary)
+        plot_training_curves(rows, self.output_dir / "training_curves.png", initial_eval=self.initial_eval,
+                             title=f"GRPO on {cfg.dataset_name or cfg.task}, seed {cfg.seed}")
+        if cfg.report_to != "none":
+            self.accelerator.end_training()
+        assert self.initial_eval is not None
+        gain = 100 * (final_eval["accuracy"] - self.initial_eval["accuracy"])
+        self.log(f"Held-out accuracy: initial {self.initial_eval['accuracy']:.3f} -> final {final_eval['accuracy']:.3f} "
+                 f"({gain:+.1f} pp, {len(self.eval_rows)} prompts, greedy); {self.step} steps, "
+                 f"{self.completions_sampled} completions, {wall_seconds:.0f} s. Outputs in {self.output_dir}/")
+        return summary

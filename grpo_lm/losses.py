@@ -1,0 +1,180 @@
+"""The policy loss both trainers share: PPO's clipped surrogate with no value term.
+
+Per token t of sample i (a completion token in LM mode, an environment step in classic mode):
+
+    ratio_t = exp(logp_t - old_logp_t)
+    l_t     = -min(ratio_t * A_i, clip(ratio_t, 1 - epsilon, 1 + epsilon_high) * A_i)
+    l_t    += beta * KL_t                              (optional, KL to a frozen reference)
+
+``epsilon_high`` defaults to ``epsilon`` (the symmetric PPO clip of the overview); setting it
+higher is DAPO's clip-higher (arXiv 2503.14476, 0.2 / 0.28). KL_t is the k3 estimator of
+DeepSeekMath (arXiv 2402.03300), ``exp(ref - logp) - (ref - logp) - 1``, which is >= 0 and is 0
+where the policy and the reference agree.
+
+How token losses become one number is ``loss_type``:
+
+* ``grpo``    mean over sequences of each sequence's token mean (DeepSeekMath / the overview);
+* ``dapo``    sum over every token / total token count (DAPO's token-level loss);
+* ``dr_grpo`` sum over every token / (number of sequences * max_completion_length) (Dr. GRPO,
+              arXiv 2503.20783), which removes the length bias of the per-sequence mean.
+
+The normalisers can be given for the whole generated batch while the loss is computed on one
+micro-batch. Summing the micro-batch losses then gives exactly the full-batch loss, which is what
+makes gradient accumulation (and, later, data parallelism) change nothing in the maths.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+
+LossType = Literal["grpo", "dapo", "dr_grpo"]
+LOSS_TYPES: tuple[str, ...] = ("grpo", "dapo", "dr_grpo")
+
+
+def k3_kl(logp: torch.Tensor, ref_logp: torch.Tensor) -> torch.Tensor:
+    """Per-token k3 estimate of KL(pi || pi_ref); same shape as the inputs, 0 where they agree.
+
+    >>> k3_kl(torch.tensor([-1.0, -2.0]), torch.tensor([-1.0, -2.0])).tolist()
+    [0.0, 0.0]
+    """
+    delta = ref_logp - logp
+    return torch.exp(delta) - delta - 1.0
+
+
+def clipped_surrogate(
+    logp: torch.Tensor,
+    old_logp: torch.Tensor,
+    advantages: torch.Tensor,
+    *,
+    epsilon: float,
+    epsilon_high: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-token clipped surrogate loss (to minimise) and where the clip was active.
+
+    Args:
+        logp: [B, T] log-probs of the taken tokens under the current policy (with grad).
+        old_logp: [B, T] log-probs under the policy that sampled them (no grad).
+        advantages: [B] one advantage per sequence, broadcast over its tokens.
+        epsilon: lower clip, ratio >= 1 - epsilon.
+        epsilon_high: upper clip, ratio <= 1 + epsilon_high; None means epsilon.
+
+    Returns:
+        ``(loss, ratio, low_clipped, high_clipped)``, all [B, T]. ``low_clipped`` marks tokens where
+        the ratio fell under 1 - epsilon with A < 0 (the clip removed the gradient), and
+        ``high_clipped`` tokens over 1 + epsilon_high with A > 0.
+    """
+    eps_high = epsilon if epsilon_high is None else epsilon_high
+    adv = advantages.unsqueeze(-1)  # [B, 1]
+    ratio = torch.exp(logp - old_logp)  # [B, T]
+    unclipped = ratio * adv
+    clipped = torch.clamp(ratio, 1.0 - epsilon, 1.0 + eps_high) * adv
+    loss = -torch.min(unclipped, clipped)
+    low_clipped = (ratio < 1.0 - epsilon) & (adv < 0)
+    high_clipped = (ratio > 1.0 + eps_high) & (adv > 0)
+    return loss, ratio.detach(), low_clipped, high_clipped
+
+
+def aggregate(
+    per_token: torch.Tensor,
+    mask: torch.Tensor,
+    loss_type: LossType,
+    *,
+    max_completion_length: int | None = None,
+    num_sequences: int | None = None,
+    num_tokens: int | float | None = None,
+) -> torch.Tensor:
+    """Reduce a [B, T] per-token loss over the tokens where ``mask`` is 1.
+
+    Args:
+        per_token: [B, T] loss per token.
+        mask: [B, T] 1 for tokens that count, 0 for padding and anything after EOS.
+        loss_type: ``grpo``, ``dapo`` or ``dr_grpo`` (see the module docstring).
+        max_completion_length: the T of ``dr_grpo``'s constant; required for it.
+        num_sequences: sequences in the whole batch this micro-batch belongs to (default: B).
+        num_tokens: masked tokens in the whole batch (``dapo``; default: this micro-batch's).
+
+    >>> loss = torch.tensor([[1.0, 3.0, 9.0], [2.0, 0.0, 0.0]])
+    >>> mask = torch.tensor([[1.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    >>> aggregate(loss, mask, "grpo").item()   # ((1+3)/2 + 2/1) / 2
+    2.0
+    >>> aggregate(loss, mask, "dapo").item()   # (1+3+2) / 3
+    2.0
+    >>> aggregate(loss, mask, "dr_grpo", max_completion_length=3).item()  # 6 / (2*3)
+    1.0
+    """
+    if loss_type not in LOSS_TYPES:
+        raise ValueError(f"loss_type must be one of {', '.join(LOSS_TYPES)}; got {loss_type!r}")
+    mask = mask.to(per_token.dtype)
+    n_seq = per_token.shape[0] if num_sequences is None else num_sequences
+    masked = per_token * mask
+    if loss_type == "grpo":
+        # clamp: a sequence with no tokens contributes 0 rather than 0/0.
+        per_seq = masked.sum(dim=1) / mask.sum(dim=1).clamp(min=1.0)  # [B]
+        return per_seq.sum() / n_seq
+    if loss_type == "dapo":
+        n_tok = mask.sum().clamp(min=1.0) if num_tokens is None else max(float(num_tokens), 1.0)
+        return masked.sum() / n_tok
+    if max_completion_length is None:
+        raise ValueError("loss_type='dr_grpo' needs max_completion_length")
+    return masked.sum() / (n_seq * max_completion_length)
+
+
+@dataclass
+class PolicyLossOutput:
+    """The loss to back-propagate and the statistics the trainers log (all masked token means)."""
+
+    loss: torch.Tensor
+    clip_low: float
+    clip_high: float
+    clip_region: float
+    approx_kl: float
+    kl: float | None
+
+
+def policy_loss(
+    logp: torch.Tensor,
+    old_logp: torch.Tensor,
+    advantages: torch.Tensor,
+    mask: torch.Tensor,
+    *,
+    loss_type: LossType = "grpo",
+    epsilon: float = 0.2,
+    epsilon_high: float | None = None,
+    beta: float = 0.0,
+    ref_logp: torch.Tensor | None = None,
+    max_completion_length: int | None = None,
+    num_sequences: int | None = None,
+    num_tokens: int | float | None = None,
+) -> PolicyLossOutput:
+    """Clipped surrogate (+ beta * k3 KL), aggregated by ``loss_type``.
+
+    Shapes: ``logp``, ``old_logp``, ``ref_logp`` and ``mask`` are [B, T]; ``advantages`` is [B].
+    ``approx_kl`` is the estimate of KL(old || new) used by CleanRL, mean of (ratio - 1) - log ratio.
+    """
+    if beta != 0.0 and ref_logp is None:
+        raise ValueError("beta != 0 needs ref_logp from the reference model")
+    per_token, ratio, low, high = clipped_surrogate(logp, old_logp, advantages, epsilon=epsilon, epsilon_high=epsilon_high)
+    kl_value: float | None = None
+    m = mask.to(per_token.dtype)
+    n = m.sum().clamp(min=1.0)
+    if beta != 0.0:
+        assert ref_logp is not None
+        kl = k3_kl(logp, ref_logp)
+        per_token = per_token + beta * kl
+        kl_value = float((kl.detach() * m).sum() / n)
+    loss = aggregate(
+        per_token, mask, loss_type,
+        max_completion_length=max_completion_length, num_sequences=num_sequences, num_tokens=num_tokens,
+    )
+    log_ratio = torch.log(ratio)
+    with torch.no_grad():
+        approx_kl = float((((ratio - 1.0) - log_ratio) * m).sum() / n)
+        clip_low = float((low.to(m.dtype) * m).sum() / n)
+        clip_high = float((high.to(m.dtype) * m).sum() / n)
+    return PolicyLossOutput(
+        loss=loss, clip_low=clip_low, clip_high=clip_high, clip_region=clip_low + clip_high,
+        approx_kl=approx_kl, kl=kl_value,
+    )

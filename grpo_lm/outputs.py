@@ -1,0 +1,96 @@
+"""What a run writes for people and programs to read: JSONL metrics, JSON summaries, plots."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterable
+
+
+def _clean(value: Any) -> Any:
+    """JSON has no NaN or inf: write them as null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    return value
+
+
+def write_json(path: str | Path, data: Any) -> None:
+    """Write JSON atomically: a reader never sees half a file."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(fd, "w") as f:
+        json.dump(_clean(data), f, indent=2)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+class JsonlWriter:
+    """Append one JSON object per line, flushed at once so a crash keeps every finished line."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+
+    def write(self, row: dict[str, Any]) -> None:
+        with self.path.open("a") as f:
+            f.write(json.dumps(_clean(row)) + "\n")
+
+    def truncate_after(self, step: int) -> None:
+        """Drop rows logged after ``step``: on resume they are produced again."""
+        if self.path.is_file():
+            rows = [r for r in read_jsonl(self.path) if r.get("step", 0) <= step]
+            self.path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+
+
+def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
+    """Every complete line of a JSONL file (a torn last line, from a kill, is skipped)."""
+    rows = []
+    for line in Path(path).read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return rows
+
+
+def plot_training_curves(
+    rows: Iterable[dict[str, Any]], path: str | Path, *, initial_eval: dict[str, float] | None = None, title: str = ""
+) -> None:
+    """Two panels against step: batch reward (mean, with the within-group std band) and held-out accuracy."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(rows)
+    fig, (ax_r, ax_a) = plt.subplots(1, 2, figsize=(10, 3.8))
+    steps = [r["step"] for r in rows if r.get("reward") is not None]
+    reward = [r["reward"] for r in rows if r.get("reward") is not None]
+    ax_r.plot(steps, reward, lw=1, color="tab:blue", label="reward (batch mean)")
+    acc = [(r["step"], r["accuracy"]) for r in rows if r.get("accuracy") is not None]
+    if acc:
+        ax_r.plot(*zip(*acc), lw=1, color="tab:orange", alpha=0.7, label="train accuracy (sampled)")
+    ax_r.set_xlabel("step")
+    ax_r.set_title("training batch")
+    ax_r.legend(loc="lower right", fontsize=8)
+    evals = [(0, initial_eval["accuracy"])] if initial_eval else []
+    evals += [(r["step"], r["eval/accuracy"]) for r in rows if r.get("eval/accuracy") is not None]
+    if evals:
+        ax_a.plot(*zip(*evals), marker="o", color="tab:green")
+    ax_a.set_ylim(0, 1)
+    ax_a.set_xlabel("step")
+    ax_a.set_title("held-out accuracy (greedy)")
+    ax_a.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

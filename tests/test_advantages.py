@@ -1,0 +1,75 @@
+"""Hand-derived values of the shared advantage core."""
+
+import pytest
+import torch
+
+from grpo_lm.advantages import group_advantages, group_stats
+
+EPS = 1e-4
+
+
+def test_two_right_two_wrong_group():
+    # mean 0.5, population std 0.5 -> (1 - 0.5) / (0.5 + eps) = +-0.5 / 0.5001
+    adv = group_advantages(torch.tensor([1.0, 0.0, 0.0, 1.0]), 4)
+    expected = 0.5 / (0.5 + EPS)
+    assert adv.tolist() == pytest.approx([expected, -expected, -expected, expected], abs=1e-7)
+
+
+def test_all_equal_group_is_exactly_zero():
+    for value in (0.0, 1.0, 0.1, -3.7):
+        adv = group_advantages(torch.full((5,), value), 5)
+        assert torch.equal(adv, torch.zeros(5)), value
+    # also under batch scaling, where the batch std is not zero
+    adv = group_advantages(torch.tensor([0.1, 0.1, 0.1, 0.0, 1.0, 2.0]), 3, scale="batch")
+    assert torch.equal(adv[:3], torch.zeros(3))
+
+
+def test_groups_are_independent_and_contiguous():
+    adv = group_advantages(torch.tensor([1.0, 0.0, 10.0, 30.0]), 2)
+    # each group of two is +-1 of its own std, whatever the other group's scale
+    assert adv.tolist() == pytest.approx([0.5 / (0.5 + EPS), -0.5 / (0.5 + EPS), -10 / (10 + EPS), 10 / (10 + EPS)], rel=1e-6)
+
+
+def test_batch_scale_divides_by_std_of_all_rewards():
+    r = torch.tensor([0.0, 1.0, 0.0, 0.0])
+    # group means 0.5 and 0; batch population std: mean 0.25, var = (0.0625*3 + 0.5625)/4 = 0.1875
+    batch_std = 0.1875 ** 0.5
+    adv = group_advantages(r, 2, scale="batch")
+    assert adv.tolist() == pytest.approx([-0.5 / (batch_std + EPS), 0.5 / (batch_std + EPS), 0.0, 0.0], rel=1e-6)
+
+
+def test_none_scale_only_centres():
+    adv = group_advantages(torch.tensor([3.0, 1.0, 2.0, 2.0, 5.0, -1.0]), 3, scale="none")
+    assert adv.tolist() == pytest.approx([1.0, -1.0, 0.0, 0.0, 3.0, -3.0])
+
+
+def test_unbiased_std_option():
+    r = torch.tensor([0.0, 1.0])
+    pop = group_advantages(r, 2)
+    sample = group_advantages(r, 2, unbiased_std=True)
+    assert pop[1].item() == pytest.approx(0.5 / (0.5 + EPS))
+    assert sample[1].item() == pytest.approx(0.5 / (2 ** -0.5 + EPS))
+
+
+def test_group_stats_shapes():
+    mean, std = group_stats(torch.arange(6.0), 3)
+    assert mean.tolist() == [1.0, 1.0, 1.0, 4.0, 4.0, 4.0]
+    assert std.tolist() == pytest.approx([(2 / 3) ** 0.5] * 6)
+
+
+@pytest.mark.parametrize(
+    "rewards, g, match",
+    [
+        (torch.zeros(5), 2, "not a multiple of group_size=2"),
+        (torch.zeros(4), 1, "group_size must be >= 2"),
+        (torch.zeros(2, 2), 2, "1-D"),
+    ],
+)
+def test_bad_layout_raises(rewards, g, match):
+    with pytest.raises(ValueError, match=match):
+        group_advantages(rewards, g)
+
+
+def test_unknown_scale_lists_valid_ones():
+    with pytest.raises(ValueError, match="group, batch, none"):
+        group_advantages(torch.zeros(4), 2, scale="std")  # type: ignore[arg-type]

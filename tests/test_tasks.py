@@ -1,0 +1,52 @@
+"""Built-in toy tasks and user datasets."""
+
+import json
+
+import pytest
+
+from grpo_lm.errors import ConfigError
+from grpo_lm.lm.tasks import TASKS, builtin_task_data, get_task, load_user_data
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_builtin_tasks_have_disjoint_held_out_splits(name):
+    data = builtin_task_data(name)
+    assert set(data["train"].column_names) >= {"prompt", "answer"}
+    assert len(data["test"]) >= 200
+    assert not set(data["train"]["prompt"]) & set(data["test"]["prompt"])
+    assert builtin_task_data(name)["test"][:5] == data["test"][:5]  # deterministic
+
+
+def test_addition_answers_are_sums():
+    row = builtin_task_data("addition")["test"][0]
+    a, b = row["prompt"].rstrip("=").split("+")
+    assert int(row["answer"]) == int(a) + int(b)
+
+
+def test_unknown_task_lists_the_valid_ones():
+    with pytest.raises(ConfigError, match="addition, reversal, sorting"):
+        get_task("multiplication")
+
+
+def test_jsonl_without_test_split_gets_a_held_out_slice(tmp_path):
+    path = tmp_path / "d.jsonl"
+    path.write_text("".join(json.dumps({"question": f"{i}?", "solution": i, "extra": "x"}) + "\n" for i in range(50)))
+    data = load_user_data(str(path), prompt_column="question", answer_column="solution", eval_fraction=0.2)
+    assert len(data["train"]) == 40 and len(data["test"]) == 10
+    assert {"prompt", "answer", "extra"} <= set(data["train"].column_names)
+    assert isinstance(data["test"][0]["answer"], str)  # numbers become strings for exact match
+
+
+def test_csv_works_too(tmp_path):
+    path = tmp_path / "d.csv"
+    path.write_text("prompt,answer\n" + "".join(f"{i}+1=,{i + 1}\n" for i in range(20)))
+    assert len(load_user_data(str(path))["train"]) == 18
+
+
+def test_bad_datasets_name_the_problem(tmp_path):
+    path = tmp_path / "d.jsonl"
+    path.write_text(json.dumps({"q": "1", "a": "2"}) + "\n")
+    with pytest.raises(ConfigError, match="prompt_column: .* has no column 'prompt'; its columns are q, a"):
+        load_user_data(str(path))
+    with pytest.raises(ConfigError, match="no such file"):
+        load_user_data(str(tmp_path / "missing.jsonl"))

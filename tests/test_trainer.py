@@ -1,0 +1,136 @@
+"""The LM trainer end to end on tiny local models: it learns, writes its contract, resumes exactly."""
+
+import json
+
+import pytest
+import torch
+from transformers import AutoModelForCausalLM
+
+from grpo_lm.cli import main
+from grpo_lm.config import GRPOConfig
+from grpo_lm.lm.trainer import GRPOTrainer
+from reward_fns.registry import REWARD_FUNCS, register
+
+CRASHED: list[bool] = []
+
+if "test_sevens" not in REWARD_FUNCS:
+
+    @register("test_sevens")
+    def sevens(prompts, completions, completion_ids=None, **kwargs):
+        """Fraction of the completion's characters that are '7' (0 for an empty one)."""
+        return [c.count("7") / len(c) if c else 0.0 for c in completions]
+
+    @register("test_crash_at_step_3")
+    def crash_at_step_3(prompts, completions, completion_ids=None, *, trainer_state, **kwargs):
+        """Zero reward, but raises the first time it sees step 3: simulates a run that dies mid-way."""
+        if trainer_state["step"] == 3 and not CRASHED:
+            CRASHED.append(True)
+            raise RuntimeError("simulated crash")
+        return [0.0] * len(completions)
+
+
+def small_config(model_dir, data, out, **overrides):
+    base = dict(model_name_or_path=str(model_dir), dataset_name=str(data), output_dir=str(out), reward_funcs=["test_sevens"],
+                num_generations=4, prompts_per_step=4, max_completion_length=4, max_steps=4, num_eval_prompts=8,
+                eval_steps=2, save_steps=2, log_completions_steps=2, learning_rate=3e-3, warmup_steps=0, seed=0)
+    base.update(overrides)
+    return GRPOConfig(**base)
+
+
+def quiet(*_args):
+    pass
+
+
+def test_reward_rises_so_the_loss_has_the_right_sign(tiny_model_dir, sevens_jsonl, tmp_path):
+    cfg = small_config(tiny_model_dir, sevens_jsonl, tmp_path / "run", max_steps=40, prompts_per_step=8, eval_steps=0,
+                       save_steps=0, lr_scheduler_type="constant")
+    GRPOTrainer(cfg, log=quiet).train()
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    first, last = sum(r["reward"] for r in rows[:5]) / 5, sum(r["reward"] for r in rows[-5:]) / 5
+    assert first < 0.1  # a random model rarely writes a 7 (1 token in ~98)
+    assert last > first + 0.3, (first, last)
+
+
+def test_outputs_contract(tiny_model_dir, sevens_jsonl, tmp_path):
+    out = tmp_path / "run"
+    summary = GRPOTrainer(small_config(tiny_model_dir, sevens_jsonl, out), log=quiet).train()
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]
+    for key in ("reward", "reward_std", "rewards/test_sevens/mean", "rewards/test_sevens/std", "frac_reward_zero_std",
+                "completions/mean_length", "completions/clipped_ratio", "entropy", "clip_ratio/low_mean",
+                "clip_ratio/high_mean", "clip_ratio/region_mean", "approx_kl", "step_time", "num_tokens", "loss",
+                "grad_norm", "learning_rate", "accuracy", "completions_sampled"):
+        assert key in rows[0], key
+    assert "eval/accuracy" in rows[1] and "eval/accuracy" not in rows[0]
+    assert rows[-1]["completions_sampled"] == 4 * 4 * 4
+    assert "kl" not in rows[0]  # beta = 0: no reference model, no KL
+    assert set(summary) >= {"initial_eval", "final_eval", "steps", "completions_sampled", "wall_seconds"}
+    assert set(summary["final_eval"]) == {"accuracy", "reward_mean"}
+    assert json.loads((out / "summary.json").read_text())["steps"] == 4
+    AutoModelForCausalLM.from_pretrained(out / "final")
+    assert (out / "training_curves.png").stat().st_size > 1000
+    logged = [json.loads(line) for line in (out / "completions.jsonl").read_text().splitlines()]
+    assert {"prompt", "completion", "reward", "advantage"} <= set(logged[0])
+    assert sorted(p.name for p in out.glob("checkpoint-*")) == ["checkpoint-2"]  # the last step writes final/ instead
+
+
+def test_existing_run_is_refused_unless_resume_or_overwrite(tiny_model_dir, sevens_jsonl, tmp_path, capsys):
+    out = tmp_path / "run"
+    GRPOTrainer(small_config(tiny_model_dir, sevens_jsonl, out, max_steps=1), log=quiet).train()
+    before = (out / "metrics.jsonl").read_text()
+    args = ["train", "--model_name_or_path", str(tiny_model_dir), "--dataset_name", str(sevens_jsonl), "--output_dir", str(out)]
+    assert main(args) == 2
+    assert "already holds a run; pass --resume to continue it or --overwrite" in capsys.readouterr().err
+    assert (out / "metrics.jsonl").read_text() == before
+
+
+def test_killed_run_resumes_to_the_same_result(tiny_model_dir, sevens_jsonl, tmp_path):
+    # Reference: six uninterrupted steps.
+    ref = small_config(tiny_model_dir, sevens_jsonl, tmp_path / "ref", max_steps=6, reward_funcs=["test_sevens"])
+    GRPOTrainer(ref, log=quiet).train()
+    # Same run, but it dies at step 3 (after checkpoint-2), then is resumed.
+    out = tmp_path / "resumed"
+    crash = small_config(tiny_model_dir, sevens_jsonl, out, max_steps=6, reward_funcs=["test_sevens", "test_crash_at_step_3"],
+                         reward_weights=[1.0, 0.0])
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        GRPOTrainer(crash, log=quiet).train()
+    crash.resume = True
+    GRPOTrainer(crash, log=quiet).train()
+    a = [json.loads(line) for line in (tmp_path / "ref" / "metrics.jsonl").read_text().splitlines()]
+    b = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in b] == [1, 2, 3, 4, 5, 6]
+    for ra, rb in zip(a, b):
+        for key in ("reward", "loss", "entropy", "completions/mean_length"):
+            assert ra[key] == pytest.approx(rb[key], abs=1e-6), (ra["step"], key)
+    wa = AutoModelForCausalLM.from_pretrained(tmp_path / "ref" / "final").state_dict()
+    wb = AutoModelForCausalLM.from_pretrained(out / "final").state_dict()
+    assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
+
+
+def test_same_seed_same_run_and_kl_and_off_policy_paths(tiny_model_dir, sevens_jsonl, tmp_path):
+    kw = dict(max_steps=2, beta=0.04, num_iterations=2, micro_batch_size=3, loss_type="dapo", epsilon_high=0.28, save_steps=0)
+    runs = []
+    for name in ("a", "b"):
+        GRPOTrainer(small_config(tiny_model_dir, sevens_jsonl, tmp_path / name, **kw), log=quiet).train()
+        runs.append([json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()])
+    strip = [{k: v for k, v in r.items() if k != "step_time"} for r in runs[0]]
+    assert strip == [{k: v for k, v in r.items() if k != "step_time"} for r in runs[1]]
+    assert runs[0][0]["kl"] >= 0 and runs[0][1]["kl"] > 0  # the policy moved away from the reference
+    assert runs[0][0]["approx_kl"] > 0  # the second iteration is off-policy
+
+
+def test_builtin_tiny_is_warm_started_once_then_cached(tmp_path, capsys):
+    args = ["eval", "--task", "addition", "--warmstart_max_steps", "20", "--num_eval_prompts", "20"]
+    assert main(args) == 0
+    first = capsys.readouterr()
+    assert "warm start step 20" in first.err
+    result = json.loads(first.out)
+    assert result["num_prompts"] == 20 and 0 <= result["accuracy"] <= 1
+    assert main(args) == 0
+    assert "warm start step" not in capsys.readouterr().err  # cached
+
+
+def test_generate_prints_prompt_and_completion(tiny_model_dir, capsys):
+    assert main(["generate", "--model_name_or_path", str(tiny_model_dir), "--prompts", "1+1=,2+2=", "--max_completion_length", "3"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2 and lines[0].startswith("1+1=") and lines[1].startswith("2+2=")
