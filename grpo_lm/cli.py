@@ -13,7 +13,8 @@ from __future__ import annotations
 
 import json
 import sys
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from grpo_lm.argparsing import parse_args
 from grpo_lm.config import EvalConfig, GenerateConfig, GRPOConfig

@@ -136,7 +136,7 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     micro_batch_size: int = 0
     """Completions per forward/backward pass; gradients are accumulated over the batch, so it changes memory, not the maths. 0 = the whole batch."""
 
-    learning_rate: float = 2e-3
+    learning_rate: float = 1e-4
     """AdamW peak learning rate."""
     lr_scheduler_type: Literal["constant", "constant_with_warmup", "linear", "cosine"] = "constant_with_warmup"
     """Learning-rate schedule over max_steps * num_iterations optimizer updates."""
@@ -146,17 +146,17 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """AdamW decoupled weight decay."""
     max_grad_norm: float = 1.0
     """Clip the global gradient norm to this value; 0 turns clipping off."""
-    max_steps: int = 150
+    max_steps: int = 800
     """Generation steps to train for."""
     output_dir: str | None = None
     """Where the run writes metrics, plots, checkpoints and the final model; default runs/<task>-<date>-<time>."""
-    eval_steps: int = 25
+    eval_steps: int = 100
     """Evaluate on the held-out split every N steps (and always before the first and after the last)."""
-    save_steps: int = 50
+    save_steps: int = 200
     """Save a checkpoint every N steps; 0 saves only the final model."""
     save_total_limit: int = 2
     """Checkpoints kept; older ones are deleted."""
-    log_completions_steps: int = 25
+    log_completions_steps: int = 100
     """Every N steps, append a sample of prompts, completions, rewards and advantages to completions.jsonl."""
     num_completions_to_log: int = 8
     """Completions written to completions.jsonl each time."""

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 RewardFunc = Callable[..., list[Any]]
 """``fn(prompts, completions, completion_ids=None, **kwargs) -> list[float | None]``."""

@@ -78,7 +78,8 @@ def sample(
     enc = tokenizer(prompts, return_tensors="pt", padding=True, add_special_tokens=False).to(device)
     was_training = model.training
     model.eval()
-    sampling = {} if greedy else {"temperature": temperature, "top_p": top_p, "top_k": top_k}  # top_k=0 disables it; None would mean generation_config default of 50
+    # top_k=0 switches top-k off; None would fall back to generation_config's default of 50.
+    sampling = {} if greedy else {"temperature": temperature, "top_p": top_p, "top_k": top_k}
     out = model.generate(
         input_ids=enc["input_ids"],
         attention_mask=enc["attention_mask"],

@@ -9,8 +9,9 @@ advantage of 0 for it.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import torch
 
@@ -27,7 +28,7 @@ class RewardSet:
     weights: list[float] = field(default_factory=list)
 
     @classmethod
-    def from_names(cls, names: Sequence[str], weights: Sequence[float] | None = None) -> "RewardSet":
+    def from_names(cls, names: Sequence[str], weights: Sequence[float] | None = None) -> RewardSet:
         try:
             funcs = [get_reward_func(n) for n in names]
         except KeyError as exc:

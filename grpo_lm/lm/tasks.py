@@ -12,14 +12,14 @@ written by ``Dataset.save_to_disk``, or a hub id. Its prompt and answer columns 
 from __future__ import annotations
 
 import random
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from datasets import Dataset, DatasetDict
 
-from reward_fns.correctness import normalize
 from grpo_lm.errors import ConfigError
+from reward_fns.correctness import normalize
 
 
 @dataclass(frozen=True)

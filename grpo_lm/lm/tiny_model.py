@@ -22,8 +22,8 @@ import os
 import random
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import torch
 from datasets import Dataset
@@ -85,10 +85,10 @@ def _sft_batch(tokenizer: PreTrainedTokenizerFast, rows: list[dict]) -> dict[str
     ids = torch.full((len(rows), width), tokenizer.pad_token_id)
     lab = torch.full((len(rows), width), -100)
     att = torch.zeros((len(rows), width), dtype=torch.long)
-    for i, (s, l) in enumerate(zip(seqs, labels)):
-        ids[i, : len(s)] = torch.tensor(s)
-        lab[i, : len(l)] = torch.tensor(l)
-        att[i, : len(s)] = 1
+    for i, (seq, lab_row) in enumerate(zip(seqs, labels)):
+        ids[i, : len(seq)] = torch.tensor(seq)
+        lab[i, : len(lab_row)] = torch.tensor(lab_row)
+        att[i, : len(seq)] = 1
     return {"input_ids": ids, "attention_mask": att, "labels": lab}
 
 

@@ -30,14 +30,14 @@ from transformers import get_scheduler
 from grpo_lm.advantages import group_advantages, group_stats
 from grpo_lm.checkpoints import list_checkpoints, load_trainer_state, save_checkpoint, set_rng_state
 from grpo_lm.config import GRPOConfig
-from grpo_lm.losses import policy_loss
+from grpo_lm.errors import ConfigError
 from grpo_lm.lm.evaluation import evaluate
 from grpo_lm.lm.generation import Rollout, sample, token_logprobs
 from grpo_lm.lm.models import load_model_and_tokenizer, resolve_model_path
 from grpo_lm.lm.scoring import RewardSet
 from grpo_lm.lm.tasks import builtin_task_data, get_task, is_correct, load_user_data
+from grpo_lm.losses import policy_loss
 from grpo_lm.outputs import JsonlWriter, plot_training_curves, read_jsonl, write_json
-from grpo_lm.errors import ConfigError
 
 RUN_MARKERS = ("metrics.jsonl", "summary.json", "final")
 
@@ -135,7 +135,8 @@ class GRPOTrainer:
             if not cfg.overwrite:
                 raise ConfigError(f"output_dir: '{out}' already holds a run; pass --resume to continue it or --overwrite to replace it")
             for item in out.iterdir():
-                if item.name in RUN_MARKERS or item.name in ("completions.jsonl", "training_curves.png") or item.name.startswith(("checkpoint-", ".checkpoint-")):
+                ours = item.name in (*RUN_MARKERS, "completions.jsonl", "training_curves.png")
+                if ours or item.name.startswith(("checkpoint-", ".checkpoint-")):
                     shutil.rmtree(item) if item.is_dir() else item.unlink()
         out.mkdir(parents=True, exist_ok=True)
         return out
