@@ -84,6 +84,15 @@ def rewards(argv: list[str]) -> int:
 COMMANDS: dict[str, Callable[[list[str]], int]] = {"train": train, "eval": evaluate, "generate": generate, "rewards": rewards}
 
 
+def _quiet_library_progress_bars() -> None:
+    """The run's own progress bar is the one to watch; per-file load/save bars only bury it."""
+    import datasets
+    import transformers
+
+    transformers.utils.logging.disable_progress_bar()
+    datasets.disable_progress_bars()
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
@@ -95,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     if command not in COMMANDS:
         print(f"grpo-lm: unknown command '{command}'; commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
+    _quiet_library_progress_bars()
     try:
         return COMMANDS[command](rest)
     except ConfigError as exc:

@@ -77,3 +77,13 @@ def test_help_shows_docstrings(capsys):
     assert exc.value.code == 0
     out = capsys.readouterr().out
     assert "G: completions sampled per prompt" in out and "default: 8" in out
+
+
+def test_committed_presets_parse_and_addition_is_the_default():
+    from pathlib import Path
+
+    presets = sorted(Path(__file__).parent.parent.joinpath("configs").glob("*.yaml"))
+    assert presets
+    for path in presets:
+        parse(["--config", str(path)])
+    assert parse(["--config", str(presets[0].parent / "addition.yaml")]) == GRPOConfig()

@@ -144,9 +144,12 @@ def builtin_tiny(
     if (path / "config.json").is_file():
         return path
     tokenizer = build_tokenizer()
-    model = build_model(tokenizer, seed=WARMSTART["seed"])
-    stats = warm_start(model, tokenizer, train, target_accuracy=target_accuracy, max_steps=max_steps,
-                       max_completion_length=max_completion_length, progress=progress)
+    # fork_rng: building the model must not move the caller's RNG, or a run that builds it would
+    # sample differently from the same run that finds it cached.
+    with torch.random.fork_rng():
+        model = build_model(tokenizer, seed=WARMSTART["seed"])
+        stats = warm_start(model, tokenizer, train, target_accuracy=target_accuracy, max_steps=max_steps,
+                           max_completion_length=max_completion_length, progress=progress)
     # Write beside the final path, then rename: a crash never leaves a half-written cache entry.
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{digest}-"))

@@ -94,12 +94,14 @@ class GRPOTrainer:
         self.rewards = RewardSet.from_names(reward_names(cfg), cfg.reward_weights)
         self.data, data_key = load_data(cfg)
         self.output_dir = self._prepare_output_dir()
-        set_seed(cfg.seed)
         self.accelerator = Accelerator(cpu=cfg.device == "cpu", log_with=None if cfg.report_to == "none" else cfg.report_to,
                                        project_dir=str(self.output_dir))
         self.resume_from = list_checkpoints(self.output_dir)[-1] if cfg.resume else None
         model, self.tokenizer, self.model_path = prepare_model(cfg, self.data, data_key, log)
         check_prompt_lengths(self.tokenizer, self.data, cfg.max_prompt_length)
+        # Seeded after the model is ready: whether it was built or loaded from the cache, the run
+        # then samples the same way.
+        set_seed(cfg.seed)
         self.ref_model = None
         if cfg.beta > 0:
             # The reference is the starting policy, frozen; beta == 0 never builds it.
