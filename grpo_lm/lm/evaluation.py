@@ -35,7 +35,7 @@ def evaluate(
         correct += sum(is_correct(c, r["answer"]) for c, r in zip(rollout.texts, chunk))
         if rewards is not None:
             columns = {k: [r[k] for r in chunk] for k in chunk[0]}
-            total, _ = rewards.score(columns.pop("prompt"), rollout.texts, rollout.completion_ids, columns, {"step": -1})
+            total, _ = rewards.score(columns.pop("prompt"), rollout.texts, rollout.completion_id_lists(), columns, {"step": -1})
             reward_sum += float(total.sum())
     out = {"accuracy": correct / len(rows)}
     if rewards is not None:

@@ -34,6 +34,10 @@ class Rollout:
     clipped: torch.Tensor
     """[B] bool, True where the completion reached T tokens without an EOS."""
 
+    def completion_id_lists(self) -> list[list[int]]:
+        """Each completion's token ids without padding (EOS kept), as TRL hands them to rewards."""
+        return [ids[:n].tolist() for ids, n in zip(self.completion_ids, self.lengths.tolist())]
+
     @property
     def lengths(self) -> torch.Tensor:
         """[B] number of completion tokens that count (EOS included)."""

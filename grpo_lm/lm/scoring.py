@@ -42,17 +42,17 @@ class RewardSet:
         self,
         prompts: list[str],
         completions: list[str],
-        completion_ids: torch.Tensor | None,
+        completion_ids: list[list[int]] | None,
         columns: Mapping[str, list[Any]],
         trainer_state: Mapping[str, Any],
     ) -> tuple[torch.Tensor, dict[str, list[float | None]]]:
         """Return the combined reward [B] (NaN where all abstain) and each function's raw values."""
-        ids = completion_ids.tolist() if completion_ids is not None else None
         per_func: dict[str, list[float | None]] = {}
         total = torch.zeros(len(completions), dtype=torch.float64)
         counted = torch.zeros(len(completions), dtype=torch.bool)
         for name, fn, weight in zip(self.names, self.funcs, self.weights):
-            values = fn(prompts, completions, ids, trainer_state=trainer_state, **columns)
+            # Keywords, as TRL calls them: `def reward_len(completions, **kwargs)` must work unchanged.
+            values = fn(prompts=prompts, completions=completions, completion_ids=completion_ids, trainer_state=trainer_state, **columns)
             if len(values) != len(completions):
                 raise ValueError(f"reward function '{name}' returned {len(values)} values for {len(completions)} completions")
             for i, v in enumerate(values):

@@ -187,7 +187,7 @@ class GRPOTrainer:
         rollout = sample(policy, self.tokenizer, prompts, max_completion_length=cfg.max_completion_length,
                          temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k)
         state = {"step": self.step, "epoch": self.step * cfg.prompts_per_step / len(self.train_rows)}
-        total, per_func = self.rewards.score(prompts, rollout.texts, rollout.completion_ids, columns, state)
+        total, per_func = self.rewards.score(prompts, rollout.texts, rollout.completion_id_lists(), columns, state)
         abstained = torch.isnan(total)
         rewards = total.nan_to_num(0.0)  # [B]
         advantages = group_advantages(rewards, g, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std)
