@@ -20,6 +20,11 @@ Choices and departures, each on purpose:
   0/(0+eps) = 0 rather than NaN.
 * ``scale="batch"`` divides by the std of the whole batch (TRL's ``scale_rewards="batch"``), and
   ``scale="none"`` only centres, which is Dr. GRPO (arXiv 2503.20783).
+* ``corpo_threshold=R_min`` is CoRPO (Garg et al., arXiv 2511.04439): the baseline becomes
+  b = max(group mean, R_min) and A = R - b, unscaled. Below the threshold a failed answer can never
+  get a positive advantage; once the group mean passes R_min it is ordinary group-relative
+  centring. This is the one case where a group of equal rewards does *not* get 0: a group that
+  fails uniformly below R_min gets R - R_min < 0 everywhere, which is the point.
 """
 
 from __future__ import annotations
@@ -67,6 +72,7 @@ def group_advantages(
     scale: Scale = "group",
     eps: float = 1e-4,
     unbiased_std: bool = False,
+    corpo_threshold: float | None = None,
 ) -> torch.Tensor:
     """Group-relative advantages for N contiguous groups of ``group_size`` returns.
 
@@ -77,6 +83,7 @@ def group_advantages(
             ``"none"`` only subtracts the group mean (Dr. GRPO).
         eps: added to the std before dividing, so a zero-std group gives exactly 0.
         unbiased_std: use the sample std (1/(G-1)) instead of the population std (1/G).
+        corpo_threshold: R_min of CoRPO; dispatches to :func:`corpo_advantages` (needs scale="none").
 
     Returns:
         A float32 tensor of shape [N*G]; every sample of a group of equal rewards gets 0.
@@ -88,6 +95,10 @@ def group_advantages(
     """
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {', '.join(SCALES)}; got {scale!r}")
+    if corpo_threshold is not None:
+        if scale != "none":
+            raise ValueError("CoRPO's advantage R - max(mean, threshold) is unscaled: use scale='none' with corpo_threshold")
+        return corpo_advantages(rewards, group_size, threshold=corpo_threshold)
     mean, group_std = group_stats(rewards, group_size, unbiased_std=unbiased_std)
     grouped = rewards.float().view(-1, group_size)  # [N, G]
     # Float rounding can leave (R - mean) at ~1e-9 for a group of equal rewards such as
@@ -101,3 +112,24 @@ def group_advantages(
     else:
         std = rewards.float().std(unbiased=unbiased_std).expand_as(centred)
     return centred / (std + eps)
+
+
+def corpo_advantages(rewards: torch.Tensor, group_size: int, *, threshold: float) -> torch.Tensor:
+    """CoRPO: A = R - max(group mean, threshold), for N contiguous groups of ``group_size``.
+
+    The overview's motivating group: four wrong answers graded -1, -0.8, -0.9, -0.7 (mean -0.85).
+    Plain centring gives the -0.7 answer +0.15; with a correctness threshold of 0 nothing is
+    positive.
+
+    >>> [round(a, 2) for a in corpo_advantages(torch.tensor([-1.0, -0.8, -0.9, -0.7]), 4, threshold=0.0).tolist()]
+    [-1.0, -0.8, -0.9, -0.7]
+    >>> [round(a, 2) for a in corpo_advantages(torch.tensor([1.0, 0.0, 1.0, 1.0]), 4, threshold=0.5).tolist()]
+    [0.25, -0.75, 0.25, 0.25]
+    """
+    mean, _ = group_stats(rewards, group_size)
+    baseline = torch.clamp(mean, min=threshold)  # [N*G], max(mean, R_min)
+    grouped = rewards.float().view(-1, group_size)
+    # A group of equal rewards at or above the threshold carries no signal: exactly 0, as in GRPO.
+    all_equal = (grouped.amax(dim=1) == grouped.amin(dim=1)).repeat_interleave(group_size)
+    centred = rewards.float() - baseline
+    return torch.where(all_equal & (baseline == mean), torch.zeros_like(centred), centred)

@@ -58,7 +58,7 @@ def _describe(tp: Any) -> str:
         return " or ".join(_describe(a) for a in typing.get_args(tp))
     if origin is list:
         return f"list of {_describe(typing.get_args(tp)[0])}"
-    if origin is dict:
+    if origin is dict or tp is dict:
         return "mapping"
     if tp is type(None):
         return "null"
@@ -93,7 +93,7 @@ def coerce(name: str, value: Any, tp: Any) -> Any:
         if not isinstance(value, (list, tuple)):
             raise bad
         return [coerce(name, v, args[0]) for v in value]
-    if origin is dict:
+    if origin is dict or tp is dict:
         if isinstance(value, str):
             try:
                 value = json.loads(value) if value.strip() else {}

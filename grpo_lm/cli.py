@@ -49,7 +49,7 @@ def evaluate(argv: list[str]) -> int:
     model, tokenizer, data = _model_and_data(cfg)
     rows = data["test"].select(range(min(cfg.num_eval_prompts, len(data["test"])))).to_list()
     result = run_eval(model, tokenizer, rows, max_completion_length=cfg.max_completion_length,
-                      rewards=RewardSet.from_names(reward_names(cfg), cfg.reward_weights))
+                      rewards=RewardSet.from_specs(reward_names(cfg), cfg.reward_weights, cfg.reward_kwargs))
     result = {"model": cfg.model_name_or_path, "task": cfg.dataset_name or cfg.task, "num_prompts": len(rows), **result}
     print(json.dumps(result))
     if cfg.output_json:
@@ -76,8 +76,9 @@ def generate(argv: list[str]) -> int:
 def rewards(argv: list[str]) -> int:
     from reward_fns import REWARD_FUNCS
 
-    for name, fn in sorted(REWARD_FUNCS.items()):
-        print(f"{name:16s} {(fn.__doc__ or '').strip().splitlines()[0]}")
+    for name, entry in sorted(REWARD_FUNCS.items()):
+        kind = "factory" if entry.factory else "function"
+        print(f"{name:20s} {kind:9s} {(entry.fn.__doc__ or '').strip().splitlines()[0]}")
     return 0
 
 

@@ -70,9 +70,11 @@ class TaskConfig:
     """Held-out prompts scored, greedily, at each evaluation (the first N of the held-out split)."""
 
     reward_funcs: list[str] = field(default_factory=list)
-    """Reward functions by registered name (see `grpo-lm rewards`); empty means the task's default."""
+    """Reward functions: registered names (see `grpo-lm rewards`), `package.module:function`, or `path/to/file.py:function` (that file is executed as code). Empty means the task's default."""
     reward_weights: list[float] | None = None
     """One weight per reward function for their weighted sum; default all 1."""
+    reward_kwargs: dict = field(default_factory=dict)
+    """Factory parameters per reward_funcs entry, e.g. {"numeric_match": {"tolerance": 0.5}} (JSON on the command line)."""
 
     max_completion_length: int = 8
     """Most new tokens sampled per completion; a completion that hits it without EOS counts as clipped."""
@@ -119,6 +121,8 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """G: completions sampled per prompt, the group whose rewards are normalised together."""
     prompts_per_step: int = 16
     """Distinct prompts per generation step; the step's batch is prompts_per_step * num_generations completions."""
+    corpo_threshold: float | None = None
+    """CoRPO (arXiv 2511.04439): baseline max(group mean, threshold), so an answer rewarded below the threshold never gets a positive advantage. Needs scale_rewards: none."""
     scale_rewards: Literal["group", "batch", "none"] = "group"
     """Divide centred rewards by the std of each group (GRPO), of the whole batch, or not at all (Dr. GRPO)."""
     unbiased_std: bool = False
@@ -190,6 +194,8 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
             raise ConfigError(f"beta: must be >= 0, got {self.beta}")
         if self.max_grad_norm < 0:
             raise ConfigError(f"max_grad_norm: must be >= 0, got {self.max_grad_norm}")
+        if self.corpo_threshold is not None and self.scale_rewards != "none":
+            raise ConfigError("corpo_threshold: CoRPO's advantage is R - max(group mean, threshold), unscaled; also set scale_rewards: none")
         if self.resume and self.overwrite:
             raise ConfigError("resume and overwrite: choose one")
         assert self.scale_rewards in SCALES and self.loss_type in LOSS_TYPES

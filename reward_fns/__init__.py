@@ -1,17 +1,20 @@
 """Reward functions for grpo-lm, and the registry that names them.
 
-The contract is TRL's, so a TRL reward function runs here unchanged::
+The contract is TRL's, so a TRL reward function runs here unchanged. The trainer calls every
+reward function with keywords::
 
-    fn(prompts: list[str], completions: list[str], completion_ids: list[list[int]] | None = None,
-       **kwargs) -> list[float | None]
+    fn(prompts=[...], completions=[...], completion_ids=[[...], ...], trainer_state=..., **columns)
+        -> list[float | None]
 
-``kwargs`` carries every column of the dataset row (``answer`` among them) as a list aligned with
-``completions``, and ``trainer_state`` (a mapping with ``step``). A ``None`` means "this function
-abstains for this sample". Parametrised rewards are factories that return such a function.
+``columns`` are the dataset row's columns (``answer`` among them), each a list aligned with
+``completions``; ``trainer_state`` is a read-only mapping with ``step`` and ``epoch``. ``None``
+means "this function abstains for this sample". A function that takes only what it needs and
+``**kwargs`` is fine (``def reward_len(completions, **kwargs)``). ``async def`` functions are
+awaited concurrently. Parametrised rewards are factories (``exact_match(lowercase=True)``) that
+return such a function.
 """
 
-from reward_fns.correctness import exact_match
-from reward_fns.partial_credit import char_credit
-from reward_fns.registry import REWARD_FUNCS, RewardFunc, get_reward_func
+from reward_fns import correctness, partial_credit, shaping  # noqa: F401  (importing registers the built-ins)
+from reward_fns.registry import REWARD_FUNCS, RewardFunc, RewardSpecError, load_reward_func, register
 
-__all__ = ["REWARD_FUNCS", "RewardFunc", "char_credit", "exact_match", "get_reward_func"]
+__all__ = ["REWARD_FUNCS", "RewardFunc", "RewardSpecError", "load_reward_func", "register"]

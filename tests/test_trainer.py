@@ -8,6 +8,7 @@ from transformers import AutoModelForCausalLM
 
 from grpo_lm.cli import main
 from grpo_lm.config import GRPOConfig
+from grpo_lm.errors import RewardFunctionError
 from grpo_lm.lm.trainer import GRPOTrainer
 from reward_fns.registry import REWARD_FUNCS, register
 
@@ -92,7 +93,7 @@ def test_killed_run_resumes_to_the_same_result(tiny_model_dir, sevens_jsonl, tmp
     out = tmp_path / "resumed"
     crash = small_config(tiny_model_dir, sevens_jsonl, out, max_steps=6, reward_funcs=["test_sevens", "test_crash_at_step_3"],
                          reward_weights=[1.0, 0.0])
-    with pytest.raises(RuntimeError, match="simulated crash"):
+    with pytest.raises(RewardFunctionError, match="simulated crash"):
         GRPOTrainer(crash, log=quiet).train()
     crash.resume = True
     GRPOTrainer(crash, log=quiet).train()

@@ -84,6 +84,18 @@ def check_prompt_lengths(tokenizer: Any, data: DatasetDict, max_prompt_length: i
             raise ConfigError(f"max_prompt_length: {split} row {i} has a {longest}-token prompt; raise max_prompt_length or shorten it")
 
 
+def frac_pos_adv_incorrect(advantages: torch.Tensor, correct: torch.Tensor) -> float | None:
+    """Fraction of incorrect completions that got a positive advantage (None if none was incorrect).
+
+    This is the pathology of group-relative baselines under graded rewards: a wrong answer that
+    beats its group's mean is reinforced. CoRPO (``corpo_threshold``) drives it to 0.
+    """
+    wrong = correct.to(advantages.device) == 0
+    if not wrong.any():
+        return None
+    return float((advantages[wrong] > 0).float().mean())
+
+
 class GRPOTrainer:
     """Trains ``cfg.model_name_or_path`` with GRPO on ``cfg.task`` (or ``cfg.dataset_name``)."""
 
@@ -91,7 +103,7 @@ class GRPOTrainer:
         self.cfg = cfg
         self.log = log
         # Everything that can be checked cheaply is checked before the output directory is touched.
-        self.rewards = RewardSet.from_names(reward_names(cfg), cfg.reward_weights)
+        self.rewards = RewardSet.from_specs(reward_names(cfg), cfg.reward_weights, cfg.reward_kwargs)
         self.data, data_key = load_data(cfg)
         self.output_dir = self._prepare_output_dir()
         self.accelerator = Accelerator(cpu=cfg.device == "cpu", log_with=None if cfg.report_to == "none" else cfg.report_to,
@@ -190,7 +202,7 @@ class GRPOTrainer:
         total, per_func = self.rewards.score(prompts, rollout.texts, rollout.completion_id_lists(), columns, state)
         abstained = torch.isnan(total)
         rewards = total.nan_to_num(0.0)  # [B]
-        advantages = group_advantages(rewards, g, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std)
+        advantages = group_advantages(rewards, g, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std, corpo_threshold=cfg.corpo_threshold)
         advantages[abstained] = 0.0  # no function had an opinion: no push either way
         correct = torch.tensor([is_correct(c, a) for c, a in zip(rollout.texts, columns["answer"])], dtype=torch.float32)
         return rollout, {"prompts": prompts, "columns": columns, "rewards": rewards, "per_func": per_func,
@@ -256,7 +268,8 @@ class GRPOTrainer:
         lengths = rollout.lengths.float()
         row: dict[str, Any] = {"step": self.step, "completions_sampled": self.completions_sampled, "num_tokens": self.num_tokens,
                                "reward": float(rewards.mean()), "reward_std": float(group_std.view(-1, g)[:, 0].mean()),
-                               "accuracy": float(batch["correct"].mean())}
+                               "accuracy": float(batch["correct"].mean()),
+                               "frac_pos_adv_incorrect": frac_pos_adv_incorrect(batch["advantages"], batch["correct"])}
         for name, values in batch["per_func"].items():
             v = torch.tensor([x for x in values if x is not None], dtype=torch.float32)
             row[f"rewards/{name}/mean"] = float(v.mean()) if len(v) else None
@@ -299,28 +312,30 @@ class GRPOTrainer:
             self.accelerator.init_trackers("grpo-lm", config={k: v for k, v in vars(cfg).items() if isinstance(v, (int, float, str, bool))})
         last_eval = dict(self.initial_eval)
         bar = tqdm(total=cfg.max_steps, initial=self.step, desc="grpo", unit="step", dynamic_ncols=True)
-        while self.step < cfg.max_steps:
-            t0 = time.time()
-            rows = self.prompt_batch(self.step)
-            rollout, batch = self.generate_and_score(rows)
-            losses = self.optimize(rollout, batch["advantages"])
-            self.step += 1
-            self.completions_sampled += len(rollout.texts)
-            self.num_tokens += int(rollout.prompt_mask.sum() + rollout.completion_mask.sum())
-            row = self.step_metrics(rollout, batch, losses, time.time() - t0)
-            if (cfg.eval_steps and self.step % cfg.eval_steps == 0) or self.step == cfg.max_steps:
-                last_eval = self.evaluate()
-                row.update({f"eval/{k}": v for k, v in last_eval.items()})
-            self.metrics.write(row)
-            if cfg.report_to != "none":
-                self.accelerator.log({k: v for k, v in row.items() if isinstance(v, (int, float))}, step=self.step)
-            if cfg.log_completions_steps and (self.step % cfg.log_completions_steps == 0 or self.step == 1):
-                self.log_completions(batch, rollout)
-            if cfg.save_steps and self.step % cfg.save_steps == 0 and self.step < cfg.max_steps:
-                self._checkpoint()
-            bar.update(1)
-            bar.set_postfix(reward=f"{row['reward']:.3f}", acc=f"{row['accuracy']:.2f}", eval_acc=f"{last_eval['accuracy']:.2f}")
-        bar.close()
+        try:
+            while self.step < cfg.max_steps:
+                t0 = time.time()
+                rows = self.prompt_batch(self.step)
+                rollout, batch = self.generate_and_score(rows)
+                losses = self.optimize(rollout, batch["advantages"])
+                self.step += 1
+                self.completions_sampled += len(rollout.texts)
+                self.num_tokens += int(rollout.prompt_mask.sum() + rollout.completion_mask.sum())
+                row = self.step_metrics(rollout, batch, losses, time.time() - t0)
+                if (cfg.eval_steps and self.step % cfg.eval_steps == 0) or self.step == cfg.max_steps:
+                    last_eval = self.evaluate()
+                    row.update({f"eval/{k}": v for k, v in last_eval.items()})
+                self.metrics.write(row)
+                if cfg.report_to != "none":
+                    self.accelerator.log({k: v for k, v in row.items() if isinstance(v, (int, float))}, step=self.step)
+                if cfg.log_completions_steps and (self.step % cfg.log_completions_steps == 0 or self.step == 1):
+                    self.log_completions(batch, rollout)
+                if cfg.save_steps and self.step % cfg.save_steps == 0 and self.step < cfg.max_steps:
+                    self._checkpoint()
+                bar.update(1)
+                bar.set_postfix(reward=f"{row['reward']:.3f}", acc=f"{row['accuracy']:.2f}", eval_acc=f"{last_eval['accuracy']:.2f}")
+        finally:
+            bar.close()  # so an error message starts on a line of its own
         return self._finish(time.time() - start)
 
     def _finish(self, wall_seconds: float) -> dict[str, Any]:
