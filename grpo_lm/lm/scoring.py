@@ -41,6 +41,9 @@ class RewardSet:
     ) -> RewardSet:
         """Resolve ``reward_funcs`` entries (names, ``module:fn``, ``file.py:fn``) with their factory params."""
         params = dict(params or {})
+        for spec, p in params.items():
+            if not isinstance(p, dict):
+                raise ConfigError(f"reward_kwargs: parameters of '{spec}' must be a mapping of name to value, got {p!r}")
         unknown = set(params) - set(specs)
         if unknown:
             raise ConfigError(f"reward_kwargs: parameters given for {', '.join(sorted(unknown))}, which is not in reward_funcs")
