@@ -25,6 +25,12 @@ Choices and departures, each on purpose:
   get a positive advantage; once the group mean passes R_min it is ordinary group-relative
   centring. This is the one case where a group of equal rewards does *not* get 0: a group that
   fails uniformly below R_min gets R - R_min < 0 everywhere, which is the point.
+* ``baseline`` swaps the group mean for the other baselines of the classic-control study
+  (Oliveira et al., arXiv 2511.03527): ``ema`` (an exponential moving average of past batch mean
+  rewards, bias-corrected; the caller keeps it with :class:`EMABaseline`), ``gaussian`` (one draw
+  per group from N(group mean, group std)) and ``none`` (A = R). These subtract something that is
+  not the group's own mean, so a group of equal rewards need not get 0 and its std may be 0: they
+  take ``scale="batch"`` or ``"none"``.
 """
 
 from __future__ import annotations
@@ -35,6 +41,8 @@ import torch
 
 Scale = Literal["group", "batch", "none"]
 SCALES: tuple[str, ...] = ("group", "batch", "none")
+Baseline = Literal["group_mean", "ema", "gaussian", "none"]
+BASELINES: tuple[str, ...] = ("group_mean", "ema", "gaussian", "none")
 
 
 def _check_groups(rewards: torch.Tensor, group_size: int) -> int:
@@ -73,6 +81,9 @@ def group_advantages(
     eps: float = 1e-4,
     unbiased_std: bool = False,
     corpo_threshold: float | None = None,
+    baseline: Baseline = "group_mean",
+    ema_value: float | None = None,
+    generator: torch.Generator | None = None,
 ) -> torch.Tensor:
     """Group-relative advantages for N contiguous groups of ``group_size`` returns.
 
@@ -84,6 +95,9 @@ def group_advantages(
         eps: added to the std before dividing, so a zero-std group gives exactly 0.
         unbiased_std: use the sample std (1/(G-1)) instead of the population std (1/G).
         corpo_threshold: R_min of CoRPO; dispatches to :func:`corpo_advantages` (needs scale="none").
+        baseline: what is subtracted; anything but ``group_mean`` dispatches to :func:`baseline_advantages`.
+        ema_value: the EMA baseline's current value (``baseline="ema"``).
+        generator: RNG for ``baseline="gaussian"``, for reproducible draws.
 
     Returns:
         A float32 tensor of shape [N*G]; every sample of a group of equal rewards gets 0.
@@ -99,6 +113,9 @@ def group_advantages(
         if scale != "none":
             raise ValueError("CoRPO's advantage R - max(mean, threshold) is unscaled: use scale='none' with corpo_threshold")
         return corpo_advantages(rewards, group_size, threshold=corpo_threshold)
+    if baseline != "group_mean":
+        return baseline_advantages(rewards, group_size, baseline=baseline, scale=scale, eps=eps, unbiased_std=unbiased_std,
+                                   ema_value=ema_value, generator=generator)
     mean, group_std = group_stats(rewards, group_size, unbiased_std=unbiased_std)
     grouped = rewards.float().view(-1, group_size)  # [N, G]
     # Float rounding can leave (R - mean) at ~1e-9 for a group of equal rewards such as
@@ -133,3 +150,88 @@ def corpo_advantages(rewards: torch.Tensor, group_size: int, *, threshold: float
     all_equal = (grouped.amax(dim=1) == grouped.amin(dim=1)).repeat_interleave(group_size)
     centred = rewards.float() - baseline
     return torch.where(all_equal & (baseline == mean), torch.zeros_like(centred), centred)
+
+
+def baseline_advantages(
+    rewards: torch.Tensor,
+    group_size: int,
+    *,
+    baseline: Baseline,
+    scale: Scale = "none",
+    eps: float = 1e-4,
+    unbiased_std: bool = False,
+    ema_value: float | None = None,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """(R - b) / (batch std + eps) or R - b, for the study's non-mean baselines b.
+
+    >>> baseline_advantages(torch.tensor([1.0, 0.0, 1.0, 1.0]), 2, baseline="ema", ema_value=0.25).tolist()
+    [0.75, -0.25, 0.75, 0.75]
+    >>> baseline_advantages(torch.tensor([1.0, 0.0]), 2, baseline="none").tolist()
+    [1.0, 0.0]
+    """
+    if baseline not in BASELINES:
+        raise ValueError(f"baseline must be one of {', '.join(BASELINES)}; got {baseline!r}")
+    if scale == "group":
+        raise ValueError(f"baseline={baseline!r} does not centre each group, so a group's std may be 0: use scale='batch' or 'none'")
+    mean, std = group_stats(rewards, group_size, unbiased_std=unbiased_std)
+    if baseline == "ema":
+        if ema_value is None:
+            raise ValueError("baseline='ema' needs ema_value (see EMABaseline)")
+        b = torch.full_like(mean, float(ema_value))
+    elif baseline == "gaussian":
+        n_groups = rewards.numel() // group_size
+        draws = torch.randn(n_groups, generator=generator).repeat_interleave(group_size)  # one draw per group
+        b = mean + std * draws
+    elif baseline == "none":
+        b = torch.zeros_like(mean)
+    else:
+        b = mean
+    centred = rewards.float() - b
+    if scale == "batch":
+        return centred / (rewards.float().std(unbiased=unbiased_std) + eps)
+    return centred
+
+
+class EMABaseline:
+    """Bias-corrected exponential moving average of batch mean rewards (Adam-style correction).
+
+    ``value`` is the baseline for the current batch; call :meth:`update` with the batch's mean
+    reward after using it. Before the first update there is no history, and the value is the mean
+    of the batch being scored (the caller passes it).
+
+    >>> ema = EMABaseline(decay=0.9)
+    >>> ema.update(1.0); round(ema.value, 6)   # 0.1 / (1 - 0.9): exactly the first mean
+    1.0
+    >>> ema.update(0.0); round(ema.value, 6)   # (0.09 + 0) / (1 - 0.81)
+    0.473684
+    """
+
+    def __init__(self, decay: float = 0.9):
+        self.decay = decay
+        self.average = 0.0
+        self.count = 0
+
+    def update(self, batch_mean: float) -> None:
+        self.average = self.decay * self.average + (1 - self.decay) * batch_mean
+        self.count += 1
+
+    @property
+    def value(self) -> float:
+        return self.average / (1 - self.decay**self.count) if self.count else float("nan")
+
+    def state_dict(self) -> dict[str, float]:
+        return {"decay": self.decay, "average": self.average, "count": self.count}
+
+    def load_state_dict(self, state: dict[str, float]) -> None:
+        self.decay, self.average, self.count = state["decay"], state["average"], int(state["count"])
+
+
+def informative_groups(rewards: torch.Tensor, group_size: int) -> torch.Tensor:
+    """[N] bool, True for groups whose rewards are not all equal (DAPO's dynamic-sampling filter).
+
+    >>> informative_groups(torch.tensor([1.0, 1.0, 0.0, 1.0, 0.5, 0.5]), 2).tolist()
+    [False, True, False]
+    """
+    grouped = rewards.float().view(_check_groups(rewards, group_size), group_size)
+    return grouped.amax(dim=1) != grouped.amin(dim=1)

@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Literal
 
-from grpo_lm.advantages import SCALES
+from grpo_lm.advantages import BASELINES, SCALES
 from grpo_lm.errors import ConfigError
 from grpo_lm.losses import LOSS_TYPES
 
@@ -127,8 +127,20 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """Divide centred rewards by the std of each group (GRPO), of the whole batch, or not at all (Dr. GRPO)."""
     unbiased_std: bool = False
     """Use the sample std (1/(G-1), as TRL) instead of the population std (1/G, as the overview)."""
-    loss_type: Literal["grpo", "dapo", "dr_grpo"] = "grpo"
-    """Token aggregation: grpo = mean of per-sequence token means; dapo = token mean over the batch; dr_grpo = token sum / (sequences * max_completion_length)."""
+    loss_type: Literal["grpo", "dapo", "dr_grpo", "reg_grpo"] = "grpo"
+    """grpo = clipped surrogate, mean of per-sequence token means; dapo = token mean over the batch; dr_grpo = token sum / (sequences * max_completion_length); reg_grpo = Reg-GRPO's squared error between group-standardised sequence log-ratios and advantages, no clip."""
+    importance_sampling_level: Literal["token", "sequence"] = "token"
+    """token = per-token ratios (GRPO); sequence = GSPO's sequence ratio exp(mean token log-ratio), clipped per sequence."""
+    baseline: Literal["group_mean", "ema", "gaussian", "none"] = "group_mean"
+    """What is subtracted from each reward: the group mean (GRPO), a bias-corrected EMA of past batch means, a random draw from N(group mean, group std), or nothing. All but group_mean need scale_rewards batch or none."""
+    baseline_ema_decay: float = 0.9
+    """Decay of the ema baseline (the classic-control study used 0.9)."""
+    dynamic_sampling: bool = False
+    """DAPO: drop groups whose rewards are all equal and sample more prompts until prompts_per_step groups are kept."""
+    max_dynamic_sampling_rounds: int = 3
+    """Extra sampling rounds allowed per step for dynamic_sampling; after them the step trains on the groups it has."""
+    mask_truncated_completions: bool = False
+    """DAPO: leave completions that hit max_completion_length without EOS out of the loss."""
     epsilon: float = 0.2
     """Lower clip of the ratio, 1 - epsilon (and the upper one unless epsilon_high is set)."""
     epsilon_high: float | None = None
@@ -194,11 +206,23 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
             raise ConfigError(f"beta: must be >= 0, got {self.beta}")
         if self.max_grad_norm < 0:
             raise ConfigError(f"max_grad_norm: must be >= 0, got {self.max_grad_norm}")
+        if self.loss_type == "reg_grpo" and self.importance_sampling_level != "token":
+            raise ConfigError("importance_sampling_level: sequence is GSPO's clipped ratio; reg_grpo has no clip, so leave it at token")
+        if self.loss_type == "reg_grpo" and self.micro_batch_size % self.num_generations:
+            raise ConfigError(f"micro_batch_size: reg_grpo standardises within groups, so it must be a multiple of num_generations ({self.num_generations})")
+        if self.baseline != "group_mean" and self.scale_rewards == "group":
+            raise ConfigError(f"baseline: '{self.baseline}' does not centre each group, so a group's std may be 0; set scale_rewards to batch or none")
+        if self.baseline != "group_mean" and self.corpo_threshold is not None:
+            raise ConfigError("corpo_threshold: CoRPO defines its own baseline; leave baseline at group_mean")
+        if not 0 < self.baseline_ema_decay < 1:
+            raise ConfigError(f"baseline_ema_decay: must be in (0, 1), got {self.baseline_ema_decay}")
+        if self.max_dynamic_sampling_rounds < 0:
+            raise ConfigError(f"max_dynamic_sampling_rounds: must be >= 0, got {self.max_dynamic_sampling_rounds}")
         if self.corpo_threshold is not None and self.scale_rewards != "none":
             raise ConfigError("corpo_threshold: CoRPO's advantage is R - max(group mean, threshold), unscaled; also set scale_rewards: none")
         if self.resume and self.overwrite:
             raise ConfigError("resume and overwrite: choose one")
-        assert self.scale_rewards in SCALES and self.loss_type in LOSS_TYPES
+        assert self.scale_rewards in SCALES and self.loss_type in LOSS_TYPES and self.baseline in BASELINES
 
     @property
     def batch_size(self) -> int:

@@ -18,6 +18,18 @@ How token losses become one number is ``loss_type``:
 * ``dr_grpo`` sum over every token / (number of sequences * max_completion_length) (Dr. GRPO,
               arXiv 2503.20783), which removes the length bias of the per-sequence mean.
 
+Variants, each opt-in and each a small function here:
+
+* ``importance_sampling_level="sequence"`` is GSPO (arXiv 2507.18071): every token of sequence i
+  uses the sequence ratio s_i = exp(mean_t(logp_t - old_logp_t)) in place of its own, so the clip
+  acts on whole sequences. With equal token ratios it is exactly the token-level loss.
+* ``loss_type="reg_grpo"`` is Reg-GRPO (Park et al., arXiv 2506.07464): no clip, no min. The
+  sequence log-ratio rho_i = sum_t(logp_t - old_logp_t) is standardised within its group and
+  regressed onto the advantage with a squared error, averaged over sequences (+ beta * KL).
+  Departure: the group std of rho gets +1e-12 under the square root so the gradient is finite
+  when every rho is equal (on-policy, rho = 0); there the loss is a centred policy gradient
+  scaled by 1/eps, which gradient clipping and Adam bring back to size.
+
 The normalisers can be given for the whole generated batch while the loss is computed on one
 micro-batch. Summing the micro-batch losses then gives exactly the full-batch loss, which is what
 makes gradient accumulation (and, later, data parallelism) change nothing in the maths.
@@ -30,8 +42,10 @@ from typing import Literal
 
 import torch
 
-LossType = Literal["grpo", "dapo", "dr_grpo"]
-LOSS_TYPES: tuple[str, ...] = ("grpo", "dapo", "dr_grpo")
+LossType = Literal["grpo", "dapo", "dr_grpo", "reg_grpo"]
+LOSS_TYPES: tuple[str, ...] = ("grpo", "dapo", "dr_grpo", "reg_grpo")
+TOKEN_AGGREGATIONS: tuple[str, ...] = ("grpo", "dapo", "dr_grpo")
+SamplingLevel = Literal["token", "sequence"]
 
 
 def k3_kl(logp: torch.Tensor, ref_logp: torch.Tensor) -> torch.Tensor:
@@ -44,6 +58,16 @@ def k3_kl(logp: torch.Tensor, ref_logp: torch.Tensor) -> torch.Tensor:
     return torch.exp(delta) - delta - 1.0
 
 
+def sequence_log_ratio(logp: torch.Tensor, old_logp: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """GSPO's log s_i: the mean over the sequence's tokens of logp - old_logp, shape [B].
+
+    >>> sequence_log_ratio(torch.tensor([[0.2, 0.4, 9.0]]), torch.zeros(1, 3), torch.tensor([[1.0, 1.0, 0.0]])).tolist()
+    [0.30000001192092896]
+    """
+    m = mask.to(logp.dtype)
+    return ((logp - old_logp) * m).sum(dim=1) / m.sum(dim=1).clamp(min=1.0)
+
+
 def clipped_surrogate(
     logp: torch.Tensor,
     old_logp: torch.Tensor,
@@ -51,6 +75,8 @@ def clipped_surrogate(
     *,
     epsilon: float,
     epsilon_high: float | None = None,
+    level: SamplingLevel = "token",
+    mask: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per-token clipped surrogate loss (to minimise) and where the clip was active.
 
@@ -60,6 +86,8 @@ def clipped_surrogate(
         advantages: [B] one advantage per sequence, broadcast over its tokens.
         epsilon: lower clip, ratio >= 1 - epsilon.
         epsilon_high: upper clip, ratio <= 1 + epsilon_high; None means epsilon.
+        level: ``token`` (GRPO) or ``sequence`` (GSPO, needs ``mask``).
+        mask: [B, T] completion mask, used by the sequence level to average the log-ratios.
 
     Returns:
         ``(loss, ratio, low_clipped, high_clipped)``, all [B, T]. ``low_clipped`` marks tokens where
@@ -68,7 +96,14 @@ def clipped_surrogate(
     """
     eps_high = epsilon if epsilon_high is None else epsilon_high
     adv = advantages.unsqueeze(-1)  # [B, 1]
-    ratio = torch.exp(logp - old_logp)  # [B, T]
+    if level == "sequence":
+        if mask is None:
+            raise ValueError("importance_sampling_level='sequence' needs the completion mask")
+        ratio = torch.exp(sequence_log_ratio(logp, old_logp, mask)).unsqueeze(-1).expand_as(logp)  # [B, T], equal along T
+    elif level == "token":
+        ratio = torch.exp(logp - old_logp)  # [B, T]
+    else:
+        raise ValueError(f"importance_sampling_level must be token or sequence; got {level!r}")
     unclipped = ratio * adv
     clipped = torch.clamp(ratio, 1.0 - epsilon, 1.0 + eps_high) * adv
     loss = -torch.min(unclipped, clipped)
@@ -105,8 +140,8 @@ def aggregate(
     >>> aggregate(loss, mask, "dr_grpo", max_completion_length=3).item()  # 6 / (2*3)
     1.0
     """
-    if loss_type not in LOSS_TYPES:
-        raise ValueError(f"loss_type must be one of {', '.join(LOSS_TYPES)}; got {loss_type!r}")
+    if loss_type not in TOKEN_AGGREGATIONS:
+        raise ValueError(f"loss_type must be one of {', '.join(TOKEN_AGGREGATIONS)} to aggregate tokens; got {loss_type!r}")
     mask = mask.to(per_token.dtype)
     n_seq = per_token.shape[0] if num_sequences is None else num_sequences
     masked = per_token * mask
@@ -120,6 +155,26 @@ def aggregate(
     if max_completion_length is None:
         raise ValueError("loss_type='dr_grpo' needs max_completion_length")
     return masked.sum() / (n_seq * max_completion_length)
+
+
+def reg_grpo_per_sequence(
+    logp: torch.Tensor, old_logp: torch.Tensor, advantages: torch.Tensor, mask: torch.Tensor, group_size: int, eps: float = 1e-4
+) -> torch.Tensor:
+    """Reg-GRPO's squared error per sequence, [B]; the micro-batch must hold whole groups.
+
+    >>> rho = torch.tensor([[1.0], [-1.0]])  # sequence log-ratios +1 and -1: standardised +-1/(1+eps)
+    >>> reg_grpo_per_sequence(rho, torch.zeros(2, 1), torch.tensor([1.0, -1.0]) / (1 + 1e-4), torch.ones(2, 1), 2).tolist()
+    [0.0, 0.0]
+    """
+    m = mask.to(logp.dtype)
+    rho = ((logp - old_logp) * m).sum(dim=1)  # [B], log pi(y|x) - log pi_old(y|x)
+    if rho.numel() % group_size:
+        raise ValueError(f"reg_grpo needs whole groups: {rho.numel()} sequences is not a multiple of {group_size}")
+    grouped = rho.view(-1, group_size)  # [N, G]
+    centred = grouped - grouped.mean(dim=1, keepdim=True)
+    std = (centred.pow(2).mean(dim=1, keepdim=True) + 1e-12).sqrt()  # population std, finite gradient at 0
+    predicted = (centred / (std + eps)).view(-1)  # [B]
+    return (predicted - advantages) ** 2
 
 
 @dataclass
@@ -143,37 +198,47 @@ def policy_loss(
     loss_type: LossType = "grpo",
     epsilon: float = 0.2,
     epsilon_high: float | None = None,
+    importance_sampling_level: SamplingLevel = "token",
+    group_size: int | None = None,
     beta: float = 0.0,
     ref_logp: torch.Tensor | None = None,
     max_completion_length: int | None = None,
     num_sequences: int | None = None,
     num_tokens: int | float | None = None,
 ) -> PolicyLossOutput:
-    """Clipped surrogate (+ beta * k3 KL), aggregated by ``loss_type``.
+    """The policy loss of ``loss_type`` (+ beta * k3 KL), with its logged statistics.
 
     Shapes: ``logp``, ``old_logp``, ``ref_logp`` and ``mask`` are [B, T]; ``advantages`` is [B].
-    ``approx_kl`` is the estimate of KL(old || new) used by CleanRL, mean of (ratio - 1) - log ratio.
+    ``group_size`` is needed by ``reg_grpo`` only. ``approx_kl`` is the estimate of KL(old || new)
+    used by CleanRL, the token mean of (ratio - 1) - log ratio.
     """
     if beta != 0.0 and ref_logp is None:
         raise ValueError("beta != 0 needs ref_logp from the reference model")
-    per_token, ratio, low, high = clipped_surrogate(logp, old_logp, advantages, epsilon=epsilon, epsilon_high=epsilon_high)
-    kl_value: float | None = None
-    m = mask.to(per_token.dtype)
+    m = mask.to(logp.dtype)
     n = m.sum().clamp(min=1.0)
-    if beta != 0.0:
-        assert ref_logp is not None
-        kl = k3_kl(logp, ref_logp)
-        per_token = per_token + beta * kl
-        kl_value = float((kl.detach() * m).sum() / n)
-    loss = aggregate(
-        per_token, mask, loss_type,
-        max_completion_length=max_completion_length, num_sequences=num_sequences, num_tokens=num_tokens,
-    )
-    log_ratio = torch.log(ratio)
+    n_seq = logp.shape[0] if num_sequences is None else num_sequences
+    kl = k3_kl(logp, ref_logp) if beta != 0.0 and ref_logp is not None else None
+    if loss_type == "reg_grpo":
+        if group_size is None:
+            raise ValueError("loss_type='reg_grpo' needs group_size")
+        loss = reg_grpo_per_sequence(logp, old_logp, advantages, mask, group_size).sum() / n_seq
+        if kl is not None:
+            loss = loss + beta * aggregate(kl, mask, "grpo", num_sequences=n_seq)
+        ratio = torch.exp(logp - old_logp).detach()
+        low = high = torch.zeros_like(mask, dtype=torch.bool)
+    else:
+        per_token, ratio, low, high = clipped_surrogate(logp, old_logp, advantages, epsilon=epsilon, epsilon_high=epsilon_high,
+                                                        level=importance_sampling_level, mask=mask)
+        if kl is not None:
+            per_token = per_token + beta * kl
+        loss = aggregate(per_token, mask, loss_type, max_completion_length=max_completion_length,
+                         num_sequences=num_sequences, num_tokens=num_tokens)
     with torch.no_grad():
+        log_ratio = torch.log(ratio)
         approx_kl = float((((ratio - 1.0) - log_ratio) * m).sum() / n)
         clip_low = float((low.to(m.dtype) * m).sum() / n)
         clip_high = float((high.to(m.dtype) * m).sum() / n)
+        kl_value = float((kl.detach() * m).sum() / n) if kl is not None else None
     return PolicyLossOutput(
         loss=loss, clip_low=clip_low, clip_high=clip_high, clip_region=clip_low + clip_high,
         approx_kl=approx_kl, kl=kl_value,

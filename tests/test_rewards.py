@@ -147,7 +147,7 @@ def test_all_abstaining_sample_gets_zero_advantage(tiny_model_dir, sevens_jsonl,
     cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / "r"),
                      reward_funcs=["test_abstain_odd"], num_generations=4, prompts_per_step=2, max_steps=1, num_eval_prompts=4)
     trainer = GRPOTrainer(cfg, log=lambda *_: None)
-    _, batch = trainer.generate_and_score(trainer.prompt_batch(0))
+    _, batch = trainer.generate_and_score()
     assert (batch["advantages"][1::2] == 0).all()
 
 

@@ -44,6 +44,27 @@ class Rollout:
         return self.completion_mask.sum(dim=1)
 
 
+def select_rollouts(parts: list[tuple[Rollout, list[int]]], pad_token_id: int) -> Rollout:
+    """Rows ``idx`` of each rollout, stacked; prompts are re-left-padded to the widest one.
+
+    Used by dynamic sampling to assemble a batch from several generation rounds.
+    """
+    width = max(r.prompt_ids.shape[1] for r, _ in parts)
+
+    def left_pad(t: torch.Tensor, value: int) -> torch.Tensor:
+        return F.pad(t, (width - t.shape[1], 0), value=value)
+
+    pick = [(r, torch.tensor(idx, dtype=torch.long, device=r.prompt_ids.device)) for r, idx in parts]
+    return Rollout(
+        prompt_ids=torch.cat([left_pad(r.prompt_ids[i], pad_token_id) for r, i in pick]),
+        prompt_mask=torch.cat([left_pad(r.prompt_mask[i], 0) for r, i in pick]),
+        completion_ids=torch.cat([r.completion_ids[i] for r, i in pick]),
+        completion_mask=torch.cat([r.completion_mask[i] for r, i in pick]),
+        texts=[r.texts[j] for r, idx in parts for j in idx],
+        clipped=torch.cat([r.clipped[i] for r, i in pick]),
+    )
+
+
 def completion_mask(completion_ids: torch.Tensor, eos_token_id: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Mask [B, T] that is 1 up to and including the first EOS, and a [B] flag for "no EOS".
 

@@ -27,12 +27,12 @@ from datasets import DatasetDict
 from tqdm.auto import tqdm
 from transformers import get_scheduler
 
-from grpo_lm.advantages import group_advantages, group_stats
+from grpo_lm.advantages import EMABaseline, group_advantages, group_stats, informative_groups
 from grpo_lm.checkpoints import list_checkpoints, load_trainer_state, save_checkpoint, set_rng_state
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError
 from grpo_lm.lm.evaluation import evaluate
-from grpo_lm.lm.generation import Rollout, sample, token_logprobs
+from grpo_lm.lm.generation import Rollout, sample, select_rollouts, token_logprobs
 from grpo_lm.lm.models import load_model_and_tokenizer, resolve_model_path
 from grpo_lm.lm.scoring import RewardSet
 from grpo_lm.lm.tasks import builtin_task_data, get_task, is_correct, load_user_data
@@ -129,6 +129,8 @@ class GRPOTrainer:
         self.metrics = JsonlWriter(self.output_dir / "metrics.jsonl")
         self.completions_log = JsonlWriter(self.output_dir / "completions.jsonl")
         self.step = 0
+        self.prompts_consumed = 0
+        self.ema = EMABaseline(cfg.baseline_ema_decay) if cfg.baseline == "ema" else None
         self.completions_sampled = 0
         self.num_tokens = 0
         self.initial_eval: dict[str, float] | None = None
@@ -161,6 +163,9 @@ class GRPOTrainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step = state["step"]
+        self.prompts_consumed = state["prompts_consumed"]
+        if self.ema is not None:
+            self.ema.load_state_dict(state["ema"])
         self.completions_sampled = state["completions_sampled"]
         self.num_tokens = state["num_tokens"]
         self.initial_eval = state["initial_eval"]
@@ -171,42 +176,89 @@ class GRPOTrainer:
 
     def _checkpoint(self) -> None:
         state = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(), "step": self.step,
+                 "prompts_consumed": self.prompts_consumed, "ema": self.ema.state_dict() if self.ema is not None else None,
                  "completions_sampled": self.completions_sampled, "num_tokens": self.num_tokens,
                  "initial_eval": self.initial_eval}
         save_checkpoint(self.output_dir, self.step, self.accelerator.unwrap_model(self.model), self.tokenizer, state,
                         keep=self.cfg.save_total_limit)
 
     # ------------------------------------------------------------------------------- data ----
-    def prompt_batch(self, step: int) -> list[dict[str, Any]]:
-        """Rows for generation step ``step`` (0-based): a pure function of (seed, step), so resume needs only the step."""
-        n, size = self.cfg.prompts_per_step, len(self.train_rows)
+    def next_prompts(self, n: int) -> list[dict[str, Any]]:
+        """The next ``n`` rows of the seeded, per-epoch shuffled train stream; resume needs only the position."""
+        size = len(self.train_rows)
         rows = []
-        for pos in range(step * n, (step + 1) * n):
+        for pos in range(self.prompts_consumed, self.prompts_consumed + n):
             epoch, i = divmod(pos, size)
             if epoch not in self._perm_cache:
                 g = torch.Generator().manual_seed(self.cfg.seed * 100_003 + epoch)
                 self._perm_cache = {epoch: torch.randperm(size, generator=g).tolist()}
             rows.append(self.train_rows[self._perm_cache[epoch][i]])
+        self.prompts_consumed += n
         return rows
 
     # ------------------------------------------------------------------------------- step ----
-    def generate_and_score(self, rows: list[dict[str, Any]]) -> tuple[Rollout, dict[str, Any]]:
-        """Sample G completions per row, score them and attach advantages to the batch dict."""
+    def sample_groups(self, rows: list[dict[str, Any]]) -> tuple[Rollout, dict[str, Any]]:
+        """Sample G completions per row and score them (no advantages yet)."""
         cfg, g = self.cfg, self.cfg.num_generations
         prompts = [r["prompt"] for r in rows for _ in range(g)]  # groups are contiguous: [p0]*G + [p1]*G ...
         columns = {k: [r[k] for r in rows for _ in range(g)] for k in rows[0] if k != "prompt"}
         policy = self.accelerator.unwrap_model(self.model)
         rollout = sample(policy, self.tokenizer, prompts, max_completion_length=cfg.max_completion_length,
                          temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k)
-        state = {"step": self.step, "epoch": self.step * cfg.prompts_per_step / len(self.train_rows)}
+        state = {"step": self.step, "epoch": self.prompts_consumed / len(self.train_rows)}
         total, per_func = self.rewards.score(prompts, rollout.texts, rollout.completion_id_lists(), columns, state)
-        abstained = torch.isnan(total)
-        rewards = total.nan_to_num(0.0)  # [B]
-        advantages = group_advantages(rewards, g, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std, corpo_threshold=cfg.corpo_threshold)
-        advantages[abstained] = 0.0  # no function had an opinion: no push either way
         correct = torch.tensor([is_correct(c, a) for c, a in zip(rollout.texts, columns["answer"])], dtype=torch.float32)
-        return rollout, {"prompts": prompts, "columns": columns, "rewards": rewards, "per_func": per_func,
-                         "advantages": advantages.to(rollout.completion_ids.device), "correct": correct}
+        return rollout, {"prompts": prompts, "columns": columns, "total": total, "per_func": per_func, "correct": correct}
+
+    def dynamic_sample(self, rollout: Rollout, batch: dict[str, Any]) -> tuple[Rollout, dict[str, Any], dict[str, float]]:
+        """DAPO dynamic sampling: drop all-equal groups, sample more prompts until N groups or the round cap."""
+        cfg, g, n = self.cfg, self.cfg.num_generations, self.cfg.prompts_per_step
+        parts: list[tuple[Rollout, dict[str, Any], list[int]]] = []
+        kept = dropped = rounds = 0
+        while True:
+            keep = informative_groups(batch["total"].nan_to_num(0.0), g).tolist()
+            dropped += keep.count(False)
+            groups = [k for k, ok in enumerate(keep) if ok][: n - kept]
+            parts.append((rollout, batch, [k * g + j for k in groups for j in range(g)]))
+            kept += len(groups)
+            if kept >= n or rounds >= cfg.max_dynamic_sampling_rounds:
+                break
+            rounds += 1
+            rollout, batch = self.sample_groups(self.next_prompts(n - kept))
+        merged = select_rollouts([(r, idx) for r, _, idx in parts], self.tokenizer.pad_token_id)
+        merged_batch: dict[str, Any] = {
+            "prompts": [b["prompts"][i] for _, b, idx in parts for i in idx],
+            "columns": {k: [b["columns"][k][i] for _, b, idx in parts for i in idx] for k in batch["columns"]},
+            "per_func": {k: [b["per_func"][k][i] for _, b, idx in parts for i in idx] for k in batch["per_func"]},
+            "total": torch.cat([b["total"][idx] for _, b, idx in parts]),
+            "correct": torch.cat([b["correct"][idx] for _, b, idx in parts]),
+        }
+        return merged, merged_batch, {"dynamic_sampling/dropped_groups": float(dropped), "dynamic_sampling/rounds": float(rounds),
+                                      "dynamic_sampling/kept_groups": float(kept)}
+
+    def generate_and_score(self) -> tuple[Rollout, dict[str, Any]]:
+        """One step's batch: sample and score (dynamically, if asked), then attach advantages."""
+        cfg, g = self.cfg, self.cfg.num_generations
+        rollout, batch = self.sample_groups(self.next_prompts(cfg.prompts_per_step))
+        batch["sampling_stats"] = {}
+        if cfg.dynamic_sampling:
+            rollout, batch, stats = self.dynamic_sample(rollout, batch)
+            batch["sampling_stats"] = stats
+        abstained = torch.isnan(batch["total"])
+        rewards = batch["total"].nan_to_num(0.0)  # [B]
+        ema_value = None
+        if self.ema is not None:
+            ema_value = self.ema.value if self.ema.count else float(rewards.mean())
+        advantages = group_advantages(rewards, g, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std,
+                                      corpo_threshold=cfg.corpo_threshold, baseline=cfg.baseline, ema_value=ema_value)
+        if self.ema is not None:
+            self.ema.update(float(rewards.mean()))
+        advantages[abstained] = 0.0  # no function had an opinion: no push either way
+        batch.update(rewards=rewards, advantages=advantages.to(rollout.completion_ids.device), lengths=rollout.lengths.float())
+        if cfg.mask_truncated_completions:
+            # DAPO: a completion cut off at max_completion_length is not a judged answer; keep it out of the loss.
+            rollout.completion_mask = rollout.completion_mask * (~rollout.clipped).unsqueeze(1).to(rollout.completion_mask.dtype)
+        return rollout, batch
 
     def optimize(self, rollout: Rollout, advantages: torch.Tensor) -> dict[str, float]:
         """``num_iterations`` optimizer updates on one generated batch; returns the loss statistics."""
@@ -234,6 +286,7 @@ class GRPOTrainer:
                 out = policy_loss(
                     logp, old[sl] if old is not None else logp.detach(), advantages[sl], rollout.completion_mask[sl],
                     loss_type=cfg.loss_type, epsilon=cfg.epsilon, epsilon_high=cfg.epsilon_high, beta=cfg.beta,
+                    importance_sampling_level=cfg.importance_sampling_level, group_size=cfg.num_generations,
                     ref_logp=ref[sl] if ref is not None else None, max_completion_length=cfg.max_completion_length,
                     num_sequences=b, num_tokens=n_tokens,
                 )
@@ -265,7 +318,7 @@ class GRPOTrainer:
         rewards = batch["rewards"]
         _, group_std = group_stats(rewards, g, unbiased_std=self.cfg.unbiased_std)
         zero_std = (group_std.view(-1, g)[:, 0] == 0).float()
-        lengths = rollout.lengths.float()
+        lengths = batch["lengths"]  # before mask_truncated_completions, so they describe what was sampled
         row: dict[str, Any] = {"step": self.step, "completions_sampled": self.completions_sampled, "num_tokens": self.num_tokens,
                                "reward": float(rewards.mean()), "reward_std": float(group_std.view(-1, g)[:, 0].mean()),
                                "accuracy": float(batch["correct"].mean()),
@@ -280,6 +333,7 @@ class GRPOTrainer:
             "completions/min_length": float(lengths.min()),
             "completions/max_length": float(lengths.max()),
             "completions/clipped_ratio": float(rollout.clipped.float().mean()),
+            **batch["sampling_stats"],
             **losses,
             "learning_rate": float(self.scheduler.get_last_lr()[0]),
             "step_time": step_time,
@@ -315,8 +369,7 @@ class GRPOTrainer:
         try:
             while self.step < cfg.max_steps:
                 t0 = time.time()
-                rows = self.prompt_batch(self.step)
-                rollout, batch = self.generate_and_score(rows)
+                rollout, batch = self.generate_and_score()
                 losses = self.optimize(rollout, batch["advantages"])
                 self.step += 1
                 self.completions_sampled += len(rollout.texts)
