@@ -15,21 +15,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import subprocess
 import sys
 from pathlib import Path
+
+from run_utils import median, train_run
 
 
 def run_arm(arm: str, seed: int, args: argparse.Namespace, run_dir: Path) -> dict:
     extra = ["--corpo_threshold", arm.split("@")[1]] if arm.startswith("corpo@") else []
-    cmd = [sys.executable, "-m", "grpo_lm.cli", "train", "--config", "configs/sorting.yaml", "--scale_rewards", "none",
-           "--seed", str(seed), "--max_steps", str(args.max_steps), "--eval_steps", str(args.eval_steps),
-           "--output_dir", str(run_dir), "--overwrite", *extra]
-    if not (args.reuse and (run_dir / "summary.json").is_file()):
-        subprocess.run(cmd, check=True, stderr=subprocess.DEVNULL)
-    summary = json.loads((run_dir / "summary.json").read_text())
-    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    flags = ["--config", "configs/sorting.yaml", "--scale_rewards", "none", "--seed", str(seed), "--max_steps", str(args.max_steps),
+             "--eval_steps", str(args.eval_steps), *extra]
+    summary, rows = train_run(flags, run_dir, reuse=args.reuse)
     fracs = [r["frac_pos_adv_incorrect"] for r in rows if r.get("frac_pos_adv_incorrect") is not None]
     return {"arm": arm, "seed": seed, "initial_accuracy": summary["initial_eval"]["accuracy"],
             "final_accuracy": summary["final_eval"]["accuracy"], "final_reward_mean": summary["final_eval"]["reward_mean"],
@@ -90,9 +86,9 @@ def main() -> int:
               f"| {r['mean_frac_pos_adv_incorrect']:.3f} |" for r in results]
     for arm in arms:
         mine = [r for r in results if r["arm"] == arm]
-        lines.append(f"| **{arm} median** | | | {statistics.median(r['final_accuracy'] for r in mine):.3f} "
-                     f"| {statistics.median(r['final_reward_mean'] for r in mine):.3f} "
-                     f"| {statistics.median(r['mean_frac_pos_adv_incorrect'] for r in mine):.3f} |")
+        lines.append(f"| **{arm} median** | | | {median([r['final_accuracy'] for r in mine]):.3f} "
+                     f"| {median([r['final_reward_mean'] for r in mine]):.3f} "
+                     f"| {median([r['mean_frac_pos_adv_incorrect'] for r in mine]):.3f} |")
     table = "\n".join(lines)
     (out / "results.json").write_text(json.dumps({"thresholds": args.thresholds, "max_steps": args.max_steps, "runs": results}, indent=2) + "\n")
     (out / "results.md").write_text(table + "\n")

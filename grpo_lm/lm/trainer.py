@@ -205,6 +205,7 @@ class GRPOTrainer:
         policy = self.accelerator.unwrap_model(self.model)
         rollout = sample(policy, self.tokenizer, prompts, max_completion_length=cfg.max_completion_length,
                          temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k)
+        self.completions_sampled += len(prompts)  # every sampled completion counts, also those dynamic sampling drops
         state = {"step": self.step, "epoch": self.prompts_consumed / len(self.train_rows)}
         total, per_func = self.rewards.score(prompts, rollout.texts, rollout.completion_id_lists(), columns, state)
         correct = torch.tensor([is_correct(c, a) for c, a in zip(rollout.texts, columns["answer"])], dtype=torch.float32)
@@ -372,7 +373,6 @@ class GRPOTrainer:
                 rollout, batch = self.generate_and_score()
                 losses = self.optimize(rollout, batch["advantages"])
                 self.step += 1
-                self.completions_sampled += len(rollout.texts)
                 self.num_tokens += int(rollout.prompt_mask.sum() + rollout.completion_mask.sum())
                 row = self.step_metrics(rollout, batch, losses, time.time() - t0)
                 if (cfg.eval_steps and self.step % cfg.eval_steps == 0) or self.step == cfg.max_steps:

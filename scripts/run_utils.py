@@ -1,0 +1,24 @@
+"""What the measurement scripts share: run `grpo-lm train` in a subprocess and read its outputs."""
+
+from __future__ import annotations
+
+import json
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def train_run(flags: list[str], run_dir: Path, *, reuse: bool = False) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """`grpo-lm train FLAGS --output_dir RUN_DIR --overwrite` (skipped with reuse if it finished); returns summary and metric rows."""
+    if not (reuse and (run_dir / "summary.json").is_file()):
+        cmd = [sys.executable, "-m", "grpo_lm.cli", "train", *flags, "--output_dir", str(run_dir), "--overwrite"]
+        subprocess.run(cmd, check=True, stderr=subprocess.DEVNULL)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return summary, rows
+
+
+def median(values: list[float]) -> float:
+    return statistics.median(values) if values else float("nan")
