@@ -62,7 +62,7 @@ def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
     return rows
 
 
-def _moving_average(values: list[float], window: int = 20) -> list[float]:
+def moving_average(values: list[float], window: int = 20) -> list[float]:
     """Trailing mean over up to ``window`` points: batch rewards are too noisy to read raw."""
     out, total = [], 0.0
     for i, v in enumerate(values):
@@ -87,11 +87,11 @@ def plot_training_curves(
     steps = [r["step"] for r in rows if r.get("reward") is not None]
     reward = [r["reward"] for r in rows if r.get("reward") is not None]
     ax_r.plot(steps, reward, lw=0.6, color="tab:blue", alpha=0.3)
-    ax_r.plot(steps, _moving_average(reward), lw=1.8, color="tab:blue", label="reward (batch mean, smoothed)")
+    ax_r.plot(steps, moving_average(reward), lw=1.8, color="tab:blue", label="reward (batch mean, smoothed)")
     acc = [(r["step"], r["accuracy"]) for r in rows if r.get("accuracy") is not None]
     if acc:
         acc_steps, acc_values = zip(*acc)
-        ax_r.plot(acc_steps, _moving_average(list(acc_values)), lw=1.2, ls="--", color="tab:orange", label="sampled accuracy (smoothed)")
+        ax_r.plot(acc_steps, moving_average(list(acc_values)), lw=1.2, ls="--", color="tab:orange", label="sampled accuracy (smoothed)")
     ax_r.set_xlabel("step")
     ax_r.set_title("training batch")
     ax_r.legend(loc="lower right", fontsize=8)

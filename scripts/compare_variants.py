@@ -12,11 +12,10 @@ results.md and variants.png (median curves of batch reward and held-out accuracy
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from run_utils import median, train_run
+from run_utils import median, save_results, train_run
 
 ARMS: dict[str, list[str]] = {
     "grpo": [],
@@ -50,7 +49,7 @@ def plot(results: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from grpo_lm.outputs import _moving_average
+    from grpo_lm.outputs import moving_average
 
     fig, axes = plt.subplots(2, 2, figsize=(11, 7))
     for row, task in enumerate(TASKS):
@@ -60,7 +59,7 @@ def plot(results: list[dict], path: Path) -> None:
                 continue
             steps = sorted(mine[0]["reward_curve"], key=int)
             reward = [median([r["reward_curve"][s] for r in mine]) for s in steps]
-            line, = axes[row][0].plot([int(s) for s in steps], _moving_average(reward), label=arm)
+            line, = axes[row][0].plot([int(s) for s in steps], moving_average(reward), label=arm)
             esteps = sorted(mine[0]["eval_curve"], key=int)
             acc = [median([r["eval_curve"][s] for r in mine]) for s in esteps]
             axes[row][1].plot([int(s) for s in esteps], acc, marker="o", ms=3, color=line.get_color(), label=arm)
@@ -109,9 +108,7 @@ def main() -> int:
             lines.append(f"| {task} | {arm} | {mine[0]['initial_accuracy']:.3f} | {median(finals):.3f} | {min(finals):.3f}-{max(finals):.3f} "
                          f"| {median([r['final_reward_mean'] for r in mine]):.3f} | {median([r['completions_sampled'] for r in mine]):.0f} "
                          f"| {median([r['train_seconds'] for r in mine]):.0f} |")
-    table = "\n".join(lines)
-    (out / "results.json").write_text(json.dumps({"seeds": args.seeds, "max_steps": args.max_steps, "runs": results}, indent=2) + "\n")
-    (out / "results.md").write_text(table + "\n")
+    table = save_results(out, lines, {"seeds": args.seeds, "max_steps": args.max_steps, "runs": results})
     plot(results, out / "variants.png")
     print(table)
     return 0

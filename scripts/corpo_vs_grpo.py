@@ -18,7 +18,7 @@ import json
 import sys
 from pathlib import Path
 
-from run_utils import median, train_run
+from run_utils import median, save_results, train_run
 
 
 def run_arm(arm: str, seed: int, args: argparse.Namespace, run_dir: Path) -> dict:
@@ -39,7 +39,7 @@ def plot(results: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from grpo_lm.outputs import _moving_average
+    from grpo_lm.outputs import moving_average
 
     fig, (ax_f, ax_a) = plt.subplots(1, 2, figsize=(10, 3.8))
     palette = iter(["tab:blue", "tab:green", "tab:purple", "tab:olive"])
@@ -48,7 +48,7 @@ def plot(results: list[dict], path: Path) -> None:
         rows = [json.loads(line) for line in (Path(r["run_dir"]) / "metrics.jsonl").read_text().splitlines()]
         pts = [(x["step"], x["frac_pos_adv_incorrect"]) for x in rows if x.get("frac_pos_adv_incorrect") is not None]
         label = f"{r['arm']} seed {r['seed']}"
-        ax_f.plot([p[0] for p in pts], _moving_average([p[1] for p in pts]), color=colors[r["arm"]], alpha=0.8, label=label)
+        ax_f.plot([p[0] for p in pts], moving_average([p[1] for p in pts]), color=colors[r["arm"]], alpha=0.8, label=label)
         evals = [(0, r["initial_accuracy"])] + [(x["step"], x["eval/accuracy"]) for x in rows if "eval/accuracy" in x]
         ax_a.plot(*zip(*evals), marker="o", ms=3, color=colors[r["arm"]], alpha=0.8, label=label)
     ax_f.set_title("frac_pos_adv_incorrect (smoothed)")
@@ -89,9 +89,7 @@ def main() -> int:
         lines.append(f"| **{arm} median** | | | {median([r['final_accuracy'] for r in mine]):.3f} "
                      f"| {median([r['final_reward_mean'] for r in mine]):.3f} "
                      f"| {median([r['mean_frac_pos_adv_incorrect'] for r in mine]):.3f} |")
-    table = "\n".join(lines)
-    (out / "results.json").write_text(json.dumps({"thresholds": args.thresholds, "max_steps": args.max_steps, "runs": results}, indent=2) + "\n")
-    (out / "results.md").write_text(table + "\n")
+    table = save_results(out, lines, {"thresholds": args.thresholds, "max_steps": args.max_steps, "runs": results})
     plot(results, out / "corpo_vs_grpo.png")
     print(table)
     return 0

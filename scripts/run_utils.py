@@ -20,5 +20,13 @@ def train_run(flags: list[str], run_dir: Path, *, reuse: bool = False) -> tuple[
     return summary, rows
 
 
+def save_results(out: Path, table_lines: list[str], payload: dict[str, Any]) -> str:
+    """Write results.json (payload) and results.md (the markdown table) under ``out``; return the table."""
+    table = "\n".join(table_lines)
+    (out / "results.json").write_text(json.dumps(payload, indent=2) + "\n")
+    (out / "results.md").write_text(table + "\n")
+    return table
+
+
 def median(values: list[float]) -> float:
     return statistics.median(values) if values else float("nan")
