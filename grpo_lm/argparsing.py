@@ -5,7 +5,7 @@ docstring is the field's ``--help`` text. Values are resolved in this order, lat
 
     dataclass defaults  <  ``--config FILE.yaml``  <  ``--key value`` flags
 
-Every problem (bad YAML, an unknown key, a value of the wrong type) raises :class:`ConfigError`,
+Every problem (bad YAML, an unknown key, a value of the wrong type or a NaN/inf number) raises :class:`ConfigError`,
 which names the field or file and says what would be valid; the CLI prints it as one line.
 """
 
@@ -15,8 +15,10 @@ import argparse
 import ast
 import dataclasses
 import difflib
+import functools
 import inspect
 import json
+import math
 import textwrap
 import types
 import typing
@@ -30,8 +32,12 @@ from grpo_lm.errors import ConfigError
 T = TypeVar("T")
 
 
+@functools.cache
 def field_docs(cls: type) -> dict[str, str]:
-    """Map each field of a dataclass to the docstring written under it in the class body."""
+    """Map each field of a dataclass to the docstring written under it in the class body.
+
+    Cached: reading and parsing the source is most of the cost of building a parser.
+    """
     docs: dict[str, str] = {}
     for klass in reversed(cls.__mro__):
         if not dataclasses.is_dataclass(klass):
@@ -129,16 +135,16 @@ def coerce(name: str, value: Any, tp: Any) -> Any:
                     return int(f)
         raise bad
     if tp is float:
-        if isinstance(value, bool):
+        if isinstance(value, bool) or not isinstance(value, (int, float, str)):
             raise bad
-        if isinstance(value, (int, float)):
-            return float(value)
-        if isinstance(value, str):
-            try:
-                return float(value)
-            except ValueError:
-                raise bad from None
-        raise bad
+        try:
+            number = float(value)
+        except (ValueError, OverflowError):
+            raise bad from None
+        if not math.isfinite(number):
+            # No option means anything at NaN or inf, and a NaN compares false with every bound.
+            raise ConfigError(f"{name}: expected a finite number, got {value!r}")
+        return number
     if tp is str:
         if isinstance(value, (str, int, float)) and not isinstance(value, bool):
             return str(value)
@@ -149,7 +155,7 @@ def coerce(name: str, value: Any, tp: Any) -> Any:
 def _unknown_key(key: str, valid: list[str], where: str) -> ConfigError:
     close = difflib.get_close_matches(key, valid, n=1, cutoff=0.6)
     hint = f"; did you mean '{close[0]}'?" if close else "; run with --help to list the options"
-    return ConfigError(f"{where}: unknown option '{key}'{hint}")
+    return ConfigError(f"{where}: unknown option {key!r}{hint}")  # repr: a key with a newline stays on one line
 
 
 def load_yaml(path: str | Path) -> dict[str, Any]:
@@ -158,12 +164,16 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     if not p.is_file():
         raise ConfigError(f"--config: no such file '{p}'")
     try:
-        data = yaml.safe_load(p.read_text())
+        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}); save it as UTF-8") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         problem = getattr(exc, "problem", None) or "invalid YAML"
         raise ConfigError(f"{p}: malformed YAML{where}: {problem}") from None
+    except ValueError as exc:  # a scalar YAML cannot convert, e.g. an integer past Python's 4300-digit limit
+        raise ConfigError(f"{p}: malformed YAML: {str(exc).splitlines()[0][:120]}") from None
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -222,13 +232,15 @@ def parse_args(cls: type[T], argv: list[str] | None, prog: str, description: str
     names = [f.name for f in dataclasses.fields(cls) if f.init]
 
     def fail(message: str) -> typing.NoReturn:
-        if "unrecognized arguments" in message:
-            token = message.split(":", 1)[1].split()[0]
-            raise _unknown_key(token.lstrip("-").split("=")[0], names, "command line")
-        raise ConfigError(message)
+        raise ConfigError(f"command line: {message}")
 
-    parser.error = fail  # type: ignore[method-assign]
-    ns = vars(parser.parse_args(_glue_negative_numbers(list(argv or []))))
+    parser.error = fail  # type: ignore[method-assign]  # e.g. a flag given without its value
+    parsed, extras = parser.parse_known_args(_glue_negative_numbers(list(argv or [])))
+    if extras:
+        if extras[0].startswith("--"):
+            raise _unknown_key(extras[0][2:].split("=")[0], names, "command line")
+        raise ConfigError(f"command line: unexpected argument {extras[0]!r}; options are written --name value (see --help)")
+    ns = vars(parsed)
     config_path = ns.pop("config")
     yaml_values = load_yaml(config_path) if config_path else {}
     return resolve(cls, yaml_values, ns, yaml_name=str(config_path))

@@ -5,31 +5,51 @@ the tokenizer) and ``trainer_state.pt`` (optimizer, scheduler, step, counters an
 NumPy and torch RNG states). A kill at any instant leaves either the previous complete checkpoint
 or the new one, never a torn one, because the rename is atomic and a directory is only renamed
 once everything in it is on disk.
+
+``trainer_state.pt`` holds only tensors and plain Python values (the NumPy RNG state is stored as
+a list of ints, not an array), so it is read with ``torch.load(weights_only=True)``: a checkpoint
+someone else put in an output directory cannot run code when it is resumed.
+
+SIGINT and SIGTERM become a request to checkpoint at the next step boundary (:class:`StopSignals`),
+so stopping a run loses at most the step in progress and ``--resume`` continues from there.
 """
 
 from __future__ import annotations
 
 import os
+import pickle
 import random
 import re
 import shutil
+import signal
+import threading
 from pathlib import Path
+from types import FrameType, TracebackType
 from typing import Any
 
 import numpy as np
 import torch
 
+from grpo_lm.errors import ConfigError
+
 CHECKPOINT_RE = re.compile(r"^checkpoint-(\d+)$")
 
 
 def rng_state() -> dict[str, Any]:
-    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state(),
+    """Every global RNG the run draws from, as tensors and plain values that a weights-only load accepts."""
+    algorithm, keys, pos, has_gauss, cached_gaussian = np.random.get_state(legacy=True)
+    return {"python": random.getstate(),
+            "numpy": {"algorithm": algorithm, "keys": keys.tolist(), "pos": int(pos), "has_gauss": int(has_gauss),
+                      "cached_gaussian": float(cached_gaussian)},
+            "torch": torch.get_rng_state(),
             "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None}
 
 
 def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore what :func:`rng_state` returned, so the resumed run draws the numbers the original would have."""
     random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
+    n = state["numpy"]
+    np.random.set_state((n["algorithm"], np.asarray(n["keys"], dtype=np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
     torch.set_rng_state(state["torch"])
     if state.get("cuda") is not None and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
@@ -70,5 +90,50 @@ def list_checkpoints(output_dir: Path) -> list[Path]:
 
 
 def load_trainer_state(checkpoint: Path) -> dict[str, Any]:
-    # weights_only=False: the file holds RNG states (numpy arrays, tuples) that this run wrote itself.
-    return torch.load(checkpoint / "trainer_state.pt", weights_only=False)
+    """Read ``trainer_state.pt`` with ``weights_only=True``; a file that needs more is refused, not run."""
+    path = checkpoint / "trainer_state.pt"
+    try:
+        return torch.load(path, weights_only=True)
+    except pickle.UnpicklingError:
+        raise ConfigError(f"resume: '{path}' holds objects other than tensors and plain values, so it is not loaded "
+                          "(an older or altered checkpoint); delete that checkpoint to resume from the one before, or use --overwrite") from None
+
+
+class StopSignals:
+    """Within ``with``, SIGINT and SIGTERM set :attr:`requested` instead of stopping the process.
+
+    A training loop polls it at each step boundary, saves a checkpoint and stops, so Ctrl-C or a
+    scheduler's SIGTERM costs at most the step in progress. The first signal puts the previous
+    handlers back, so a second one stops at once, without a checkpoint (the last complete one
+    stays loadable). A signal the parent process ignores (SIG_IGN) stays ignored, and outside the
+    main thread, where Python cannot install handlers, nothing changes.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.requested: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for signum in self.SIGNALS:
+                if signal.getsignal(signum) is not signal.SIG_IGN:
+                    self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+        self._restore()
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        self.requested = signum
+        self._restore()
+        # os.write, not print: the handler may run in the middle of a print to the same stream.
+        os.write(2, f"\n{signal.Signals(signum).name} received: saving a checkpoint when this step ends "
+                    "(send it again to stop at once, without one)\n".encode())
+
+    def _restore(self) -> None:
+        for signum, handler in self._previous.items():
+            # None: the handler was not installed from Python; the default is the closest equivalent.
+            signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
+        self._previous = {}

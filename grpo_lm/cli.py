@@ -3,6 +3,7 @@
     grpo-lm train    [--config FILE.yaml] [--key value ...]   fine-tune with GRPO
     grpo-lm eval     [--config FILE.yaml] [--key value ...]   greedy held-out accuracy of a model
     grpo-lm generate [--config FILE.yaml] [--key value ...]   print completions
+    grpo-lm classic  [--config FILE.yaml] [--key value ...]   GRPO, PPO or Hybrid GRPO on a gymnasium env
     grpo-lm rewards                                           list the registered reward functions
 
 Each command's ``--help`` lists every option with its documentation. A problem the user can fix is
@@ -18,7 +19,7 @@ from typing import Any
 
 from grpo_lm.argparsing import parse_args
 from grpo_lm.config import EvalConfig, GenerateConfig, GRPOConfig
-from grpo_lm.errors import ConfigError
+from grpo_lm.errors import ConfigError, TrainingInterrupted
 
 USAGE = __doc__.split("\n\n")[1]
 
@@ -36,7 +37,7 @@ def _model_and_data(cfg: Any) -> tuple[Any, Any, Any]:
 
     data, key = load_data(cfg)
     model, tokenizer, _ = prepare_model(cfg, data, key, log=lambda m: print(m, file=sys.stderr))
-    check_prompt_lengths(tokenizer, data, cfg.max_prompt_length)
+    check_prompt_lengths(model, tokenizer, data, cfg.max_prompt_length, cfg.max_completion_length)
     return model, tokenizer, data
 
 
@@ -73,6 +74,16 @@ def generate(argv: list[str]) -> int:
     return 0
 
 
+def classic(argv: list[str]) -> int:
+    from grpo_lm.classic.config import ClassicConfig
+
+    cfg = parse_args(ClassicConfig, argv, "grpo-lm classic", "Train a policy on a gymnasium environment with GRPO, PPO or Hybrid GRPO.")
+    from grpo_lm.classic.trainer import ClassicTrainer
+
+    ClassicTrainer(cfg).train()
+    return 0
+
+
 def rewards(argv: list[str]) -> int:
     from reward_fns import REWARD_FUNCS
 
@@ -82,7 +93,9 @@ def rewards(argv: list[str]) -> int:
     return 0
 
 
-COMMANDS: dict[str, Callable[[list[str]], int]] = {"train": train, "eval": evaluate, "generate": generate, "rewards": rewards}
+LM_COMMANDS = ("train", "eval", "generate")
+COMMANDS: dict[str, Callable[[list[str]], int]] = {"train": train, "eval": evaluate, "generate": generate, "classic": classic,
+                                                   "rewards": rewards}
 
 
 def _quiet_library_progress_bars() -> None:
@@ -105,14 +118,18 @@ def main(argv: list[str] | None = None) -> int:
     if command not in COMMANDS:
         print(f"grpo-lm: unknown command '{command}'; commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
-    _quiet_library_progress_bars()
     try:
+        if command in LM_COMMANDS:
+            _quiet_library_progress_bars()
         return COMMANDS[command](rest)
     except ConfigError as exc:
         if debug:
             raise
         print(f"grpo-lm {command}: error: {exc}", file=sys.stderr)
         return 2
+    except TrainingInterrupted as exc:
+        print(f"grpo-lm {command}: {exc}", file=sys.stderr)
+        return exc.exit_status
     except KeyboardInterrupt:
         print(f"grpo-lm {command}: interrupted", file=sys.stderr)
         return 130

@@ -42,6 +42,8 @@ class ModelConfig:
     """Upper bound on supervised warm-start steps for the built-in model."""
 
     def __post_init__(self) -> None:
+        if not 0 <= self.seed < 2**32:
+            raise ConfigError(f"seed: must be in [0, 2**32 - 1] (NumPy's seed range), got {self.seed}")
         if self.warmstart_max_steps < 1:
             raise ConfigError(f"warmstart_max_steps: must be >= 1, got {self.warmstart_max_steps}")
         if not 0 < self.warmstart_target_accuracy <= 1:
@@ -162,6 +164,8 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """AdamW decoupled weight decay."""
     max_grad_norm: float = 1.0
     """Clip the global gradient norm to this value; 0 turns clipping off."""
+    max_nonfinite_steps: int = 3
+    """Optimizer updates in a row with a NaN or inf loss or gradient before the run stops (its last checkpoint intact). Each such update is skipped, leaving the parameters unchanged, and counted in the nonfinite_skipped metric."""
     max_steps: int = 800
     """Generation steps to train for."""
     output_dir: str | None = None
@@ -187,7 +191,7 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
         ModelConfig.__post_init__(self)
         TaskConfig.__post_init__(self)
         SamplingConfig.__post_init__(self)
-        for name in ("num_generations", "prompts_per_step", "num_iterations", "max_steps"):
+        for name in ("num_generations", "prompts_per_step", "num_iterations", "max_steps", "max_nonfinite_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
         for name in ("eval_steps", "save_steps", "log_completions_steps", "warmup_steps", "micro_batch_size",

@@ -1,4 +1,9 @@
-"""The one exception type the CLI turns into a one-line message instead of a traceback."""
+"""The exceptions the CLI turns into a one-line message and an exit status instead of a traceback."""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
 
 
 class ConfigError(ValueError):
@@ -7,3 +12,25 @@ class ConfigError(ValueError):
 
 class RewardFunctionError(ConfigError):
     """A reward function raised, or returned something that is not one finite number (or None) per sample."""
+
+
+class NonFiniteLossError(ConfigError):
+    """Too many optimizer updates in a row had a NaN or inf loss or gradient, so each was skipped.
+
+    A ConfigError because the fix is the user's (learning rate, clipping, reward scale, dtype), and
+    the run stops with exit status 2 like any other such problem, its last checkpoint intact.
+    """
+
+
+class TrainingInterrupted(Exception):
+    """SIGINT or SIGTERM arrived; a checkpoint was saved at the step boundary, so ``--resume`` continues.
+
+    Not a ConfigError: nothing is wrong, and the exit status is the shell's convention for a death
+    by that signal, 128 + its number (130 for SIGINT, 143 for SIGTERM).
+    """
+
+    def __init__(self, signum: int, step: int, checkpoint: Path):
+        self.signum = signum
+        self.exit_status = 128 + signum
+        super().__init__(f"stopped by {signal.Signals(signum).name} after step {step}; checkpoint saved to {checkpoint}, "
+                         "continue with --resume")

@@ -1,8 +1,17 @@
 """Options: one set of names for YAML and flags, docstrings as --help, one-line errors."""
 
 import dataclasses
+import json
+import math
+import re
+import types
+import typing
+from pathlib import Path
 
 import pytest
+import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from grpo_lm.argparsing import field_docs, parse_args
 from grpo_lm.cli import main
@@ -49,14 +58,23 @@ def test_defaults_then_yaml_then_flags(tmp_path):
         (["--unbiased_std", "maybe"], None, "unbiased_std: expected true or false"),
         (["--reward_funcs", "a,b", "--reward_weights", "1"], None, "reward_weights: 1 weights for 2 reward_funcs"),
         (["--config", "nope.yaml"], None, "no such file 'nope.yaml'"),
+        (["--learning_rate", "inf"], None, "learning_rate: expected a finite number, got 'inf'"),
+        ([], "epsilon: .nan\n", "epsilon: expected a finite number, got nan"),
+        ([], "max_nonfinite_steps: 0\n", "max_nonfinite_steps: must be >= 1, got 0"),
+        (["--seed", str(2**32)], None, "seed: must be in [0, 2**32 - 1]"),
+        ([], "seed: " + "9" * 5000 + "\n", "malformed YAML: Exceeds the limit"),
+        ([], "task: caf\xe9\n".encode("latin-1"), "not UTF-8 text (byte 9); save it as UTF-8"),
+        ([""], None, "command line: unexpected argument ''"),
+        (["--seed"], None, "command line: argument --seed: expected one argument"),
+        ([], '"bad\\nkey": 1\n', "unknown option 'bad\\nkey'"),  # a newline in a key is escaped, so still one line
     ],
 )
 def test_bad_input_names_the_field(tmp_path, argv, yaml_text, message):
     if yaml_text is not None:
         path = tmp_path / "bad.yaml"
-        path.write_text(yaml_text)
+        path.write_bytes(yaml_text if isinstance(yaml_text, bytes) else yaml_text.encode())
         argv = ["--config", str(path), *argv]
-    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("?", r"\?")):
+    with pytest.raises(ConfigError, match=re.escape(message)):
         parse(argv)
 
 
@@ -87,3 +105,94 @@ def test_committed_presets_parse_and_addition_is_the_default():
     for path in presets:
         parse(["--config", str(path)])
     assert parse(["--config", str(presets[0].parent / "addition.yaml")]) == GRPOConfig()
+
+
+# ---------------------------------------------------------------- property: never a traceback ----
+FIELD_TYPES = typing.get_type_hints(GRPOConfig)
+PRESET = yaml.safe_load((Path(__file__).parent.parent / "configs" / "addition.yaml").read_text())
+SCALARS = st.one_of(st.none(), st.booleans(), st.integers(-(2**70), 2**70), st.floats(), st.text(max_size=12),
+                    st.sampled_from(["nan", "-inf", "1e400", "-1", "0", "true", "null", "grpo", "none", "1,2", '{"a": 1}', ""]))
+VALUES = st.recursive(SCALARS, lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner, max_size=3),
+                      max_leaves=5)
+KEYS = st.sampled_from(sorted(FIELD_TYPES)) | st.text(min_size=1, max_size=16).filter(lambda k: k != "help")
+
+
+def typed(tp) -> st.SearchStrategy:
+    """Values of the annotated type, edge cases (NaN, inf, 0, huge) included, so that a mutation often gets past
+    coercion and reaches the range and cross-field checks."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        return st.one_of(*(typed(a) for a in args))
+    if origin is typing.Literal:
+        return st.sampled_from(args)
+    if origin is list:
+        return st.lists(typed(args[0]), max_size=3)
+    if tp is dict:
+        return st.dictionaries(st.text(max_size=6), VALUES, max_size=2)
+    if tp is type(None):
+        return st.none()
+    edges = {float: [math.nan, math.inf, -math.inf, 0.0, -0.0, 1e-300, 1e300], int: [0, -1, 1, 2, 2**32, 2**63], bool: [True, False],
+             str: ["", " ", "none", "\n"]}[tp]
+    plain = {float: st.floats(), int: st.integers(-(2**70), 2**70), bool: st.booleans(), str: st.text(max_size=12)}[tp]
+    return st.sampled_from(edges) | plain
+
+
+# A mutation sets a field to a value of its type, a field to anything, or an unknown key to anything.
+MUTATION = st.sampled_from(sorted(FIELD_TYPES)).flatmap(lambda k: st.tuples(st.just(k), typed(FIELD_TYPES[k]))) | st.tuples(KEYS, VALUES)
+MUTATIONS = st.lists(MUTATION, max_size=4).map(dict)
+PROPERTY = settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+
+def conforms(value, tp) -> bool:
+    """``value`` is what the annotation ``tp`` promises (a float is also finite)."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        return any(conforms(value, a) for a in args)
+    if origin is typing.Literal:
+        return value in args
+    if origin is list:
+        return isinstance(value, list) and all(conforms(v, args[0]) for v in value)
+    if tp is type(None):
+        return value is None
+    if tp is float:
+        return isinstance(value, float) and math.isfinite(value)
+    if tp is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return isinstance(value, tp)
+
+
+def parses_or_one_line_error(argv):
+    """The property: a config whose every field has its annotated type, or one ConfigError of one line."""
+    try:
+        cfg = parse(argv)
+    except ConfigError as exc:
+        assert str(exc) and "\n" not in str(exc)
+        return
+    assert all(conforms(getattr(cfg, name), tp) for name, tp in FIELD_TYPES.items()), cfg
+
+
+@PROPERTY
+@given(mutations=MUTATIONS)
+def test_random_yaml_mutations_never_escape_as_anything_but_configerror(mutations, tmp_path):
+    path = tmp_path / "mutated.yaml"
+    path.write_text(yaml.safe_dump({**PRESET, **mutations}))
+    parses_or_one_line_error(["--config", str(path)])
+
+
+@PROPERTY
+@given(mutations=MUTATIONS, spaced=st.booleans())
+def test_random_flag_mutations_never_escape_as_anything_but_configerror(mutations, spaced):
+    argv = []
+    for key, value in mutations.items():
+        text = value if isinstance(value, str) else json.dumps(value)
+        # "--key value", as typed; a value that starts with "-" would be read as an option (argparse's rule), so it is glued.
+        argv += [f"--{key}", text] if spaced and not text.startswith("-") else [f"--{key}={text}"]
+    parses_or_one_line_error(argv)
+
+
+@PROPERTY
+@given(content=st.binary(max_size=80) | st.text(max_size=80).map(str.encode))
+def test_any_bytes_as_the_yaml_file_never_escape_as_anything_but_configerror(content, tmp_path):
+    path = tmp_path / "any.yaml"
+    path.write_bytes(content)
+    parses_or_one_line_error(["--config", str(path)])

@@ -1,11 +1,17 @@
-"""The LM trainer end to end on tiny local models: it learns, writes its contract, resumes exactly."""
+"""The LM trainer end to end on tiny local models: it learns, writes its contract, resumes exactly, stops cleanly on a signal."""
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 
 import pytest
 import torch
 from transformers import AutoModelForCausalLM
 
+from grpo_lm.checkpoints import list_checkpoints, load_trainer_state
 from grpo_lm.cli import main
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import RewardFunctionError
@@ -135,3 +141,99 @@ def test_generate_prints_prompt_and_completion(tiny_model_dir, capsys):
     assert main(["generate", "--model_name_or_path", str(tiny_model_dir), "--prompts", "1+1=,2+2=", "--max_completion_length", "3"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == 2 and lines[0].startswith("1+1=") and lines[1].startswith("2+2=")
+
+
+# ------------------------------------------------------ signals and kills, in a real process ----
+PACED_REWARD = '''
+import os
+import time
+
+
+def paced_length(completions, **kwargs):
+    """-|len - 2| / 4, after GRPO_TEST_PACE seconds: slow enough that a test can signal the run mid-step."""
+    time.sleep(float(os.environ.get("GRPO_TEST_PACE", "0")))
+    return [-abs(len(c) - 2) / 4 for c in completions]
+'''
+
+
+def paced_args(model_dir, data, plugin, out):
+    """Six steps, checkpoints every 2, rewards that vary within groups so every update moves the weights."""
+    return ["train", "--model_name_or_path", str(model_dir), "--dataset_name", str(data), "--output_dir", str(out),
+            "--reward_funcs", f"{plugin}:paced_length", "--num_generations", "4", "--prompts_per_step", "4",
+            "--max_completion_length", "4", "--max_steps", "6", "--num_eval_prompts", "4", "--eval_steps", "3", "--save_steps", "2",
+            "--learning_rate", "3e-3", "--warmup_steps", "0", "--log_completions_steps", "0"]
+
+
+@pytest.fixture(scope="module")
+def paced(tiny_model_dir, sevens_jsonl, tmp_path_factory):
+    """The paced reward plug-in and the same run left alone, to compare interrupted-and-resumed runs with."""
+    root = tmp_path_factory.mktemp("paced")
+    plugin = root / "paced.py"
+    plugin.write_text(PACED_REWARD)
+    assert main(paced_args(tiny_model_dir, sevens_jsonl, plugin, root / "reference")) == 0
+    return plugin, root / "reference"
+
+
+def start_run(args, tmp_path):
+    """``grpo-lm train`` in a child process, as a user runs it, with this process's thread count (same float results)."""
+    env = {**os.environ, "OMP_NUM_THREADS": str(torch.get_num_threads()), "GRPO_TEST_PACE": "0.25"}
+    log = (tmp_path / "child.log").open("w")
+    return subprocess.Popen([sys.executable, "-m", "grpo_lm.cli", *args], stdout=log, stderr=subprocess.STDOUT,
+                            env=env, cwd=tmp_path), tmp_path / "child.log"
+
+
+def wait_until(condition, proc, log, timeout=120.0):
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert proc.poll() is None, f"the run ended first:\n{log.read_text()}"
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.02)
+
+
+def assert_same_run(reference, out):
+    """Same metrics.jsonl values (all but the wall-clock step_time) and the same final weights, within float tolerance."""
+    a = [json.loads(line) for line in (reference / "metrics.jsonl").read_text().splitlines()]
+    b = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in b] == [r["step"] for r in a] == [1, 2, 3, 4, 5, 6]
+    for ra, rb in zip(a, b):
+        assert ra.keys() == rb.keys()
+        for key in ra.keys() - {"step_time"}:
+            assert (ra[key] is None and rb[key] is None) or ra[key] == pytest.approx(rb[key], rel=1e-5, abs=1e-6), (ra["step"], key)
+    wa = AutoModelForCausalLM.from_pretrained(reference / "final").state_dict()
+    wb = AutoModelForCausalLM.from_pretrained(out / "final").state_dict()
+    assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
+
+
+@pytest.mark.parametrize("signum, status", [pytest.param(signal.SIGINT, 130, id="SIGINT"), pytest.param(signal.SIGTERM, 143, id="SIGTERM")])
+def test_signal_saves_a_checkpoint_and_exits_cleanly(signum, status, paced, tiny_model_dir, sevens_jsonl, tmp_path):
+    plugin, reference = paced
+    out = tmp_path / "run"
+    args = paced_args(tiny_model_dir, sevens_jsonl, plugin, out)
+    proc, log = start_run(args, tmp_path)
+    wait_until(lambda: (out / "metrics.jsonl").is_file() and (out / "metrics.jsonl").read_text().count("\n") >= 1, proc, log)
+    proc.send_signal(signum)
+    assert proc.wait(timeout=120) == status, log.read_text()
+    checkpoints = list_checkpoints(out)
+    step = load_trainer_state(checkpoints[-1])["step"]
+    assert checkpoints[-1].name == f"checkpoint-{step}" and 1 <= step < 6  # at the boundary of the step in flight
+    assert not (out / "final").exists()
+    AutoModelForCausalLM.from_pretrained(checkpoints[-1] / "model")
+    name = signal.Signals(signum).name
+    assert log.read_text().strip().splitlines()[-1] == (
+        f"grpo-lm train: stopped by {name} after step {step}; checkpoint saved to {checkpoints[-1]}, continue with --resume")
+    assert "Traceback" not in log.read_text()
+    assert main([*args, "--resume"]) == 0
+    assert_same_run(reference, out)
+
+
+def test_sigkill_mid_run_then_resume_matches_the_uninterrupted_run(paced, tiny_model_dir, sevens_jsonl, tmp_path):
+    plugin, reference = paced
+    out = tmp_path / "run"
+    args = paced_args(tiny_model_dir, sevens_jsonl, plugin, out)
+    proc, log = start_run(args, tmp_path)
+    wait_until(lambda: bool(list_checkpoints(out)), proc, log)
+    proc.kill()  # SIGKILL: no handler runs, nothing is flushed or saved
+    assert proc.wait(timeout=60) == -signal.SIGKILL
+    assert not (out / "summary.json").exists() and list_checkpoints(out)[-1].name == "checkpoint-2"
+    assert main([*args, "--resume"]) == 0
+    assert_same_run(reference, out)

@@ -39,10 +39,19 @@ def resolve_model_path(
 def load_model_and_tokenizer(
     path: str, *, dtype: str = "float32", trust_remote_code: bool = False
 ) -> tuple[PreTrainedModel, PreTrainedTokenizerBase]:
-    """Load with ``from_pretrained``; a tokenizer without a pad token pads with its EOS token."""
+    """Load with ``from_pretrained``; a tokenizer without a pad token pads with its EOS token.
+
+    Weights load only from safetensors files: a ``pytorch_model.bin`` is a pickle, which can run
+    code when it is loaded, so a model that ships only that is refused with a one-line error.
+    """
+    local = Path(path)
+    if local.is_dir() and any(local.glob("pytorch_model*.bin")) and not any(local.glob("*.safetensors")):
+        raise ConfigError(f"model_name_or_path: '{path}' has only pickled pytorch_model.bin weights, which can run code when loaded; "
+                          "convert them to safetensors (save_pretrained writes them)")
     try:
         tokenizer = AutoTokenizer.from_pretrained(path, trust_remote_code=trust_remote_code)
-        model = AutoModelForCausalLM.from_pretrained(path, dtype=DTYPES[dtype], trust_remote_code=trust_remote_code)
+        model = AutoModelForCausalLM.from_pretrained(path, dtype=DTYPES[dtype], trust_remote_code=trust_remote_code,
+                                                     use_safetensors=True)
     except (OSError, ValueError) as exc:
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ConfigError(

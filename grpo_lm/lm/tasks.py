@@ -11,6 +11,7 @@ written by ``Dataset.save_to_disk``, or a hub id. Its prompt and answer columns 
 
 from __future__ import annotations
 
+import itertools
 import random
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -111,7 +112,13 @@ def load_user_data(
     if path.suffix in _FILE_BUILDERS:
         if not path.is_file():
             raise ConfigError(f"dataset_name: no such file '{dataset_name}'")
-        loaded = datasets.load_dataset(_FILE_BUILDERS[path.suffix], data_files=str(path))
+        if _has_no_rows(path):
+            raise ConfigError(f"dataset_name: '{dataset_name}' is empty; it needs rows with '{prompt_column}' and '{answer_column}' columns")
+        try:
+            loaded = datasets.load_dataset(_FILE_BUILDERS[path.suffix], data_files=str(path))
+        except Exception as exc:  # noqa: BLE001 - each builder fails its own way on a malformed file; the file is what to name
+            detail = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else "no rows could be read"
+            raise ConfigError(f"dataset_name: could not read '{dataset_name}' as {path.suffix[1:]} ({type(exc).__name__}: {detail})") from None
     elif path.is_dir() and (path / "dataset_dict.json").is_file():
         loaded = datasets.load_from_disk(str(path))
     elif path.is_dir() and (path / "dataset_info.json").is_file():
@@ -139,6 +146,24 @@ def load_user_data(
         ds = ds.rename_columns(renames) if renames else ds
         out[split_name] = ds.cast_column("answer", datasets.Value("string")) if ds.features["answer"].dtype != "string" else ds
     return DatasetDict(out)
+
+
+def _has_no_rows(path: Path) -> bool:
+    """True for a data file without one row: blank, a CSV header alone, or a parquet file of 0 rows.
+
+    The ``datasets`` loaders fail on those with a generic error that does not say the file is empty.
+    Only the first lines (or the parquet footer) are read, so a large file costs nothing here.
+    """
+    if path.suffix == ".parquet":
+        import pyarrow.parquet as pq
+
+        try:
+            return pq.ParquetFile(path).metadata.num_rows == 0
+        except Exception:  # noqa: BLE001 - not a readable parquet file: the loader's error below names it
+            return False
+    needed = 2 if path.suffix == ".csv" else 1  # a CSV's first line is its header
+    with path.open(errors="replace") as f:
+        return len(list(itertools.islice((line for line in f if line.strip()), needed))) < needed
 
 
 def _check_columns(ds: Dataset, dataset_name: str, split: str, prompt_column: str, answer_column: str) -> None:

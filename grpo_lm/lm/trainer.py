@@ -9,11 +9,17 @@ Departures from TRL's GRPOTrainer, on purpose: a step is a generation round, not
 update, so ``max_steps`` counts rounds; micro-batching (``micro_batch_size``) splits only the
 forward/backward, and the loss normalisers are those of the whole round, so it never changes the
 update.
+
+Faults stop the run with its checkpoints intact: a reward function that misbehaves, or
+``max_nonfinite_steps`` optimizer updates in a row with a NaN or inf loss or gradient (each one is
+skipped, so the parameters never take a non-finite value). SIGINT and SIGTERM save a checkpoint
+at the end of the step in progress, then stop.
 """
 
 from __future__ import annotations
 
 import copy
+import math
 import shutil
 import time
 from datetime import datetime
@@ -28,9 +34,9 @@ from tqdm.auto import tqdm
 from transformers import get_scheduler
 
 from grpo_lm.advantages import EMABaseline, group_advantages, group_stats, informative_groups
-from grpo_lm.checkpoints import list_checkpoints, load_trainer_state, save_checkpoint, set_rng_state
+from grpo_lm.checkpoints import StopSignals, list_checkpoints, load_trainer_state, save_checkpoint, set_rng_state
 from grpo_lm.config import GRPOConfig
-from grpo_lm.errors import ConfigError
+from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
 from grpo_lm.lm.evaluation import evaluate
 from grpo_lm.lm.generation import Rollout, sample, select_rollouts, token_logprobs
 from grpo_lm.lm.models import load_model_and_tokenizer, resolve_model_path
@@ -74,14 +80,21 @@ def prepare_model(cfg: Any, data: DatasetDict, data_key: str, log: Any = print) 
     return model, tokenizer, path
 
 
-def check_prompt_lengths(tokenizer: Any, data: DatasetDict, max_prompt_length: int) -> None:
-    """Refuse, before any training, a prompt longer than max_prompt_length tokens."""
+def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prompt_length: int, max_completion_length: int) -> None:
+    """Refuse, before any training, a prompt longer than max_prompt_length tokens, or one whose
+    completion would run past the model's context (positions it was never trained on, or an
+    index error in a model with learned position embeddings)."""
+    context = getattr(model.config, "max_position_embeddings", None)
     for split in ("train", "test"):
-        lengths = [len(ids) for ids in tokenizer(list(data[split]["prompt"]), add_special_tokens=False)["input_ids"]]
+        # verbose=False: the tokenizer's own warning about long inputs would be a second, vaguer message.
+        lengths = [len(ids) for ids in tokenizer(list(data[split]["prompt"]), add_special_tokens=False, verbose=False)["input_ids"]]
         longest = max(lengths)
+        i = lengths.index(longest)
         if longest > max_prompt_length:
-            i = lengths.index(longest)
             raise ConfigError(f"max_prompt_length: {split} row {i} has a {longest}-token prompt; raise max_prompt_length or shorten it")
+        if context is not None and longest + max_completion_length > context:
+            raise ConfigError(f"max_completion_length: {split} row {i} has a {longest}-token prompt, which with {max_completion_length} "
+                              f"completion tokens passes the model's {context}-token context; shorten the prompt or lower max_completion_length")
 
 
 def frac_pos_adv_incorrect(advantages: torch.Tensor, correct: torch.Tensor) -> float | None:
@@ -102,15 +115,17 @@ class GRPOTrainer:
     def __init__(self, cfg: GRPOConfig, log: Any = print):
         self.cfg = cfg
         self.log = log
-        # Everything that can be checked cheaply is checked before the output directory is touched.
+        # Everything that can be checked is checked before the output directory is touched: an error
+        # never leaves a half-made run, nor deletes the run that --overwrite would have replaced.
         self.rewards = RewardSet.from_specs(reward_names(cfg), cfg.reward_weights, cfg.reward_kwargs)
         self.data, data_key = load_data(cfg)
-        self.output_dir = self._prepare_output_dir()
+        self.output_dir = self._check_output_dir()
+        model, self.tokenizer, self.model_path = prepare_model(cfg, self.data, data_key, log)
+        check_prompt_lengths(model, self.tokenizer, self.data, cfg.max_prompt_length, cfg.max_completion_length)
+        self._prepare_output_dir()
         self.accelerator = Accelerator(cpu=cfg.device == "cpu", log_with=None if cfg.report_to == "none" else cfg.report_to,
                                        project_dir=str(self.output_dir))
         self.resume_from = list_checkpoints(self.output_dir)[-1] if cfg.resume else None
-        model, self.tokenizer, self.model_path = prepare_model(cfg, self.data, data_key, log)
-        check_prompt_lengths(self.tokenizer, self.data, cfg.max_prompt_length)
         # Seeded after the model is ready: whether it was built or loaded from the cache, the run
         # then samples the same way.
         set_seed(cfg.seed)
@@ -119,7 +134,7 @@ class GRPOTrainer:
             # The reference is the starting policy, frozen; beta == 0 never builds it.
             self.ref_model = copy.deepcopy(model).eval().requires_grad_(False).to(self.accelerator.device)
         if self.resume_from is not None:
-            model.load_state_dict(type(model).from_pretrained(self.resume_from / "model", dtype=model.dtype).state_dict())
+            model.load_state_dict(type(model).from_pretrained(self.resume_from / "model", dtype=model.dtype, use_safetensors=True).state_dict())
         optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
         scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.warmup_steps,
                                   num_training_steps=cfg.max_steps * cfg.num_iterations)
@@ -133,29 +148,37 @@ class GRPOTrainer:
         self.ema = EMABaseline(cfg.baseline_ema_decay) if cfg.baseline == "ema" else None
         self.completions_sampled = 0
         self.num_tokens = 0
+        self.nonfinite_streak = 0  # optimizer updates skipped in a row for a NaN or inf loss or gradient
         self.initial_eval: dict[str, float] | None = None
         self._perm_cache: dict[int, list[int]] = {}
 
     # ----------------------------------------------------------------------------- set-up ----
-    def _prepare_output_dir(self) -> Path:
+    def _check_output_dir(self) -> Path:
+        """The output directory, refused (untouched) if it holds a run and neither --resume nor --overwrite is given."""
         cfg = self.cfg
         if cfg.output_dir is None:
             name = Path(cfg.dataset_name).stem if cfg.dataset_name else cfg.task
             cfg.output_dir = str(Path("runs") / f"{name}-{datetime.now():%Y%m%d-%H%M%S}")
         out = Path(cfg.output_dir)
-        holds_run = out.is_dir() and (any((out / m).exists() for m in RUN_MARKERS) or list_checkpoints(out))
-        if cfg.resume:
-            if not list_checkpoints(out):
-                raise ConfigError(f"resume: '{out}' has no checkpoint to resume from; drop --resume to start a new run")
-        elif holds_run:
-            if not cfg.overwrite:
-                raise ConfigError(f"output_dir: '{out}' already holds a run; pass --resume to continue it or --overwrite to replace it")
+        if cfg.resume and not list_checkpoints(out):
+            raise ConfigError(f"resume: '{out}' has no checkpoint to resume from; drop --resume to start a new run")
+        if not cfg.resume and not cfg.overwrite and self._holds_run(out):
+            raise ConfigError(f"output_dir: '{out}' already holds a run; pass --resume to continue it or --overwrite to replace it")
+        return out
+
+    @staticmethod
+    def _holds_run(out: Path) -> bool:
+        return out.is_dir() and (any((out / m).exists() for m in RUN_MARKERS) or bool(list_checkpoints(out)))
+
+    def _prepare_output_dir(self) -> None:
+        """Create the output directory; with --overwrite, first delete the run's own files (and nothing else)."""
+        out = self.output_dir
+        if self.cfg.overwrite and self._holds_run(out):
             for item in out.iterdir():
                 ours = item.name in (*RUN_MARKERS, "completions.jsonl", "training_curves.png")
                 if ours or item.name.startswith(("checkpoint-", ".checkpoint-")):
                     shutil.rmtree(item) if item.is_dir() else item.unlink()
         out.mkdir(parents=True, exist_ok=True)
-        return out
 
     def _restore(self) -> None:
         assert self.resume_from is not None
@@ -168,19 +191,20 @@ class GRPOTrainer:
             self.ema.load_state_dict(state["ema"])
         self.completions_sampled = state["completions_sampled"]
         self.num_tokens = state["num_tokens"]
+        self.nonfinite_streak = state["nonfinite_streak"]
         self.initial_eval = state["initial_eval"]
         set_rng_state(state["rng"])
         self.metrics.truncate_after(self.step)
         self.completions_log.truncate_after(self.step)
         self.log(f"Resumed from {self.resume_from} at step {self.step}.")
 
-    def _checkpoint(self) -> None:
+    def _checkpoint(self) -> Path:
         state = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(), "step": self.step,
                  "prompts_consumed": self.prompts_consumed, "ema": self.ema.state_dict() if self.ema is not None else None,
                  "completions_sampled": self.completions_sampled, "num_tokens": self.num_tokens,
-                 "initial_eval": self.initial_eval}
-        save_checkpoint(self.output_dir, self.step, self.accelerator.unwrap_model(self.model), self.tokenizer, state,
-                        keep=self.cfg.save_total_limit)
+                 "nonfinite_streak": self.nonfinite_streak, "initial_eval": self.initial_eval}
+        return save_checkpoint(self.output_dir, self.step, self.accelerator.unwrap_model(self.model), self.tokenizer, state,
+                               keep=self.cfg.save_total_limit)
 
     # ------------------------------------------------------------------------------- data ----
     def next_prompts(self, n: int) -> list[dict[str, Any]]:
@@ -262,7 +286,12 @@ class GRPOTrainer:
         return rollout, batch
 
     def optimize(self, rollout: Rollout, advantages: torch.Tensor) -> dict[str, float]:
-        """``num_iterations`` optimizer updates on one generated batch; returns the loss statistics."""
+        """``num_iterations`` optimizer updates on one generated batch; returns the loss statistics.
+
+        An update whose loss or gradient norm is NaN or inf is skipped, scheduler included, as
+        with a mixed-precision overflow: one bad batch must not write NaN into every parameter.
+        ``nonfinite_skipped`` counts the skipped updates and ``nonfinite_streak`` the run of them.
+        """
         cfg = self.cfg
         b = rollout.completion_ids.shape[0]
         mb = cfg.micro_batch_size or b
@@ -279,9 +308,11 @@ class GRPOTrainer:
             old = torch.cat([logps(self.model, sl)[0] for sl in slices]) if cfg.num_iterations > 1 else None
             ref = torch.cat([logps(self.ref_model, sl)[0] for sl in slices]) if self.ref_model is not None else None
         totals: dict[str, float] = {"loss": 0.0, "approx_kl": 0.0, "clip_ratio/low_mean": 0.0, "clip_ratio/high_mean": 0.0,
-                                    "clip_ratio/region_mean": 0.0, "kl": 0.0, "entropy": 0.0, "grad_norm": 0.0}
+                                    "clip_ratio/region_mean": 0.0, "kl": 0.0, "entropy": 0.0, "grad_norm": 0.0,
+                                    "nonfinite_skipped": 0.0}
         self.model.train()
         for it in range(cfg.num_iterations):
+            finite_loss = True
             for sl in slices:
                 logp, entropy = logps(self.model, sl, entropy=it == 0)
                 out = policy_loss(
@@ -291,6 +322,7 @@ class GRPOTrainer:
                     ref_logp=ref[sl] if ref is not None else None, max_completion_length=cfg.max_completion_length,
                     num_sequences=b, num_tokens=n_tokens,
                 )
+                finite_loss = finite_loss and bool(torch.isfinite(out.loss.detach()))
                 self.accelerator.backward(out.loss)
                 # Token-weighted means over the whole batch and all iterations.
                 w = float(rollout.completion_mask[sl].sum()) / max(n_tokens, 1) / cfg.num_iterations
@@ -306,8 +338,13 @@ class GRPOTrainer:
             max_norm = cfg.max_grad_norm if cfg.max_grad_norm > 0 else float("inf")
             grad_norm = self.accelerator.clip_grad_norm_(self.model.parameters(), max_norm)
             totals["grad_norm"] += float(grad_norm) / cfg.num_iterations
-            self.optimizer.step()
-            self.scheduler.step()
+            if finite_loss and math.isfinite(float(grad_norm)):
+                self.optimizer.step()
+                self.scheduler.step()
+                self.nonfinite_streak = 0
+            else:
+                totals["nonfinite_skipped"] += 1
+                self.nonfinite_streak += 1
             self.optimizer.zero_grad(set_to_none=True)
         if self.ref_model is None:
             del totals["kl"]
@@ -368,28 +405,46 @@ class GRPOTrainer:
         last_eval = dict(self.initial_eval)
         bar = tqdm(total=cfg.max_steps, initial=self.step, desc="grpo", unit="step", dynamic_ncols=True)
         try:
-            while self.step < cfg.max_steps:
-                t0 = time.time()
-                rollout, batch = self.generate_and_score()
-                losses = self.optimize(rollout, batch["advantages"])
-                self.step += 1
-                self.num_tokens += int(rollout.prompt_mask.sum() + rollout.completion_mask.sum())
-                row = self.step_metrics(rollout, batch, losses, time.time() - t0)
-                if (cfg.eval_steps and self.step % cfg.eval_steps == 0) or self.step == cfg.max_steps:
-                    last_eval = self.evaluate()
-                    row.update({f"eval/{k}": v for k, v in last_eval.items()})
-                self.metrics.write(row)
-                if cfg.report_to != "none":
-                    self.accelerator.log({k: v for k, v in row.items() if isinstance(v, (int, float))}, step=self.step)
-                if cfg.log_completions_steps and (self.step % cfg.log_completions_steps == 0 or self.step == 1):
-                    self.log_completions(batch, rollout)
-                if cfg.save_steps and self.step % cfg.save_steps == 0 and self.step < cfg.max_steps:
-                    self._checkpoint()
-                bar.update(1)
-                bar.set_postfix(reward=f"{row['reward']:.3f}", acc=f"{row['accuracy']:.2f}", eval_acc=f"{last_eval['accuracy']:.2f}")
+            with StopSignals() as stop:
+                while self.step < cfg.max_steps:
+                    last_eval = self._train_step(last_eval, bar)
+                    signum = stop.requested  # read once: a signal arriving during the save below waits for the next step
+                    if signum is not None or (cfg.save_steps and self.step % cfg.save_steps == 0 and self.step < cfg.max_steps):
+                        checkpoint = self._checkpoint()
+                        if signum is not None:
+                            raise TrainingInterrupted(signum, self.step, checkpoint)
         finally:
             bar.close()  # so an error message starts on a line of its own
         return self._finish(time.time() - start)
+
+    def _train_step(self, last_eval: dict[str, float], bar: Any) -> dict[str, float]:
+        """One generation step and its updates, metrics and logs; returns the latest held-out scores."""
+        cfg = self.cfg
+        t0 = time.time()
+        rollout, batch = self.generate_and_score()
+        losses = self.optimize(rollout, batch["advantages"])
+        self.step += 1
+        self.num_tokens += int(rollout.prompt_mask.sum() + rollout.completion_mask.sum())
+        row = self.step_metrics(rollout, batch, losses, time.time() - t0)
+        if (cfg.eval_steps and self.step % cfg.eval_steps == 0) or self.step == cfg.max_steps:
+            last_eval = self.evaluate()
+            row.update({f"eval/{k}": v for k, v in last_eval.items()})
+        self.metrics.write(row)
+        if cfg.report_to != "none":
+            self.accelerator.log({k: v for k, v in row.items() if isinstance(v, (int, float))}, step=self.step)
+        if cfg.log_completions_steps and (self.step % cfg.log_completions_steps == 0 or self.step == 1):
+            self.log_completions(batch, rollout)
+        if self.nonfinite_streak >= cfg.max_nonfinite_steps:
+            # No checkpoint of this state: the last one written is the one to go back to.
+            kept = list_checkpoints(self.output_dir)
+            where = f"{kept[-1]} is intact" if kept else "no checkpoint had been written yet"
+            raise NonFiniteLossError(
+                f"max_nonfinite_steps: {self.nonfinite_streak} optimizer updates in a row (through step {self.step}) had a NaN or inf "
+                f"loss or gradient and were skipped, so the run stopped; {where}. Lower learning_rate, use dtype float32, "
+                "or raise max_nonfinite_steps")
+        bar.update(1)
+        bar.set_postfix(reward=f"{row['reward']:.3f}", acc=f"{row['accuracy']:.2f}", eval_acc=f"{last_eval['accuracy']:.2f}")
+        return last_eval
 
     def _finish(self, wall_seconds: float) -> dict[str, Any]:
         cfg = self.cfg
