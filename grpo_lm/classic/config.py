@@ -1,0 +1,136 @@
+"""Every option of ``grpo-lm classic``: GRPO, PPO or Hybrid GRPO on a gymnasium environment.
+
+The defaults are the CartPole-v1 preset, tuned on this project's 2-core machine (see the README's
+classic-control section for the measurements). Where a concept exists in LM mode the name is the
+same (``num_generations``, ``scale_rewards``, ``baseline``, ``epsilon``, ``num_iterations``), so the
+two modes read alike. Where it is PPO's, the name is CleanRL's (``num_envs``, ``num_steps``,
+``gae_lambda``, ``ent_coef``, ``vf_coef``).
+"""
+
+from __future__ import annotations
+
+import difflib
+from dataclasses import dataclass, field
+from typing import Literal
+
+from grpo_lm.advantages import BASELINES, SCALES
+from grpo_lm.errors import ConfigError
+
+ALGOS: tuple[str, ...] = ("grpo", "ppo", "hybrid_grpo")
+
+
+@dataclass
+class ClassicConfig:
+    """Options of ``grpo-lm classic``."""
+
+    env_id: str = "CartPole-v1"
+    """Any registered gymnasium environment id with a Box observation space and a Discrete or Box action space (MuJoCo ids need the `mujoco` extra)."""
+    algo: Literal["grpo", "ppo", "hybrid_grpo"] = "grpo"
+    """grpo = group-relative advantages from G full episodes, no critic; ppo = learned critic with GAE over fixed-length rollouts; hybrid_grpo = the group signal plus a critic (Sane 2025)."""
+    seed: int = 0
+    """Seed for initialisation, action sampling and the environments' reset seeds; the same seed gives the same run."""
+    total_timesteps: int = 150_000
+    """Environment steps to train for (the update that crosses it is finished)."""
+
+    num_generations: int = 8
+    """G: episodes per group, whose returns are normalised together (grpo, hybrid_grpo)."""
+    num_groups: int = 1
+    """Groups per update; each update runs num_groups * num_generations environments for one full episode each."""
+    group_by: Literal["batch", "start_state"] = "batch"
+    """batch = every episode starts from its own random state, as in the classic-control study; start_state = the G environments of a group are reset with one seed, so they share a start state, like G completions of one prompt."""
+    gamma: float = 0.99
+    """Discount of the Monte Carlo return sum_t gamma^t r_t (1 = the undiscounted return); PPO's and the critic's discount too."""
+    scale_rewards: Literal["group", "batch", "none"] = "group"
+    """Divide centred returns by the std of each group (GRPO), of the whole update, or not at all."""
+    unbiased_std: bool = False
+    """Use the sample std (1/(G-1)) instead of the population std (1/G)."""
+    baseline: Literal["group_mean", "ema", "gaussian", "none"] = "group_mean"
+    """What is subtracted from each return: the group mean (GRPO), a bias-corrected EMA of past update means, a draw from N(group mean, group std), or nothing. All but group_mean need scale_rewards batch or none."""
+    baseline_ema_decay: float = 0.9
+    """Decay of the ema baseline (the study's 0.9)."""
+
+    num_envs: int = 8
+    """PPO: parallel environments of the rollout."""
+    num_steps: int = 128
+    """PPO: steps per environment per rollout; the batch is num_envs * num_steps."""
+    gae_lambda: float = 0.95
+    """PPO and hybrid_grpo: lambda of generalised advantage estimation."""
+    vf_coef: float = 0.5
+    """PPO and hybrid_grpo: weight of the critic's squared-error loss."""
+    clip_vloss: bool = True
+    """PPO and hybrid_grpo: clip the critic's change per update to +-epsilon, as CleanRL."""
+    norm_adv: bool = True
+    """PPO: standardise the advantages within each minibatch, as CleanRL."""
+
+    hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
+    """Widths of the tanh MLP hidden layers of the policy (and the critic)."""
+    normalize_observation: bool = False
+    """Keep a running mean/std of observations per environment and feed the policy standardised, clipped ones (CleanRL does this for continuous control)."""
+    learning_rate: float = 7e-4
+    """Adam learning rate."""
+    anneal_lr: bool = True
+    """Decay the learning rate linearly to 0 over total_timesteps, as CleanRL."""
+    num_iterations: int = 4
+    """Epochs of optimisation over each update's batch of steps."""
+    num_minibatches: int = 4
+    """Minibatches each epoch is split into."""
+    epsilon: float = 0.2
+    """Clip of the probability ratio, [1 - epsilon, 1 + epsilon]."""
+    ent_coef: float = 0.01
+    """Weight of the entropy bonus."""
+    max_grad_norm: float = 0.5
+    """Clip the global gradient norm to this value; 0 turns clipping off."""
+
+    return_threshold: float | None = None
+    """summary.json's env_steps_to_threshold is the first env step at which the mean of the last 20 episode returns reaches this; default the env's reward_threshold (475 for CartPole-v1)."""
+    output_dir: str | None = None
+    """Where metrics.jsonl, summary.json and learning_curve.png go; default runs/classic-<env>-<algo>-<date>-<time>."""
+    overwrite: bool = False
+    """Replace a run already in output_dir."""
+    torch_threads: int = 1
+    """CPU threads for torch; small MLPs run fastest on one, which also lets seeds run side by side."""
+    progress: bool = True
+    """Show a progress bar on stderr."""
+
+    def __post_init__(self) -> None:
+        for name in ("total_timesteps", "num_groups", "num_envs", "num_steps", "num_iterations", "num_minibatches", "torch_threads"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if self.num_generations < 2:
+            raise ConfigError(f"num_generations: a group needs at least 2 episodes, got {self.num_generations}")
+        if not 0 <= self.gamma <= 1:
+            raise ConfigError(f"gamma: must be in [0, 1], got {self.gamma}")
+        if not 0 <= self.gae_lambda <= 1:
+            raise ConfigError(f"gae_lambda: must be in [0, 1], got {self.gae_lambda}")
+        if self.learning_rate <= 0:
+            raise ConfigError(f"learning_rate: must be > 0, got {self.learning_rate}")
+        if self.epsilon <= 0:
+            raise ConfigError(f"epsilon: must be > 0, got {self.epsilon}")
+        for name in ("ent_coef", "vf_coef", "max_grad_norm"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if not self.hidden_sizes or min(self.hidden_sizes) < 1:
+            raise ConfigError(f"hidden_sizes: give at least one positive width, e.g. 64,64; got {self.hidden_sizes}")
+        if self.baseline != "group_mean" and self.scale_rewards == "group":
+            raise ConfigError(f"baseline: '{self.baseline}' does not centre each group, so a group's std may be 0; set scale_rewards to batch or none")
+        if not 0 < self.baseline_ema_decay < 1:
+            raise ConfigError(f"baseline_ema_decay: must be in (0, 1), got {self.baseline_ema_decay}")
+        if self.algo == "hybrid_grpo" and self.baseline != "group_mean":
+            raise ConfigError("baseline: hybrid_grpo's group signal is the group-standardised return; leave baseline at group_mean")
+        check_env_id(self.env_id)
+        assert self.algo in ALGOS and self.scale_rewards in SCALES and self.baseline in BASELINES
+
+    @property
+    def episodes_per_update(self) -> int:
+        return self.num_groups * self.num_generations
+
+
+def check_env_id(env_id: str) -> None:
+    """Refuse an id gymnasium does not know, naming the closest registered ones."""
+    import gymnasium as gym
+
+    if env_id in gym.registry:
+        return
+    close = difflib.get_close_matches(env_id, list(gym.registry), n=3, cutoff=0.5)
+    hint = f"; did you mean {', '.join(repr(c) for c in close)}?" if close else "; see gymnasium.pprint_registry() for the ids"
+    raise ConfigError(f"env_id: gymnasium has no environment '{env_id}'{hint}")

@@ -1,0 +1,321 @@
+"""Classic-control training: GRPO over whole episodes, PPO with a critic, and Hybrid GRPO.
+
+Every algorithm here ends in the same two calls as LM mode:
+
+* the advantage of GRPO (and the group term of Hybrid GRPO) is
+  :func:`grpo_lm.advantages.group_advantages` applied to one discounted Monte Carlo return per
+  episode; an episode's advantage is then repeated over each of its steps, exactly as a
+  completion's is repeated over its tokens;
+* the policy loss is :func:`grpo_lm.losses.policy_loss`, PPO's clipped surrogate, with each
+  environment step in the role of a token and the step mean of a minibatch (``loss_type="dapo"``,
+  which is CleanRL's ``.mean()``) as the aggregation.
+
+What differs per algorithm is only where the advantage comes from:
+
+* ``grpo``: G full episodes per group from G environments (:class:`EpisodeCollector`), no critic;
+* ``ppo``: fixed ``num_steps`` rollouts, a learned critic and GAE(lambda), advantages standardised
+  per minibatch, a clipped value loss: CleanRL's ``ppo.py``;
+* ``hybrid_grpo``: GRPO's episodes and group signal plus PPO's critic (see
+  :func:`grpo_lm.classic.returns.hybrid_advantages`).
+
+Departure from the classic-control study's code (Oliveira et al., arXiv 2511.03527), on purpose:
+its episode mode weights each step by the discounted reward-to-go from that step minus the
+baseline; here, as in the project's overview and in LM mode, the whole episode's discounted
+return is the one number that is normalised within the group, constant over the episode.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from grpo_lm.advantages import EMABaseline, group_advantages, group_stats
+from grpo_lm.classic.config import ClassicConfig
+from grpo_lm.classic.policy import Critic, policy_for
+from grpo_lm.classic.returns import discounted_return, gae, hybrid_advantages
+from grpo_lm.classic.rollout import EpisodeBatch, EpisodeCollector, StepCollector
+from grpo_lm.errors import ConfigError
+from grpo_lm.losses import policy_loss
+from grpo_lm.outputs import JsonlWriter, moving_average, read_jsonl, write_json
+
+RUN_FILES = ("metrics.jsonl", "summary.json", "learning_curve.png", "config.json")
+RETURN_WINDOW = 20
+
+
+class ReturnTracker:
+    """Finished episodes in order, the mean of the last 20, and when it first reached the threshold."""
+
+    def __init__(self, threshold: float | None, window: int = RETURN_WINDOW):
+        self.threshold, self.window = threshold, window
+        self.recent: deque[float] = deque(maxlen=window)
+        self.history: list[tuple[int, float, int]] = []  # (env step at its end, return, length)
+        self.steps_to_threshold: int | None = None
+
+    def add(self, env_step: int, episode_return: float, length: int) -> None:
+        self.history.append((env_step, episode_return, length))
+        self.recent.append(episode_return)
+        if (self.steps_to_threshold is None and self.threshold is not None and len(self.recent) == self.window
+                and sum(self.recent) / self.window >= self.threshold):
+            self.steps_to_threshold = env_step
+
+    @property
+    def recent_mean(self) -> float:
+        return sum(self.recent) / len(self.recent) if self.recent else float("nan")
+
+
+class ClassicTrainer:
+    """Train ``cfg.algo`` on ``cfg.env_id``; :meth:`train` writes metrics, summary and plot to ``output_dir``."""
+
+    def __init__(self, cfg: ClassicConfig, log: Any = print):
+        self.cfg, self.log = cfg, log
+        torch.set_num_threads(cfg.torch_threads)
+        torch.manual_seed(cfg.seed)
+        self.generator = torch.Generator().manual_seed(cfg.seed)  # actions, minibatch order, gaussian baseline
+        if cfg.algo == "ppo":
+            self.collector: EpisodeCollector | StepCollector = StepCollector(
+                cfg.env_id, num_envs=cfg.num_envs, seed=cfg.seed, normalize_observation=cfg.normalize_observation)
+        else:
+            self.collector = EpisodeCollector(cfg.env_id, group_size=cfg.num_generations, num_groups=cfg.num_groups,
+                                              group_by=cfg.group_by, seed=cfg.seed, normalize_observation=cfg.normalize_observation)
+        self.policy = policy_for(self.collector.observation_space, self.collector.action_space, cfg.hidden_sizes)
+        obs_dim = int(math.prod(self.collector.observation_space.shape))  # type: ignore[attr-defined]
+        self.critic = Critic(obs_dim, cfg.hidden_sizes) if cfg.algo != "grpo" else None
+        params = list(self.policy.parameters()) + (list(self.critic.parameters()) if self.critic else [])
+        self.params = params
+        self.optimizer = torch.optim.Adam(params, lr=cfg.learning_rate, eps=1e-5)
+        self.ema = EMABaseline(cfg.baseline_ema_decay)
+        self.threshold = cfg.return_threshold if cfg.return_threshold is not None else self._env_threshold()
+        self.tracker = ReturnTracker(self.threshold)
+        self.env_steps = 0
+        self.output_dir = self._prepare_output_dir()
+        self.metrics = JsonlWriter(self.output_dir / "metrics.jsonl")
+
+    def _env_threshold(self) -> float | None:
+        import gymnasium as gym
+
+        return gym.spec(self.cfg.env_id).reward_threshold
+
+    def _prepare_output_dir(self) -> Path:
+        cfg = self.cfg
+        if cfg.output_dir is None:
+            cfg.output_dir = str(Path("runs") / f"classic-{cfg.env_id}-{cfg.algo}-{datetime.now():%Y%m%d-%H%M%S}")
+        out = Path(cfg.output_dir)
+        if out.is_dir() and any((out / f).exists() for f in RUN_FILES):
+            if not cfg.overwrite:
+                raise ConfigError(f"output_dir: '{out}' already holds a run; pass --overwrite to replace it")
+            for f in RUN_FILES:
+                (out / f).unlink(missing_ok=True)
+        out.mkdir(parents=True, exist_ok=True)
+        return out
+
+    # ----------------------------------------------------------------- advantages, per algorithm
+
+    def group_signal(self, batch: EpisodeBatch) -> tuple[torch.Tensor, dict[str, float]]:
+        """One advantage per episode from the shared core: [E], contiguous groups of G."""
+        cfg = self.cfg
+        gamma = cfg.gamma
+        returns = torch.tensor([discounted_return(batch.episode_rewards(k), gamma) for k in range(batch.lengths.numel())])
+        ema_value = (self.ema.value if self.ema.count else float(returns.mean())) if cfg.baseline == "ema" else None
+        adv = group_advantages(returns, cfg.num_generations, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std,
+                               baseline=cfg.baseline, ema_value=ema_value, generator=self.generator)
+        self.ema.update(float(returns.mean()))
+        _, std = group_stats(returns, cfg.num_generations)
+        stats = {"discounted_return": float(returns.mean()),
+                 "frac_reward_zero_std": float((std.view(-1, cfg.num_generations)[:, 0] == 0).float().mean())}
+        return adv, stats
+
+    def episode_critic_targets(self, batch: EpisodeBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """GAE advantages [S] and old values [S] over whole episodes (Hybrid GRPO's critic term)."""
+        assert self.critic is not None
+        with torch.no_grad():
+            values = self.critic(batch.obs)  # [S]
+            final_values = self.critic(batch.final_obs)  # [E]
+        last = batch.starts + batch.lengths - 1  # [E] index of each episode's last step
+        next_values = torch.roll(values, -1)  # inside an episode, V(s_{t+1}) is the next row
+        next_values[last] = final_values
+        episode_end = torch.zeros_like(values)
+        episode_end[last] = 1.0
+        terminated = torch.zeros_like(values)
+        terminated[last] = batch.terminated.float()
+        adv = gae(batch.rewards[:, None], values[:, None], next_values[:, None], terminated[:, None], episode_end[:, None],
+                  gamma=self.cfg.gamma, gae_lambda=self.cfg.gae_lambda)[:, 0]
+        return adv, values
+
+    # ----------------------------------------------------------------- optimisation, shared
+
+    def optimize(self, obs: torch.Tensor, actions: torch.Tensor, old_logp: torch.Tensor, advantages: torch.Tensor,
+                 value_targets: torch.Tensor | None = None, old_values: torch.Tensor | None = None, norm_adv: bool = False) -> dict[str, float]:
+        """``num_iterations`` epochs of minibatch updates on S steps (all tensors' first dim is S)."""
+        cfg = self.cfg
+        n = obs.shape[0]
+        mb_size = math.ceil(n / cfg.num_minibatches)
+        totals: dict[str, float] = {}
+        count = 0
+        for _ in range(cfg.num_iterations):
+            for idx in torch.randperm(n, generator=self.generator).split(mb_size):
+                logp, entropy = self.policy.evaluate(obs[idx], actions[idx])
+                adv = advantages[idx]
+                if norm_adv and adv.numel() > 1:
+                    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+                # Each step is a "sequence" of one token: [M, 1]; dapo = mean over the minibatch's steps.
+                out = policy_loss(logp[:, None], old_logp[idx][:, None], adv, torch.ones(len(idx), 1),
+                                  loss_type="dapo", epsilon=cfg.epsilon)
+                loss = out.loss - cfg.ent_coef * entropy.mean()
+                value_loss = 0.0
+                if self.critic is not None and value_targets is not None and old_values is not None:
+                    v = self.critic(obs[idx])
+                    err = (v - value_targets[idx]) ** 2
+                    if cfg.clip_vloss:
+                        v_clipped = old_values[idx] + torch.clamp(v - old_values[idx], -cfg.epsilon, cfg.epsilon)
+                        err = torch.max(err, (v_clipped - value_targets[idx]) ** 2)
+                    v_loss = 0.5 * err.mean()
+                    loss = loss + cfg.vf_coef * v_loss
+                    value_loss = float(v_loss.detach())
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                max_norm = cfg.max_grad_norm if cfg.max_grad_norm > 0 else float("inf")
+                grad_norm = float(torch.nn.utils.clip_grad_norm_(self.params, max_norm))
+                self.optimizer.step()
+                for key, value in (("policy_loss", float(out.loss.detach())), ("value_loss", value_loss), ("entropy", float(entropy.mean().detach())),
+                                   ("approx_kl", out.approx_kl), ("clip_fraction", out.clip_region), ("grad_norm", grad_norm)):
+                    totals[key] = totals.get(key, 0.0) + value
+                count += 1
+        stats = {k: v / count for k, v in totals.items()}
+        if self.critic is None:
+            stats.pop("value_loss")
+        return stats
+
+    # ----------------------------------------------------------------- one update per algorithm
+
+    def update_episodes(self) -> tuple[dict[str, float], int]:
+        """GRPO or Hybrid GRPO: collect the groups' episodes, score them, optimise. Returns (stats, env steps)."""
+        assert isinstance(self.collector, EpisodeCollector)
+        batch = self.collector.collect(self.policy, self.generator)
+        group_adv, stats = self.group_signal(batch)
+        step_adv = group_adv[batch.episode_index]  # [S], constant over each episode
+        if self.cfg.algo == "hybrid_grpo":
+            critic_adv, values = self.episode_critic_targets(batch)
+            stats |= self.optimize(batch.obs, batch.actions, batch.logp, hybrid_advantages(step_adv, critic_adv),
+                                   value_targets=critic_adv + values, old_values=values)
+        else:
+            stats |= self.optimize(batch.obs, batch.actions, batch.logp, step_adv)
+        for k in sorted(range(len(batch.end_steps)), key=lambda k: batch.end_steps[k]):
+            self.tracker.add(self.env_steps + batch.end_steps[k], float(batch.episode_rewards(k).sum()), int(batch.lengths[k]))
+        return stats, int(batch.lengths.sum())
+
+    def update_ppo(self) -> tuple[dict[str, float], int]:
+        """PPO: one rollout of num_envs x num_steps, GAE with the critic, optimise policy and critic."""
+        assert isinstance(self.collector, StepCollector) and self.critic is not None
+        cfg = self.cfg
+        roll = self.collector.collect(self.policy, cfg.num_steps, self.generator)
+        t, e = roll.rewards.shape
+        with torch.no_grad():
+            values = self.critic(roll.obs.view(t * e, -1)).view(t, e)
+            next_values = self.critic(roll.next_obs.view(t * e, -1)).view(t, e)
+        adv = gae(roll.rewards, values, next_values, roll.terminated, roll.episode_end, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda)
+        flat_actions = roll.actions.reshape(t * e, *roll.actions.shape[2:])
+        stats = self.optimize(roll.obs.view(t * e, -1), flat_actions, roll.logp.reshape(-1), adv.reshape(-1),
+                              value_targets=(adv + values).reshape(-1), old_values=values.reshape(-1), norm_adv=cfg.norm_adv)
+        for episode_return, length, at in roll.finished:
+            self.tracker.add(self.env_steps + at, episode_return, length)
+        return stats, t * e
+
+    # ----------------------------------------------------------------- the loop
+
+    def train(self) -> dict[str, Any]:
+        from tqdm.auto import tqdm
+
+        cfg = self.cfg
+        write_json(self.output_dir / "config.json", vars(cfg))
+        bar = tqdm(total=cfg.total_timesteps, unit="step", disable=not cfg.progress, dynamic_ncols=True)
+        start = time.perf_counter()
+        update = 0
+        while self.env_steps < cfg.total_timesteps:
+            if cfg.anneal_lr:
+                self.optimizer.param_groups[0]["lr"] = cfg.learning_rate * (1.0 - self.env_steps / cfg.total_timesteps)
+            t0 = time.perf_counter()
+            seen = len(self.tracker.history)
+            stats, steps = self.update_ppo() if cfg.algo == "ppo" else self.update_episodes()
+            update += 1
+            self.env_steps += steps
+            finished = self.tracker.history[seen:]
+            elapsed = time.perf_counter() - start
+            row = {
+                "update": update,
+                "env_steps": self.env_steps,
+                "episodic_return": sum(r for _, r, _ in finished) / len(finished) if finished else None,
+                "episode_length": sum(n for _, _, n in finished) / len(finished) if finished else None,
+                "episodes": len(finished),
+                "return_mean_20": self.tracker.recent_mean,
+                **stats,
+                "learning_rate": self.optimizer.param_groups[0]["lr"],
+                "sps": steps / (time.perf_counter() - t0),
+                "wall_seconds": elapsed,
+            }
+            self.metrics.write(row)
+            bar.update(steps)
+            bar.set_postfix(ret20=f"{self.tracker.recent_mean:.1f}", refresh=False)
+        bar.close()
+        self.collector.close()
+        return self._finish(time.perf_counter() - start)
+
+    def _finish(self, wall_seconds: float) -> dict[str, Any]:
+        cfg = self.cfg
+        summary = {
+            "env_id": cfg.env_id,
+            "algo": cfg.algo,
+            "seed": cfg.seed,
+            "env_steps": self.env_steps,
+            "episodes": len(self.tracker.history),
+            "final_return_mean": self.tracker.recent_mean,
+            "return_threshold": self.threshold,
+            "env_steps_to_threshold": self.tracker.steps_to_threshold,
+            "sps": self.env_steps / wall_seconds,
+            "wall_seconds": wall_seconds,
+        }
+        write_json(self.output_dir / "summary.json", summary)
+        torch.save({"policy": self.policy.state_dict(), **({"critic": self.critic.state_dict()} if self.critic else {})},
+                   self.output_dir / "final_policy.pt")
+        plot_learning_curve(read_jsonl(self.output_dir / "metrics.jsonl"), self.tracker.history, self.output_dir / "learning_curve.png",
+                            threshold=self.threshold, title=f"{cfg.algo} on {cfg.env_id} (seed {cfg.seed})")
+        hit = summary["env_steps_to_threshold"]
+        self.log(f"{cfg.algo} on {cfg.env_id}: last-{RETURN_WINDOW} mean return {summary['final_return_mean']:.1f}, "
+                 f"threshold {self.threshold} {'reached at ' + str(hit) + ' env steps' if hit else 'not reached'}; "
+                 f"{self.env_steps} steps in {wall_seconds:.0f} s ({summary['sps']:.0f} steps/s). Outputs in {self.output_dir}/")
+        return summary
+
+
+def plot_learning_curve(rows: list[dict[str, Any]], episodes: list[tuple[int, float, int]], path: Path, *,
+                        threshold: float | None, title: str) -> None:
+    """Episode returns against env steps (each episode, and the mean of the last 20), beside the update's approx KL."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_r, ax_k) = plt.subplots(1, 2, figsize=(10, 3.8))
+    if episodes:
+        steps = [s for s, _, _ in episodes]
+        returns = [r for _, r, _ in episodes]
+        ax_r.plot(steps, returns, ".", ms=2, alpha=0.25, color="tab:blue", label="episode return")
+        ax_r.plot(steps, moving_average(returns, RETURN_WINDOW), lw=1.8, color="tab:blue", label=f"mean of last {RETURN_WINDOW}")
+    if threshold is not None:
+        ax_r.axhline(threshold, ls="--", color="tab:red", lw=1, label=f"threshold {threshold:g}")
+    ax_r.set_xlabel("environment steps")
+    ax_r.set_title("return")
+    ax_r.legend(loc="lower right", fontsize=8)
+    ax_k.plot([r["env_steps"] for r in rows], [r.get("approx_kl") for r in rows], lw=1, color="tab:purple")
+    ax_k.set_xlabel("environment steps")
+    ax_k.set_title("approx KL per update")
+    ax_k.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
