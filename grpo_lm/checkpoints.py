@@ -1,10 +1,11 @@
 """Crash-safe checkpoints: written under a temporary name, fsynced, then renamed into place.
 
-A checkpoint directory ``checkpoint-<step>/`` holds ``model/`` (``save_pretrained`` output, with
-the tokenizer) and ``trainer_state.pt`` (optimizer, scheduler, step, counters and the Python,
-NumPy and torch RNG states). A kill at any instant leaves either the previous complete checkpoint
-or the new one, never a torn one, because the rename is atomic and a directory is only renamed
-once everything in it is on disk.
+A checkpoint directory ``checkpoint-<step>/`` holds ``trainer_state.pt`` (optimizer, scheduler,
+step, counters and the Python, NumPy and torch RNG states) and, in LM mode, ``model/``
+(``save_pretrained`` output, with the tokenizer). Classic-control mode's networks are small, so
+its checkpoint is ``trainer_state.pt`` alone, weights included. A kill at
+any instant leaves either the previous complete checkpoint or the new one, never a torn one,
+because the rename is atomic and a directory is only renamed once everything in it is on disk.
 
 ``trainer_state.pt`` holds only tensors and plain Python values (the NumPy RNG state is stored as
 a list of ints, not an array), so it is read with ``torch.load(weights_only=True)``: a checkpoint
@@ -23,6 +24,7 @@ import re
 import shutil
 import signal
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any
@@ -63,13 +65,28 @@ def _fsync_tree(root: Path) -> None:
 
 
 def save_checkpoint(output_dir: Path, step: int, model: Any, tokenizer: Any, state: dict[str, Any], keep: int) -> Path:
-    """Write ``checkpoint-<step>`` atomically and keep only the newest ``keep`` (0 keeps all)."""
+    """Write ``checkpoint-<step>`` with ``model/`` beside the trainer state, atomically; keep the newest ``keep`` (0 keeps all)."""
+    def write_model(tmp: Path) -> None:
+        model.save_pretrained(tmp / "model")
+        tokenizer.save_pretrained(tmp / "model")
+
+    return write_checkpoint(output_dir, step, state, keep, write_files=write_model)
+
+
+def write_checkpoint(output_dir: Path, step: int, state: dict[str, Any], keep: int,
+                     write_files: Callable[[Path], None] | None = None) -> Path:
+    """Write ``checkpoint-<step>`` atomically and keep only the newest ``keep`` (0 keeps all).
+
+    It holds whatever ``write_files`` puts in the temporary directory it is given, and
+    ``trainer_state.pt``: ``state`` (tensors and plain values only, so that it loads with
+    ``weights_only=True``) plus every global RNG state.
+    """
     final = output_dir / f"checkpoint-{step}"
     tmp = output_dir / f".checkpoint-{step}.tmp"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    model.save_pretrained(tmp / "model")
-    tokenizer.save_pretrained(tmp / "model")
+    if write_files is not None:
+        write_files(tmp)
     torch.save({**state, "rng": rng_state()}, tmp / "trainer_state.pt")
     _fsync_tree(tmp)
     if final.exists():
@@ -111,7 +128,9 @@ class StopSignals:
 
     SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
-    def __init__(self) -> None:
+    def __init__(self, unit: str = "step") -> None:
+        """``unit`` names the loop's boundary in the message printed when a signal arrives (LM steps, classic updates)."""
+        self.unit = unit
         self.requested: int | None = None
         self._previous: dict[int, Any] = {}
 
@@ -129,7 +148,7 @@ class StopSignals:
         self.requested = signum
         self._restore()
         # os.write, not print: the handler may run in the middle of a print to the same stream.
-        os.write(2, f"\n{signal.Signals(signum).name} received: saving a checkpoint when this step ends "
+        os.write(2, f"\n{signal.Signals(signum).name} received: saving a checkpoint when this {self.unit} ends "
                     "(send it again to stop at once, without one)\n".encode())
 
     def _restore(self) -> None:

@@ -29,8 +29,9 @@ class TrainingInterrupted(Exception):
     by that signal, 128 + its number (130 for SIGINT, 143 for SIGTERM).
     """
 
-    def __init__(self, signum: int, step: int, checkpoint: Path):
+    def __init__(self, signum: int, step: int, checkpoint: Path, unit: str = "step"):
+        """``unit`` is what the run counts ``step`` in: LM mode's steps, classic-control mode's updates."""
         self.signum = signum
         self.exit_status = 128 + signum
-        super().__init__(f"stopped by {signal.Signals(signum).name} after step {step}; checkpoint saved to {checkpoint}, "
+        super().__init__(f"stopped by {signal.Signals(signum).name} after {unit} {step}; checkpoint saved to {checkpoint}, "
                          "continue with --resume")

@@ -44,10 +44,10 @@ class JsonlWriter:
         with self.path.open("a") as f:
             f.write(json.dumps(_clean(row)) + "\n")
 
-    def truncate_after(self, step: int) -> None:
-        """Drop rows logged after ``step``: on resume they are produced again."""
+    def truncate_after(self, step: int, key: str = "step") -> None:
+        """Drop rows logged after ``step`` (each row's count is under ``key``): on resume they are produced again."""
         if self.path.is_file():
-            rows = [r for r in read_jsonl(self.path) if r.get("step", 0) <= step]
+            rows = [r for r in read_jsonl(self.path) if r.get(key, 0) <= step]
             self.path.write_text("".join(json.dumps(r) + "\n" for r in rows))
 
 

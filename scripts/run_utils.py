@@ -1,4 +1,4 @@
-"""What the measurement scripts share: run `grpo-lm train` in a subprocess and read its outputs."""
+"""What the measurement scripts share: run `grpo-lm train` or `grpo-lm classic` in a subprocess and read its outputs."""
 
 from __future__ import annotations
 
@@ -18,6 +18,18 @@ def train_run(flags: list[str], run_dir: Path, *, reuse: bool = False) -> tuple[
     summary = json.loads((run_dir / "summary.json").read_text())
     rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
     return summary, rows
+
+
+def classic_run(flags: list[str], run_dir: Path, *, curve_points: int = 100) -> dict[str, Any]:
+    """`grpo-lm classic FLAGS` into RUN_DIR (reused when its summary exists); its summary plus a downsampled return curve."""
+    if not (run_dir / "summary.json").is_file():
+        cmd = [sys.executable, "-m", "grpo_lm.cli", "classic", *flags, "--output_dir", str(run_dir), "--overwrite", "--progress", "false"]
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    summary = json.loads((run_dir / "summary.json").read_text())
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    stride = max(1, len(rows) // curve_points)
+    curve = [(r["env_steps"], r["return_mean_20"]) for r in rows[::stride] if r.get("return_mean_20") is not None]
+    return {**summary, "curve": curve}
 
 
 def save_results(out: Path, table_lines: list[str], payload: dict[str, Any]) -> str:

@@ -10,6 +10,7 @@ two modes read alike. Where it is PPO's, the name is CleanRL's (``num_envs``, ``
 from __future__ import annotations
 
 import difflib
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -64,6 +65,8 @@ class ClassicConfig:
 
     hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
     """Widths of the tanh MLP hidden layers of the policy (and the critic)."""
+    init_log_std: float | None = None
+    """Initial log std of the Gaussian policy (Box action spaces only); default 0, i.e. std 1."""
     normalize_observation: bool = False
     """Keep a running mean/std of observations per environment and feed the policy standardised, clipped ones (CleanRL does this for continuous control)."""
     learning_rate: float = 7e-4
@@ -80,11 +83,19 @@ class ClassicConfig:
     """Weight of the entropy bonus."""
     max_grad_norm: float = 0.5
     """Clip the global gradient norm to this value; 0 turns clipping off."""
+    max_nonfinite_steps: int = 3
+    """Updates in a row with a NaN or inf loss or gradient before the run stops (its last checkpoint intact). Each optimizer step that has one is skipped, leaving the parameters unchanged, and counted in the nonfinite_skipped metric."""
 
     return_threshold: float | None = None
     """summary.json's env_steps_to_threshold is the first env step at which the mean of the last 20 episode returns reaches this; default the env's reward_threshold (475 for CartPole-v1)."""
     output_dir: str | None = None
-    """Where metrics.jsonl, summary.json and learning_curve.png go; default runs/classic-<env>-<algo>-<date>-<time>."""
+    """Where metrics.jsonl, summary.json, learning_curve.png, final_policy.pt and the checkpoints go; default runs/classic-<env>-<algo>-<date>-<time>."""
+    save_steps: int = 50
+    """Save a checkpoint every N updates, for --resume; 0 saves none (the final policy is always written)."""
+    save_total_limit: int = 2
+    """Checkpoints kept; older ones are deleted (0 keeps all)."""
+    resume: bool = False
+    """Continue the run in output_dir from its last checkpoint."""
     overwrite: bool = False
     """Replace a run already in output_dir."""
     torch_threads: int = 1
@@ -93,7 +104,8 @@ class ClassicConfig:
     """Show a progress bar on stderr."""
 
     def __post_init__(self) -> None:
-        for name in ("total_timesteps", "num_groups", "num_envs", "num_steps", "num_iterations", "num_minibatches", "torch_threads"):
+        for name in ("total_timesteps", "num_groups", "num_envs", "num_steps", "num_iterations", "num_minibatches", "torch_threads",
+                     "max_nonfinite_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
         if self.num_generations < 2:
@@ -106,7 +118,7 @@ class ClassicConfig:
             raise ConfigError(f"learning_rate: must be > 0, got {self.learning_rate}")
         if self.epsilon <= 0:
             raise ConfigError(f"epsilon: must be > 0, got {self.epsilon}")
-        for name in ("ent_coef", "vf_coef", "max_grad_norm"):
+        for name in ("ent_coef", "vf_coef", "max_grad_norm", "save_steps", "save_total_limit"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if not self.hidden_sizes or min(self.hidden_sizes) < 1:
@@ -117,6 +129,10 @@ class ClassicConfig:
             raise ConfigError(f"baseline_ema_decay: must be in (0, 1), got {self.baseline_ema_decay}")
         if self.algo == "hybrid_grpo" and self.baseline != "group_mean":
             raise ConfigError("baseline: hybrid_grpo's group signal is the group-standardised return; leave baseline at group_mean")
+        if self.init_log_std is not None and not math.isfinite(self.init_log_std):
+            raise ConfigError(f"init_log_std: must be a finite number, e.g. -0.5, got {self.init_log_std}")
+        if self.resume and self.overwrite:
+            raise ConfigError("resume and overwrite: choose one")
         check_env_id(self.env_id)
         assert self.algo in ALGOS and self.scale_rewards in SCALES and self.baseline in BASELINES
 

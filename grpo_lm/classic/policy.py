@@ -35,7 +35,9 @@ def mlp(sizes: list[int], out_gain: float) -> nn.Sequential:
 class Policy(nn.Module):
     """pi(a | s) for a Discrete (``n_actions``) or Box (``action_dim``) action space."""
 
-    def __init__(self, obs_dim: int, hidden_sizes: list[int], *, n_actions: int | None = None, action_dim: int | None = None):
+    def __init__(self, obs_dim: int, hidden_sizes: list[int], *, n_actions: int | None = None, action_dim: int | None = None,
+                 init_log_std: float = 0.0):
+        """``init_log_std`` is the Gaussian's starting log std (Box only; a Categorical has none)."""
         super().__init__()
         if (n_actions is None) == (action_dim is None):
             raise ValueError("give exactly one of n_actions (Discrete) or action_dim (Box)")
@@ -43,7 +45,7 @@ class Policy(nn.Module):
         out = n_actions if n_actions is not None else action_dim
         self.net = mlp([obs_dim, *hidden_sizes, int(out)], out_gain=0.01)
         if not self.discrete:
-            self.log_std = nn.Parameter(torch.zeros(int(out)))
+            self.log_std = nn.Parameter(torch.full((int(out),), float(init_log_std)))
 
     def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Draw actions for ``obs`` [B, obs_dim]: (actions [B] long or [B, action_dim], log-probs [B])."""
@@ -83,11 +85,11 @@ class Critic(nn.Module):
         return self.net(obs).squeeze(-1)  # [B]
 
 
-def policy_for(observation_space: object, action_space: object, hidden_sizes: list[int]) -> Policy:
-    """Build the policy matching gymnasium spaces (Box observations; Discrete or Box actions)."""
+def policy_for(observation_space: object, action_space: object, hidden_sizes: list[int], init_log_std: float = 0.0) -> Policy:
+    """Build the policy matching gymnasium spaces (Box observations; Discrete or Box actions, the latter starting at ``init_log_std``)."""
     import gymnasium as gym
 
     obs_dim = int(np.prod(observation_space.shape))  # type: ignore[attr-defined]
     if isinstance(action_space, gym.spaces.Discrete):
         return Policy(obs_dim, hidden_sizes, n_actions=int(action_space.n))
-    return Policy(obs_dim, hidden_sizes, action_dim=int(np.prod(action_space.shape)))  # type: ignore[attr-defined]
+    return Policy(obs_dim, hidden_sizes, action_dim=int(np.prod(action_space.shape)), init_log_std=init_log_std)  # type: ignore[attr-defined]

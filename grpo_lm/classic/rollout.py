@@ -15,11 +15,22 @@ is counted is one that trains.
 * :class:`StepCollector` is PPO's rollout: E environments stepped ``num_steps`` times, an episode
   that ends being reset at once (gymnasium's same-step autoreset), with the final observation kept
   so a truncated episode can be bootstrapped.
+
+Both can be checkpointed as tensors and plain values (``state_dict``), so that ``--resume``
+continues exactly. For the episode collector that is little: its environments are reset from
+seeds at every update, so only the seed stream and the observation-normalisation statistics carry
+over. PPO's environments are mid-episode between updates, and a gymnasium environment has no
+portable state to save, so the step collector keeps, per environment, how its current episode
+began (the reset seed, or the state of the environment's RNG that a seedless reset drew from) and
+the actions taken since. Resume replays them: a gymnasium environment is a function of its seeded
+RNG and the actions it is given, so the replay lands on the state the run was in, which is checked
+against the saved observation.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -54,6 +65,33 @@ def make_env(env_id: str, *, normalize_observation: bool = False) -> object:
 
 def _to_env_action(action: np.ndarray, discrete: bool) -> int | np.ndarray:
     return int(action) if discrete else action.astype(np.float32)
+
+
+def _obs_normalizer(env: Any) -> Any:
+    """The environment's ``NormalizeObservation`` wrapper, or None."""
+    import gymnasium as gym
+
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, gym.wrappers.NormalizeObservation):
+            return env
+        env = env.env
+    return None
+
+
+def obs_stats(env: Any) -> dict[str, Any] | None:
+    """The running observation mean, variance and count of ``env`` (None without normalisation), as tensors."""
+    norm = _obs_normalizer(env)
+    if norm is None:
+        return None
+    rms = norm.obs_rms
+    return {"mean": torch.from_numpy(np.array(rms.mean)), "var": torch.from_numpy(np.array(rms.var)), "count": float(rms.count)}
+
+
+def set_obs_stats(env: Any, stats: dict[str, Any] | None) -> None:
+    """Put back what :func:`obs_stats` returned."""
+    norm = _obs_normalizer(env)
+    if norm is not None and stats is not None:
+        norm.obs_rms.mean, norm.obs_rms.var, norm.obs_rms.count = stats["mean"].numpy().copy(), stats["var"].numpy().copy(), stats["count"]
 
 
 @dataclass
@@ -102,6 +140,17 @@ class EpisodeCollector:
             group_seeds = self.seed_rng.integers(0, 2**31 - 1, size=self.num_groups)
             return [int(s) for s in np.repeat(group_seeds, self.group_size)]
         return [int(s) for s in self.seed_rng.integers(0, 2**31 - 1, size=len(self.envs))]
+
+    def state_dict(self) -> dict[str, Any]:
+        """What carries over from one update to the next: the reset-seed stream and the observation statistics."""
+        return {"seed_rng": self.seed_rng.bit_generator.state, "obs_stats": [obs_stats(env) for env in self.envs]}
+
+    def load_state_dict(self, state: dict[str, Any]) -> list[int]:
+        """Restore :meth:`state_dict`; returns the environments that could not be restored exactly (none, here)."""
+        self.seed_rng.bit_generator.state = state["seed_rng"]
+        for env, stats in zip(self.envs, state["obs_stats"]):
+            set_obs_stats(env, stats)
+        return []
 
     def collect(self, policy: Policy, generator: torch.Generator | None = None) -> EpisodeBatch:
         n = len(self.envs)
@@ -168,6 +217,10 @@ class StepCollector:
         self.obs = np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(self.envs)]).astype(np.float32)
         self.running_return = np.zeros(num_envs)
         self.running_length = np.zeros(num_envs, dtype=int)
+        # For resume, per environment: how its current episode began (a reset seed, or the state of
+        # its RNG just before a seedless reset) and the actions it has been given since.
+        self.episode_start: list[int | dict[str, Any]] = [seed + i for i in range(num_envs)]
+        self.episode_actions: list[list[int | np.ndarray]] = [[] for _ in range(num_envs)]
 
     def collect(self, policy: Policy, num_steps: int, generator: torch.Generator | None = None) -> Rollout:
         n = len(self.envs)
@@ -183,7 +236,9 @@ class StepCollector:
             actions_list.append(actions)
             logp_list.append(logps)
             for i, env in enumerate(self.envs):
-                next_obs, reward, term, trunc, _ = env.step(_to_env_action(actions_np[i], policy.discrete))
+                action = _to_env_action(actions_np[i], policy.discrete)
+                next_obs, reward, term, trunc, _ = env.step(action)
+                self.episode_actions[i].append(action)
                 rewards[t, i], next_buf[t, i] = reward, next_obs
                 self.running_return[i] += reward
                 self.running_length[i] += 1
@@ -191,6 +246,7 @@ class StepCollector:
                     term_buf[t, i], end_buf[t, i] = float(term), 1.0
                     finished.append((float(self.running_return[i]), int(self.running_length[i]), t * n + i + 1))
                     self.running_return[i], self.running_length[i] = 0.0, 0
+                    self.episode_start[i], self.episode_actions[i] = env.unwrapped.np_random.bit_generator.state, []
                     next_obs, _ = env.reset()
                 self.obs[i] = next_obs
         return Rollout(
@@ -198,6 +254,50 @@ class StepCollector:
             rewards=torch.from_numpy(rewards), next_obs=torch.from_numpy(next_buf),
             terminated=torch.from_numpy(term_buf), episode_end=torch.from_numpy(end_buf), finished=finished,
         )
+
+    def state_dict(self) -> dict[str, Any]:
+        """The rollout's position: observations, running episode returns, and what replays each environment's episode."""
+        return {"obs": torch.from_numpy(self.obs.copy()), "running_return": torch.from_numpy(self.running_return.copy()),
+                "running_length": torch.from_numpy(self.running_length.copy()), "episode_start": list(self.episode_start),
+                "episode_actions": [torch.from_numpy(np.array(actions)) for actions in self.episode_actions],
+                "obs_stats": [obs_stats(env) for env in self.envs]}
+
+    def load_state_dict(self, state: dict[str, Any]) -> list[int]:
+        """Replay each environment's current episode to the saved state; returns those the replay did not reproduce.
+
+        During the replay the observation statistics are frozen at their saved values, so the
+        replay's last observation must equal the saved one bit for bit. An environment that does
+        not (its dynamics draw on something other than its own seeded RNG) goes on from where the
+        replay left it, and the caller says so.
+        """
+        import gymnasium as gym
+
+        discrete = isinstance(self.action_space, gym.spaces.Discrete)
+        self.running_return, self.running_length = state["running_return"].numpy().copy(), state["running_length"].numpy().copy()
+        mismatched = []
+        for i, env in enumerate(self.envs):
+            start, actions, stats = state["episode_start"][i], state["episode_actions"][i], state["obs_stats"][i]
+            set_obs_stats(env, stats)
+            norm = _obs_normalizer(env)
+            if norm is not None:
+                norm.update_running_mean = False
+            if isinstance(start, int):
+                obs, _ = env.reset(seed=start)
+            else:
+                env.unwrapped.np_random.bit_generator.state = start
+                obs, _ = env.reset()
+            self.episode_actions[i] = [_to_env_action(a, discrete) for a in actions.numpy()]
+            for action in self.episode_actions[i]:
+                obs, *_ = env.step(action)
+            if norm is not None:
+                norm.update_running_mean = True
+            self.episode_start[i] = start
+            if np.array_equal(obs, state["obs"][i].numpy()):
+                self.obs[i] = state["obs"][i].numpy()
+            else:
+                self.obs[i] = obs
+                mismatched.append(i)
+        return mismatched
 
     def close(self) -> None:
         for env in self.envs:

@@ -18,6 +18,12 @@ What differs per algorithm is only where the advantage comes from:
 * ``hybrid_grpo``: GRPO's episodes and group signal plus PPO's critic (see
   :func:`grpo_lm.classic.returns.hybrid_advantages`).
 
+Reliability is LM mode's: a checkpoint every ``save_steps`` updates (written atomically, loaded
+with ``weights_only=True``) holds everything the next update depends on, so ``--resume`` after a
+kill continues exactly; SIGINT and SIGTERM save one at the end of the update in progress, then
+stop; an optimizer step with a NaN or inf loss or gradient is skipped, and ``max_nonfinite_steps``
+updates in a row with one stop the run with its checkpoints intact.
+
 Departure from the classic-control study's code (Oliveira et al., arXiv 2511.03527), on purpose:
 its episode mode weights each step by the discounted reward-to-go from that step minus the
 baseline; here, as in the project's overview and in LM mode, the whole episode's discounted
@@ -27,6 +33,7 @@ return is the one number that is normalised within the group, constant over the 
 from __future__ import annotations
 
 import math
+import shutil
 import time
 from collections import deque
 from datetime import datetime
@@ -36,16 +43,20 @@ from typing import Any
 import torch
 
 from grpo_lm.advantages import EMABaseline, group_advantages, group_stats
+from grpo_lm.checkpoints import StopSignals, list_checkpoints, load_trainer_state, set_rng_state, write_checkpoint
 from grpo_lm.classic.config import ClassicConfig
 from grpo_lm.classic.policy import Critic, policy_for
 from grpo_lm.classic.returns import discounted_return, gae, hybrid_advantages
 from grpo_lm.classic.rollout import EpisodeBatch, EpisodeCollector, StepCollector
-from grpo_lm.errors import ConfigError
+from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
 from grpo_lm.losses import policy_loss
 from grpo_lm.outputs import JsonlWriter, moving_average, read_jsonl, write_json
 
 RUN_FILES = ("metrics.jsonl", "summary.json", "learning_curve.png", "config.json")
 RETURN_WINDOW = 20
+# Options that shape the networks, the environments or the batches: a checkpoint only fits a run
+# that has the same ones, so --resume with another value is refused rather than half-loaded.
+RESUME_FIELDS = ("env_id", "algo", "hidden_sizes", "num_generations", "num_groups", "group_by", "num_envs", "normalize_observation")
 
 
 class ReturnTracker:
@@ -68,12 +79,25 @@ class ReturnTracker:
     def recent_mean(self) -> float:
         return sum(self.recent) / len(self.recent) if self.recent else float("nan")
 
+    def state_dict(self) -> dict[str, Any]:
+        """Every finished episode so far (the learning curve and the summary are drawn from all of them)."""
+        return {"history": list(self.history), "steps_to_threshold": self.steps_to_threshold}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`; the window of recent returns is the tail of the history."""
+        self.history = [(int(s), float(r), int(n)) for s, r, n in state["history"]]
+        self.recent = deque((r for _, r, _ in self.history[-self.window:]), maxlen=self.window)
+        self.steps_to_threshold = state["steps_to_threshold"]
+
 
 class ClassicTrainer:
     """Train ``cfg.algo`` on ``cfg.env_id``; :meth:`train` writes metrics, summary and plot to ``output_dir``."""
 
     def __init__(self, cfg: ClassicConfig, log: Any = print):
         self.cfg, self.log = cfg, log
+        # Everything that can be refused is refused before the output directory is touched, so an
+        # error never leaves a half-made run, nor deletes the run that --overwrite would replace.
+        self.output_dir = self._check_output_dir()
         torch.set_num_threads(cfg.torch_threads)
         torch.manual_seed(cfg.seed)
         self.generator = torch.Generator().manual_seed(cfg.seed)  # actions, minibatch order, gaussian baseline
@@ -83,7 +107,9 @@ class ClassicTrainer:
         else:
             self.collector = EpisodeCollector(cfg.env_id, group_size=cfg.num_generations, num_groups=cfg.num_groups,
                                               group_by=cfg.group_by, seed=cfg.seed, normalize_observation=cfg.normalize_observation)
-        self.policy = policy_for(self.collector.observation_space, self.collector.action_space, cfg.hidden_sizes)
+        self._check_action_options()
+        self.policy = policy_for(self.collector.observation_space, self.collector.action_space, cfg.hidden_sizes,
+                                 init_log_std=cfg.init_log_std if cfg.init_log_std is not None else 0.0)
         obs_dim = int(math.prod(self.collector.observation_space.shape))  # type: ignore[attr-defined]
         self.critic = Critic(obs_dim, cfg.hidden_sizes) if cfg.algo != "grpo" else None
         params = list(self.policy.parameters()) + (list(self.critic.parameters()) if self.critic else [])
@@ -93,7 +119,11 @@ class ClassicTrainer:
         self.threshold = cfg.return_threshold if cfg.return_threshold is not None else self._env_threshold()
         self.tracker = ReturnTracker(self.threshold)
         self.env_steps = 0
-        self.output_dir = self._prepare_output_dir()
+        self.update = 0
+        self.nonfinite_streak = 0  # updates in a row with a skipped optimizer step
+        self.wall_seconds = 0.0  # training time before this process, on resume
+        self.resume_from = list_checkpoints(self.output_dir)[-1] if cfg.resume else None
+        self._prepare_output_dir()
         self.metrics = JsonlWriter(self.output_dir / "metrics.jsonl")
 
     def _env_threshold(self) -> float | None:
@@ -101,18 +131,79 @@ class ClassicTrainer:
 
         return gym.spec(self.cfg.env_id).reward_threshold
 
-    def _prepare_output_dir(self) -> Path:
+    def _check_action_options(self) -> None:
+        """Refuse an option the environment's action space has no use for (known only once the env is made)."""
+        import gymnasium as gym
+
+        if self.cfg.init_log_std is not None and isinstance(self.collector.action_space, gym.spaces.Discrete):
+            raise ConfigError(f"init_log_std: '{self.cfg.env_id}' has a {self.collector.action_space} action space, and init_log_std "
+                              "only sets the Gaussian policy of Box action spaces; drop it")
+
+    def _check_output_dir(self) -> Path:
+        """The output directory, refused (untouched) if it holds a run and neither --resume nor --overwrite is given."""
         cfg = self.cfg
         if cfg.output_dir is None:
             cfg.output_dir = str(Path("runs") / f"classic-{cfg.env_id}-{cfg.algo}-{datetime.now():%Y%m%d-%H%M%S}")
         out = Path(cfg.output_dir)
-        if out.is_dir() and any((out / f).exists() for f in RUN_FILES):
-            if not cfg.overwrite:
-                raise ConfigError(f"output_dir: '{out}' already holds a run; pass --overwrite to replace it")
-            for f in RUN_FILES:
-                (out / f).unlink(missing_ok=True)
-        out.mkdir(parents=True, exist_ok=True)
+        if cfg.resume and not list_checkpoints(out):
+            raise ConfigError(f"resume: '{out}' has no checkpoint to resume from; drop --resume to start a new run")
+        if not cfg.resume and not cfg.overwrite and self._holds_run(out):
+            raise ConfigError(f"output_dir: '{out}' already holds a run; pass --resume to continue it or --overwrite to replace it")
         return out
+
+    @staticmethod
+    def _holds_run(out: Path) -> bool:
+        """Whether ``out`` has any of a run's files or a checkpoint: either is work someone may want back."""
+        return out.is_dir() and (any((out / f).exists() for f in RUN_FILES) or bool(list_checkpoints(out)))
+
+    def _prepare_output_dir(self) -> None:
+        """Create the output directory; with --overwrite, first delete the run's own files (and nothing else)."""
+        out = self.output_dir
+        if self.cfg.overwrite and out.is_dir():
+            for item in out.iterdir():
+                if item.name in (*RUN_FILES, "final_policy.pt") or item.name.startswith(("checkpoint-", ".checkpoint-")):
+                    shutil.rmtree(item) if item.is_dir() else item.unlink()
+        out.mkdir(parents=True, exist_ok=True)
+
+    def _checkpoint(self) -> Path:
+        """Save everything the next update depends on, so a resumed run goes on as this one would have."""
+        cfg = self.cfg
+        state = {"update": self.update, "env_steps": self.env_steps, "wall_seconds": self.wall_seconds,
+                 "run": {name: getattr(cfg, name) for name in RESUME_FIELDS},
+                 "policy": self.policy.state_dict(), "critic": self.critic.state_dict() if self.critic else None,
+                 "optimizer": self.optimizer.state_dict(), "generator": self.generator.get_state(),
+                 "collector": self.collector.state_dict(), "tracker": self.tracker.state_dict(), "ema": self.ema.state_dict(),
+                 "nonfinite_streak": self.nonfinite_streak}
+        return write_checkpoint(self.output_dir, self.update, state, keep=cfg.save_total_limit)
+
+    def _restore(self) -> None:
+        """Load the last checkpoint into this trainer, then drop the metrics rows logged after it."""
+        assert self.resume_from is not None
+        cfg = self.cfg
+        state = load_trainer_state(self.resume_from)
+        if "run" not in state:
+            raise ConfigError(f"resume: '{self.resume_from}' is not a classic-control checkpoint; resume it with the command that wrote it")
+        for name, saved in state["run"].items():
+            if getattr(cfg, name) != saved:
+                raise ConfigError(f"{name}: {self.resume_from} was saved by a run with {name} {saved!r}, not {getattr(cfg, name)!r}; "
+                                  "resume with the options the run started with, or use --overwrite to start again")
+        self.policy.load_state_dict(state["policy"])
+        if self.critic is not None:
+            self.critic.load_state_dict(state["critic"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"])
+        mismatched = self.collector.load_state_dict(state["collector"])
+        self.tracker.load_state_dict(state["tracker"])
+        self.ema.load_state_dict(state["ema"])
+        self.update, self.env_steps, self.wall_seconds = state["update"], state["env_steps"], state["wall_seconds"]
+        self.nonfinite_streak = state["nonfinite_streak"]
+        set_rng_state(state["rng"])
+        self.metrics.truncate_after(self.update, key="update")
+        self.log(f"Resumed from {self.resume_from} at update {self.update} ({self.env_steps} env steps).")
+        if mismatched:
+            self.log(f"resume: environments {mismatched} of {cfg.env_id} did not replay to their saved state (their dynamics use "
+                     "randomness other than their seeded RNG), so they go on from the replayed one and the run will differ "
+                     "from an uninterrupted one")
 
     # ----------------------------------------------------------------- advantages, per algorithm
 
@@ -151,12 +242,18 @@ class ClassicTrainer:
 
     def optimize(self, obs: torch.Tensor, actions: torch.Tensor, old_logp: torch.Tensor, advantages: torch.Tensor,
                  value_targets: torch.Tensor | None = None, old_values: torch.Tensor | None = None, norm_adv: bool = False) -> dict[str, float]:
-        """``num_iterations`` epochs of minibatch updates on S steps (all tensors' first dim is S)."""
+        """``num_iterations`` epochs of minibatch updates on S steps (all tensors' first dim is S).
+
+        An optimizer step whose loss or gradient norm is NaN or inf is skipped, as LM mode does: one
+        bad minibatch must not write NaN into every parameter (nor into Adam's moments).
+        ``nonfinite_skipped`` counts the skipped steps, and ``nonfinite_streak`` the updates in a row
+        that had one.
+        """
         cfg = self.cfg
         n = obs.shape[0]
         mb_size = math.ceil(n / cfg.num_minibatches)
         totals: dict[str, float] = {}
-        count = 0
+        count = skipped = 0
         for _ in range(cfg.num_iterations):
             for idx in torch.randperm(n, generator=self.generator).split(mb_size):
                 logp, entropy = self.policy.evaluate(obs[idx], actions[idx])
@@ -181,7 +278,11 @@ class ClassicTrainer:
                 loss.backward()
                 max_norm = cfg.max_grad_norm if cfg.max_grad_norm > 0 else float("inf")
                 grad_norm = float(torch.nn.utils.clip_grad_norm_(self.params, max_norm))
-                self.optimizer.step()
+                if bool(torch.isfinite(loss.detach())) and math.isfinite(grad_norm):
+                    self.optimizer.step()
+                else:
+                    skipped += 1
+                    self.optimizer.zero_grad(set_to_none=True)
                 for key, value in (("policy_loss", float(out.loss.detach())), ("value_loss", value_loss), ("entropy", float(entropy.mean().detach())),
                                    ("approx_kl", out.approx_kl), ("clip_fraction", out.clip_region), ("grad_norm", grad_norm)):
                     totals[key] = totals.get(key, 0.0) + value
@@ -189,7 +290,8 @@ class ClassicTrainer:
         stats = {k: v / count for k, v in totals.items()}
         if self.critic is None:
             stats.pop("value_loss")
-        return stats
+        self.nonfinite_streak = self.nonfinite_streak + 1 if skipped else 0
+        return {**stats, "nonfinite_skipped": skipped}
 
     # ----------------------------------------------------------------- one update per algorithm
 
@@ -232,37 +334,56 @@ class ClassicTrainer:
         from tqdm.auto import tqdm
 
         cfg = self.cfg
+        if self.resume_from is not None:
+            self._restore()
         write_json(self.output_dir / "config.json", vars(cfg))
-        bar = tqdm(total=cfg.total_timesteps, unit="step", disable=not cfg.progress, dynamic_ncols=True)
-        start = time.perf_counter()
-        update = 0
-        while self.env_steps < cfg.total_timesteps:
-            if cfg.anneal_lr:
-                self.optimizer.param_groups[0]["lr"] = cfg.learning_rate * (1.0 - self.env_steps / cfg.total_timesteps)
-            t0 = time.perf_counter()
-            seen = len(self.tracker.history)
-            stats, steps = self.update_ppo() if cfg.algo == "ppo" else self.update_episodes()
-            update += 1
-            self.env_steps += steps
-            finished = self.tracker.history[seen:]
-            elapsed = time.perf_counter() - start
-            row = {
-                "update": update,
-                "env_steps": self.env_steps,
-                "episodic_return": sum(r for _, r, _ in finished) / len(finished) if finished else None,
-                "episode_length": sum(n for _, _, n in finished) / len(finished) if finished else None,
-                "episodes": len(finished),
-                "return_mean_20": self.tracker.recent_mean,
-                **stats,
-                "learning_rate": self.optimizer.param_groups[0]["lr"],
-                "sps": steps / (time.perf_counter() - t0),
-                "wall_seconds": elapsed,
-            }
-            self.metrics.write(row)
-            bar.update(steps)
-            bar.set_postfix(ret20=f"{self.tracker.recent_mean:.1f}", refresh=False)
-        bar.close()
-        self.collector.close()
+        bar = tqdm(total=cfg.total_timesteps, initial=min(self.env_steps, cfg.total_timesteps), unit="step", disable=not cfg.progress,
+                   dynamic_ncols=True)
+        start = time.perf_counter() - self.wall_seconds
+        try:
+            with StopSignals(unit="update") as stop:
+                while self.env_steps < cfg.total_timesteps:
+                    if cfg.anneal_lr:
+                        self.optimizer.param_groups[0]["lr"] = cfg.learning_rate * (1.0 - self.env_steps / cfg.total_timesteps)
+                    t0 = time.perf_counter()
+                    seen = len(self.tracker.history)
+                    stats, steps = self.update_ppo() if cfg.algo == "ppo" else self.update_episodes()
+                    self.update += 1
+                    self.env_steps += steps
+                    finished = self.tracker.history[seen:]
+                    elapsed = time.perf_counter() - start
+                    row = {
+                        "update": self.update,
+                        "env_steps": self.env_steps,
+                        "episodic_return": sum(r for _, r, _ in finished) / len(finished) if finished else None,
+                        "episode_length": sum(n for _, _, n in finished) / len(finished) if finished else None,
+                        "episodes": len(finished),
+                        "return_mean_20": self.tracker.recent_mean,
+                        **stats,
+                        "learning_rate": self.optimizer.param_groups[0]["lr"],
+                        "sps": steps / (time.perf_counter() - t0),
+                        "wall_seconds": elapsed,
+                    }
+                    self.metrics.write(row)
+                    if self.nonfinite_streak >= cfg.max_nonfinite_steps:
+                        # No checkpoint of this state: the last one written is the one to go back to.
+                        kept = list_checkpoints(self.output_dir)
+                        where = f"{kept[-1]} is intact" if kept else "no checkpoint had been written yet"
+                        raise NonFiniteLossError(
+                            f"max_nonfinite_steps: {self.nonfinite_streak} updates in a row (through update {self.update}) had an optimizer step "
+                            f"with a NaN or inf loss or gradient, each skipped, so the run stopped; {where}. Lower learning_rate, check the "
+                            "environment's observations and rewards for NaN/inf, or raise max_nonfinite_steps")
+                    bar.update(steps)
+                    bar.set_postfix(ret20=f"{self.tracker.recent_mean:.1f}", refresh=False)
+                    self.wall_seconds = time.perf_counter() - start
+                    signum = stop.requested  # read once: a signal arriving during the save below waits for the next update
+                    if signum is not None or (cfg.save_steps and self.update % cfg.save_steps == 0 and self.env_steps < cfg.total_timesteps):
+                        checkpoint = self._checkpoint()
+                        if signum is not None:
+                            raise TrainingInterrupted(signum, self.update, checkpoint, unit="update")
+        finally:
+            bar.close()  # so an error message starts on a line of its own
+            self.collector.close()
         return self._finish(time.perf_counter() - start)
 
     def _finish(self, wall_seconds: float) -> dict[str, Any]:
