@@ -168,6 +168,8 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """Optimizer updates in a row with a NaN or inf loss or gradient before the run stops (its last checkpoint intact). Each such update is skipped, leaving the parameters unchanged, and counted in the nonfinite_skipped metric."""
     max_steps: int = 800
     """Generation steps to train for."""
+    max_completions: int = 0
+    """Also stop after the step in which this many completions have been sampled, dropped ones included; 0 = no limit. With dynamic_sampling it puts arms on the same budget of completions."""
     output_dir: str | None = None
     """Where the run writes metrics, plots, checkpoints and the final model; default runs/<task>-<date>-<time>."""
     eval_steps: int = 100
@@ -194,7 +196,7 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
         for name in ("num_generations", "prompts_per_step", "num_iterations", "max_steps", "max_nonfinite_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
-        for name in ("eval_steps", "save_steps", "log_completions_steps", "warmup_steps", "micro_batch_size",
+        for name in ("max_completions", "eval_steps", "save_steps", "log_completions_steps", "warmup_steps", "micro_batch_size",
                      "save_total_limit", "num_completions_to_log"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")

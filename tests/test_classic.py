@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ import grpo_lm.advantages
 import grpo_lm.classic.trainer as classic_trainer
 import grpo_lm.lm.trainer as lm_trainer
 import grpo_lm.losses
+from grpo_lm.argparsing import parse_args
 from grpo_lm.classic.config import ClassicConfig
 from grpo_lm.classic.policy import Policy
 from grpo_lm.classic.returns import discounted_return, gae, hybrid_advantages
@@ -274,3 +276,17 @@ def test_an_existing_run_is_refused_and_left_untouched(tmp_path):
     with pytest.raises(ConfigError, match="already holds a run"):
         ClassicTrainer(ClassicConfig(output_dir=str(out), progress=False))
     assert (out / "summary.json").read_text() == "{}"
+
+
+PRESETS = Path(__file__).parent.parent / "configs" / "classic"
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS.glob("*.yaml")), ids=lambda p: p.name)
+def test_every_classic_preset_parses(preset):
+    cfg = parse_args(ClassicConfig, ["--config", str(preset)], "grpo-lm classic", "")
+    assert cfg.env_id in preset.read_text()
+
+
+def test_the_cartpole_preset_file_is_the_commands_defaults():
+    preset = parse_args(ClassicConfig, ["--config", str(PRESETS / "cartpole.yaml")], "grpo-lm classic", "")
+    assert preset == ClassicConfig()

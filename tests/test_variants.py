@@ -138,6 +138,17 @@ def test_dynamic_sampling_never_trains_on_a_zero_std_group(tiny_model_dir, seven
     assert any(r["frac_reward_zero_std"] > 0 for r in plain)
 
 
+def test_max_completions_stops_every_arm_at_the_same_budget(tiny_model_dir, sevens_jsonl, tmp_path):
+    # 16 completions per plain step: a budget of 32 stops after step 2 (of 10), with a final eval.
+    _, plain = run(tiny_model_dir, sevens_jsonl, tmp_path / "plain", max_steps=10, max_completions=32)
+    assert [r["completions_sampled"] for r in plain] == [16, 32] and "eval/accuracy" in plain[-1]
+    # Dynamic sampling draws more per step; it stops at the first step that reaches the budget.
+    _, ds = run(tiny_model_dir, sevens_jsonl, tmp_path / "ds", max_steps=10, max_completions=32, dynamic_sampling=True,
+                max_dynamic_sampling_rounds=5)
+    assert ds[-1]["completions_sampled"] >= 32 and all(r["completions_sampled"] < 32 for r in ds[:-1])
+    assert len(ds) < len(plain) or ds[-1]["completions_sampled"] > 32
+
+
 def test_mask_truncated_completions_leaves_them_out_of_the_loss(tiny_model_dir, sevens_jsonl, tmp_path):
     trainer, _ = run(tiny_model_dir, sevens_jsonl, tmp_path / "m", mask_truncated_completions=True,
                      max_steps=1)

@@ -406,16 +406,22 @@ class GRPOTrainer:
         bar = tqdm(total=cfg.max_steps, initial=self.step, desc="grpo", unit="step", dynamic_ncols=True)
         try:
             with StopSignals() as stop:
-                while self.step < cfg.max_steps:
+                while not self.finished:
                     last_eval = self._train_step(last_eval, bar)
                     signum = stop.requested  # read once: a signal arriving during the save below waits for the next step
-                    if signum is not None or (cfg.save_steps and self.step % cfg.save_steps == 0 and self.step < cfg.max_steps):
+                    if signum is not None or (cfg.save_steps and self.step % cfg.save_steps == 0 and not self.finished):
                         checkpoint = self._checkpoint()
                         if signum is not None:
                             raise TrainingInterrupted(signum, self.step, checkpoint)
         finally:
             bar.close()  # so an error message starts on a line of its own
         return self._finish(time.time() - start)
+
+    @property
+    def finished(self) -> bool:
+        """max_steps done, or the budget of max_completions sampled."""
+        budget = self.cfg.max_completions
+        return self.step >= self.cfg.max_steps or (budget > 0 and self.completions_sampled >= budget)
 
     def _train_step(self, last_eval: dict[str, float], bar: Any) -> dict[str, float]:
         """One generation step and its updates, metrics and logs; returns the latest held-out scores."""
@@ -426,7 +432,7 @@ class GRPOTrainer:
         self.step += 1
         self.num_tokens += int(rollout.prompt_mask.sum() + rollout.completion_mask.sum())
         row = self.step_metrics(rollout, batch, losses, time.time() - t0)
-        if (cfg.eval_steps and self.step % cfg.eval_steps == 0) or self.step == cfg.max_steps:
+        if (cfg.eval_steps and self.step % cfg.eval_steps == 0) or self.finished:
             last_eval = self.evaluate()
             row.update({f"eval/{k}": v for k, v in last_eval.items()})
         self.metrics.write(row)
