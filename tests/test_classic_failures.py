@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from faults import broken_policy_loss
 
 import grpo_lm.classic.trainer as trainer_module
 from grpo_lm.argparsing import field_docs
@@ -140,27 +141,6 @@ def test_init_log_std_sets_the_gaussian_policy(tmp_path):
 
 
 # ------------------------------------------------------------------------------ runtime faults ----
-def nan_loss(out):
-    return dataclasses.replace(out, loss=out.loss * float("nan"))
-
-
-def nan_gradient(out, logp):
-    # The value stays finite (sqrt(0) = 0) but its gradient is inf * 0 = NaN: a fault only the gradient shows.
-    return dataclasses.replace(out, loss=out.loss + torch.sqrt((logp * 0).sum()))
-
-
-def broken_policy_loss(kind: str, from_call: int = 1):
-    """policy_loss, made non-finite from its ``from_call``-th call on."""
-    real, calls = trainer_module.policy_loss, []
-
-    def policy_loss(logp, *args, **kwargs):
-        out = real(logp, *args, **kwargs)
-        calls.append(1)
-        if len(calls) < from_call:
-            return out
-        return nan_loss(out) if kind == "loss" else nan_gradient(out, logp)
-
-    return policy_loss
 
 
 @pytest.mark.parametrize("kind", ["loss", "gradient"])
@@ -172,7 +152,7 @@ def test_nonfinite_optimizer_step_is_skipped_and_counted(kind, tmp_path, monkeyp
     args = (batch.obs, batch.actions, batch.logp, adv[batch.episode_index])
     before = [p.detach().clone() for p in trainer.params]
     with monkeypatch.context() as m:
-        m.setattr(trainer_module, "policy_loss", broken_policy_loss(kind))
+        m.setattr(trainer_module, "policy_loss", broken_policy_loss(trainer_module.policy_loss, kind))
         stats = trainer.optimize(*args)
     assert stats["nonfinite_skipped"] == trainer.cfg.num_iterations * trainer.cfg.num_minibatches and trainer.nonfinite_streak == 1
     assert all(torch.equal(b, p) for b, p in zip(before, trainer.params))  # no step, no NaN written
@@ -190,7 +170,7 @@ def test_nonfinite_streak_stops_the_run_with_its_checkpoint(tmp_path, monkeypatc
     args = ["classic", "--progress", "false", "--output_dir", str(out), "--num_generations", "4", "--total_timesteps", "600",
             "--num_iterations", "1", "--num_minibatches", "1", "--save_steps", "2", "--max_nonfinite_steps", "2"]
     with monkeypatch.context() as m:
-        m.setattr(trainer_module, "policy_loss", broken_policy_loss("loss", from_call=3))  # updates 3 and 4 are NaN
+        m.setattr(trainer_module, "policy_loss", broken_policy_loss(trainer_module.policy_loss, "loss", from_call=3))  # updates 3 and 4 are NaN
         assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == (f"grpo-lm classic: error: max_nonfinite_steps: 2 updates in a row (through update 4) had an optimizer step with a "

@@ -7,7 +7,6 @@ are safe by default: weights from safetensors, trainer state with ``torch.load(w
 """
 
 import ast
-import dataclasses
 import json
 import random
 import shutil
@@ -20,6 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from faults import broken_policy_loss
 from transformers import AutoModelForCausalLM, AutoTokenizer
 
 import grpo_lm.lm.trainer as trainer_module
@@ -176,29 +176,6 @@ def fault_config(model_dir: Path, data: Path, out: Path, **overrides: object) ->
     return GRPOConfig(**base)
 
 
-def nan_loss(out):
-    return dataclasses.replace(out, loss=out.loss * float("nan"))
-
-
-def nan_gradient(out, logp):
-    # The value stays finite (sqrt(0) = 0) but its gradient is inf * 0 = NaN: a fault only the gradient shows.
-    return dataclasses.replace(out, loss=out.loss + torch.sqrt((logp * 0).sum()))
-
-
-def broken_policy_loss(kind: str, from_call: int = 1):
-    """policy_loss, made non-finite from its ``from_call``-th call on (one call per step here)."""
-    real, calls = trainer_module.policy_loss, []
-
-    def policy_loss(logp, *args, **kwargs):
-        out = real(logp, *args, **kwargs)
-        calls.append(1)
-        if len(calls) < from_call:
-            return out
-        return nan_loss(out) if kind == "loss" else nan_gradient(out, logp)
-
-    return policy_loss
-
-
 @pytest.mark.parametrize("kind", ["loss", "gradient"])
 def test_nonfinite_update_is_skipped_and_counted(kind, tiny_model_dir, sevens_jsonl, tmp_path, monkeypatch):
     trainer = GRPOTrainer(fault_config(tiny_model_dir, sevens_jsonl, tmp_path / "run"), log=quiet)
@@ -206,7 +183,7 @@ def test_nonfinite_update_is_skipped_and_counted(kind, tiny_model_dir, sevens_js
     assert batch["advantages"].abs().sum() > 0
     before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
     with monkeypatch.context() as m:
-        m.setattr(trainer_module, "policy_loss", broken_policy_loss(kind))
+        m.setattr(trainer_module, "policy_loss", broken_policy_loss(trainer_module.policy_loss, kind))
         losses = trainer.optimize(rollout, batch["advantages"])
     assert losses["nonfinite_skipped"] == 1 and trainer.nonfinite_streak == 1
     assert all(torch.equal(before[k], v) for k, v in trainer.model.state_dict().items())  # no update, no NaN written
@@ -224,7 +201,7 @@ def test_nonfinite_streak_stops_the_run_with_its_checkpoint(tiny_model_dir, seve
             "--reward_funcs", "length_penalty", "--num_generations", "4", "--prompts_per_step", "4", "--max_completion_length", "4",
             "--max_steps", "8", "--num_eval_prompts", "4", "--eval_steps", "0", "--save_steps", "2", "--max_nonfinite_steps", "2"]
     with monkeypatch.context() as m:
-        m.setattr(trainer_module, "policy_loss", broken_policy_loss("loss", from_call=3))  # steps 3 and 4 are NaN
+        m.setattr(trainer_module, "policy_loss", broken_policy_loss(trainer_module.policy_loss, "loss", from_call=3))  # steps 3 and 4 are NaN
         assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == (f"grpo-lm train: error: max_nonfinite_steps: 2 optimizer updates in a row (through step 4) had a NaN or inf loss "
