@@ -290,3 +290,18 @@ def test_every_classic_preset_parses(preset):
 def test_the_cartpole_preset_file_is_the_commands_defaults():
     preset = parse_args(ClassicConfig, ["--config", str(PRESETS / "cartpole.yaml")], "grpo-lm classic", "")
     assert preset == ClassicConfig()
+
+
+@pytest.mark.slow
+def test_bench_classic_script_runs(tmp_path):
+    """A smoke run of scripts/bench_classic.py (needs the bench extra): every arm runs and the JSON has the documented keys."""
+    pytest.importorskip("stable_baselines3")
+    import subprocess
+    import sys
+
+    root = Path(__file__).parent.parent
+    subprocess.run([sys.executable, "scripts/bench_classic.py", "--seeds", "0", "--sb3_timesteps", "2000", "--runs", str(tmp_path / "runs"),
+                    "--out", str(tmp_path), "--extra_flags", "--total_timesteps", "2000"], cwd=root, check=True, capture_output=True)
+    result = json.loads((tmp_path / "classic.json").read_text())
+    for arm in ("ours_grpo", "ours_ppo", "sb3_ppo"):
+        assert {"median_env_steps_to_threshold", "sps"} <= set(result[arm])
