@@ -2,7 +2,8 @@
 
 A checkpoint directory ``checkpoint-<step>/`` holds ``trainer_state.pt`` (optimizer, scheduler,
 step, counters and the Python, NumPy and torch RNG states) and, in LM mode, ``model/``
-(``save_pretrained`` output, with the tokenizer). Classic-control mode's networks are small, so
+(``save_pretrained`` output, with the tokenizer; under LoRA that is peft's, the adapter alone,
+since the frozen base weights never change). Classic-control mode's networks are small, so
 its checkpoint is ``trainer_state.pt`` alone, weights included. A kill at
 any instant leaves either the previous complete checkpoint or the new one, never a torn one,
 because the rename is atomic and a directory is only renamed once everything in it is on disk.

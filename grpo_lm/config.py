@@ -12,12 +12,15 @@ variants are opt-in.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 from typing import Literal
 
 from grpo_lm.advantages import BASELINES, SCALES
 from grpo_lm.errors import ConfigError
 from grpo_lm.losses import LOSS_TYPES
+
+LORA_FIELDS = ("lora_r", "lora_alpha", "lora_dropout", "lora_target_modules", "merge_adapter_on_save")
+"""GRPOConfig options that only mean something with use_peft; setting one without it is refused rather than ignored."""
 
 
 @dataclass
@@ -153,6 +156,23 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """mu: optimizer updates on each generated batch. Above 1 the old log-probs are computed once before the first update."""
     micro_batch_size: int = 0
     """Completions per forward/backward pass; gradients are accumulated over the batch, so it changes memory, not the maths. 0 = the whole batch."""
+    gradient_checkpointing: bool = False
+    """Recompute each decoder layer's activations in the backward pass instead of storing them (non-reentrant, works with use_peft): less activation memory for one extra forward pass per backward."""
+    logprob_chunk_size: int = 0
+    """Score completion tokens this many positions at a time, recomputing each chunk's logits in the backward pass, so no [batch, completion, vocab] float32 tensor is held; 0 = all at once."""
+
+    use_peft: bool = False
+    """Train a LoRA adapter (peft) on the frozen model instead of all its weights; with beta > 0 the reference is the same model with the adapter switched off, so no copy is stored."""
+    lora_r: int = 16
+    """LoRA rank: the inner width of each adapter's low-rank update."""
+    lora_alpha: int = 32
+    """LoRA scaling numerator: each update is scaled by lora_alpha / lora_r."""
+    lora_dropout: float = 0.05
+    """Dropout on the adapter's input during training, in [0, 1)."""
+    lora_target_modules: list[str] = field(default_factory=list)
+    """Module names that get an adapter (e.g. q_proj,v_proj); empty means peft's all-linear: every linear layer but the output head (for builtin:tiny, q/k/v/o_proj and gate/up/down_proj)."""
+    merge_adapter_on_save: bool = True
+    """With use_peft, write final/ as a full model with the adapter merged in, loadable by from_pretrained without peft; false writes only the adapter there. Checkpoints always hold only the adapter."""
 
     learning_rate: float = 1e-4
     """AdamW peak learning rate."""
@@ -226,6 +246,19 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
             raise ConfigError(f"max_dynamic_sampling_rounds: must be >= 0, got {self.max_dynamic_sampling_rounds}")
         if self.corpo_threshold is not None and self.scale_rewards != "none":
             raise ConfigError("corpo_threshold: CoRPO's advantage is R - max(group mean, threshold), unscaled; also set scale_rewards: none")
+        if self.logprob_chunk_size < 0:
+            raise ConfigError(f"logprob_chunk_size: must be >= 0 (0 = unchunked), got {self.logprob_chunk_size}")
+        if self.lora_r < 1:
+            raise ConfigError(f"lora_r: must be >= 1, got {self.lora_r}")
+        if self.lora_alpha <= 0:
+            raise ConfigError(f"lora_alpha: must be > 0, got {self.lora_alpha}")
+        if not 0 <= self.lora_dropout < 1:
+            raise ConfigError(f"lora_dropout: must be in [0, 1), got {self.lora_dropout}")
+        if not self.use_peft:
+            for f in (f for f in fields(self) if f.name in LORA_FIELDS):
+                default = f.default_factory() if f.default is MISSING else f.default  # type: ignore[misc]
+                if getattr(self, f.name) != default:
+                    raise ConfigError(f"{f.name}: applies only to a LoRA run; also set use_peft: true, or leave {f.name} out")
         if self.resume and self.overwrite:
             raise ConfigError("resume and overwrite: choose one")
         assert self.scale_rewards in SCALES and self.loss_type in LOSS_TYPES and self.baseline in BASELINES

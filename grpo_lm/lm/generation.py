@@ -14,7 +14,10 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 from transformers import PreTrainedModel, PreTrainedTokenizerBase
+
+from grpo_lm.errors import ConfigError
 
 
 @dataclass
@@ -136,15 +139,20 @@ def token_logprobs(
     *,
     temperature: float = 1.0,
     with_entropy: bool = False,
+    chunk_size: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Log-probs [B, T] of the completion tokens (and their entropies [B, T] if asked).
 
     The forward pass sees prompt + completion, [B, P + T]; only the T logits that predict
-    completion tokens are kept, so the [B, T, V] float tensor is the largest one made.
+    completion tokens are kept, so the [B, T, V] float tensor is the largest one made. With
+    ``chunk_size`` > 0 even that is avoided: see :func:`chunked_token_logprobs`.
     """
     input_ids = torch.cat([prompt_ids, completion_ids], dim=1)  # [B, P+T]
     attention_mask = torch.cat([prompt_mask, completion_mask], dim=1)
     t = completion_ids.shape[1]
+    if chunk_size > 0:
+        return chunked_token_logprobs(model, input_ids, attention_mask, completion_ids, temperature=temperature,
+                                      with_entropy=with_entropy, chunk_size=chunk_size)
     logits = model(
         input_ids=input_ids,
         attention_mask=attention_mask,
@@ -158,3 +166,50 @@ def token_logprobs(
     if with_entropy:
         entropy = -(logp_all.exp() * logp_all).sum(dim=-1).detach()  # [B, T]
     return logp, entropy
+
+
+def _logits_postprocessed(model: PreTrainedModel) -> bool:
+    """Whether the model changes its logits after the output head (Gemma 2's softcapping, Cohere's scale),
+    which the chunked path, applying the head itself, would miss."""
+    config = model.config
+    return bool(getattr(config, "final_logit_softcapping", None)) or getattr(config, "logit_scale", 1.0) not in (None, 1.0)
+
+
+def chunked_token_logprobs(
+    model: PreTrainedModel,
+    input_ids: torch.Tensor,
+    attention_mask: torch.Tensor,
+    completion_ids: torch.Tensor,
+    *,
+    temperature: float,
+    with_entropy: bool,
+    chunk_size: int,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """What :func:`token_logprobs` returns, scoring ``chunk_size`` completion positions at a time.
+
+    The decoder runs once and gives hidden states [B, P+T, H]; the output head and the log-softmax
+    then run on [B, chunk, H] slices. Under autograd each slice is checkpointed, so its
+    [B, chunk, V] logits are freed after the forward and recomputed in the backward: the graph
+    keeps only hidden states, and the largest vocabulary-sized tensor alive is one chunk's.
+    """
+    if _logits_postprocessed(model):
+        raise ConfigError(f"logprob_chunk_size: {type(model).__name__} post-processes its logits after the output head, "
+                          "which chunked scoring would skip; set logprob_chunk_size: 0")
+    t = completion_ids.shape[1]
+    hidden = model.get_decoder()(
+        input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids_from_mask(attention_mask), use_cache=False,
+    ).last_hidden_state[:, -t - 1:-1, :]  # [B, T, H]: position i predicts token i+1
+    head = model.get_output_embeddings()
+
+    def score(h: torch.Tensor, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        logp_all = torch.log_softmax(head(h).float() / temperature, dim=-1)  # [B, chunk, V]
+        logp = logp_all.gather(-1, ids.unsqueeze(-1)).squeeze(-1)
+        entropy = -(logp_all.exp() * logp_all).sum(dim=-1).detach() if with_entropy else logp.new_empty(0)
+        return logp, entropy
+
+    parts = []
+    for s in range(0, t, chunk_size):
+        h, ids = hidden[:, s:s + chunk_size], completion_ids[:, s:s + chunk_size]
+        parts.append(checkpoint(score, h, ids, use_reentrant=False) if torch.is_grad_enabled() else score(h, ids))
+    logp = torch.cat([p[0] for p in parts], dim=1)
+    return logp, torch.cat([p[1] for p in parts], dim=1) if with_entropy else None

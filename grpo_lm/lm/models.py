@@ -7,6 +7,9 @@ from pathlib import Path
 
 import torch
 from datasets import Dataset
+from peft import LoraConfig, PeftModel, get_peft_model, set_peft_model_state_dict
+from peft.utils import SAFETENSORS_WEIGHTS_NAME
+from safetensors.torch import load_file
 from transformers import AutoModelForCausalLM, AutoTokenizer, PreTrainedModel, PreTrainedTokenizerBase
 
 from grpo_lm.errors import ConfigError
@@ -64,3 +67,42 @@ def load_model_and_tokenizer(
         tokenizer.pad_token = tokenizer.eos_token
     tokenizer.padding_side = "left"
     return model, tokenizer
+
+
+def enable_gradient_checkpointing(model: PreTrainedModel) -> None:
+    """Recompute decoder-layer activations in the backward pass, non-reentrant.
+
+    Non-reentrant checkpointing propagates gradients to parameters inside a checkpointed layer even
+    when its inputs need none, which is the case for a frozen base under a LoRA adapter.
+    """
+    if not model.supports_gradient_checkpointing:
+        raise ConfigError(f"gradient_checkpointing: {type(model).__name__} does not support it; set gradient_checkpointing: false")
+    kwargs = {"use_reentrant": False}
+    # transformers 5.x renamed the method; the old name still works there but warns, and is gone in v6.
+    if hasattr(model, "activation_checkpointing_enable"):
+        model.activation_checkpointing_enable(activation_checkpointing_kwargs=kwargs)
+    else:
+        model.gradient_checkpointing_enable(gradient_checkpointing_kwargs=kwargs)
+
+
+def add_lora_adapter(model: PreTrainedModel, *, r: int, alpha: int, dropout: float, target_modules: list[str]) -> PeftModel:
+    """Freeze ``model`` and wrap it in a trainable LoRA adapter (peft); no target modules means peft's ``all-linear``.
+
+    ``all-linear`` puts an adapter on every linear layer except the output head, which is what the
+    LoRA papers found to work best at a given parameter budget, and needs no per-architecture list.
+    """
+    config = LoraConfig(r=r, lora_alpha=alpha, lora_dropout=dropout, target_modules=target_modules or "all-linear", task_type="CAUSAL_LM")
+    try:
+        return get_peft_model(model, config)
+    except ValueError as exc:
+        raise ConfigError(f"lora_target_modules: {str(exc).strip().splitlines()[0][:200]}; name linear layers of the model") from None
+
+
+def load_adapter_weights(model: PeftModel, directory: Path) -> None:
+    """Load the adapter that ``model.save_pretrained(directory)`` wrote into ``model``'s own adapter, every weight accounted for."""
+    weights = load_file(directory / SAFETENSORS_WEIGHTS_NAME)
+    result = set_peft_model_state_dict(model, weights)
+    missing = [k for k in result.missing_keys if "lora_" in k]
+    if missing or result.unexpected_keys:
+        raise ConfigError(f"resume: the adapter in '{directory}' does not match this run's LoRA options "
+                          f"({len(missing)} missing, {len(result.unexpected_keys)} unexpected weights); resume with the options it was trained with")

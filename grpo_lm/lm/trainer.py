@@ -10,6 +10,10 @@ update, so ``max_steps`` counts rounds; micro-batching (``micro_batch_size``) sp
 forward/backward, and the loss normalisers are those of the whole round, so it never changes the
 update.
 
+With ``use_peft`` the policy is a LoRA adapter (peft) on the frozen model: the optimizer holds only
+the adapter's weights, checkpoints save only the adapter, and the KL reference is the same model
+with the adapter switched off, so LoRA never stores a second copy of the model.
+
 Faults stop the run with its checkpoints intact: a reward function that misbehaves, or
 ``max_nonfinite_steps`` optimizer updates in a row with a NaN or inf loss or gradient (each one is
 skipped, so the parameters never take a non-finite value). SIGINT and SIGTERM save a checkpoint
@@ -20,7 +24,9 @@ from __future__ import annotations
 
 import copy
 import math
+import resource
 import shutil
+import sys
 import time
 from datetime import datetime
 from pathlib import Path
@@ -39,7 +45,7 @@ from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
 from grpo_lm.lm.evaluation import evaluate
 from grpo_lm.lm.generation import Rollout, sample, select_rollouts, token_logprobs
-from grpo_lm.lm.models import load_model_and_tokenizer, resolve_model_path
+from grpo_lm.lm.models import add_lora_adapter, enable_gradient_checkpointing, load_adapter_weights, load_model_and_tokenizer, resolve_model_path
 from grpo_lm.lm.scoring import RewardSet
 from grpo_lm.lm.tasks import builtin_task_data, get_task, is_correct, load_user_data
 from grpo_lm.losses import policy_loss
@@ -97,6 +103,15 @@ def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prom
                               f"completion tokens passes the model's {context}-token context; shorten the prompt or lower max_completion_length")
 
 
+def peak_memory_mb(device: torch.device) -> float:
+    """Peak memory in MiB: on CUDA, tensors allocated on ``device`` during the current step; elsewhere, the
+    whole process's peak resident set since it started (model, optimizer, libraries, data: everything)."""
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 2**10  # bytes on macOS, KiB on Linux
+
+
 def frac_pos_adv_incorrect(advantages: torch.Tensor, correct: torch.Tensor) -> float | None:
     """Fraction of incorrect completions that got a positive advantage (None if none was incorrect).
 
@@ -130,12 +145,21 @@ class GRPOTrainer:
         # then samples the same way.
         set_seed(cfg.seed)
         self.ref_model = None
-        if cfg.beta > 0:
-            # The reference is the starting policy, frozen; beta == 0 never builds it.
+        if cfg.beta > 0 and not cfg.use_peft:
+            # The reference is the starting policy, frozen; beta == 0 never builds it, and under LoRA
+            # it is the policy itself with the adapter switched off (reference_logprobs).
             self.ref_model = copy.deepcopy(model).eval().requires_grad_(False).to(self.accelerator.device)
-        if self.resume_from is not None:
+        if cfg.gradient_checkpointing:
+            enable_gradient_checkpointing(model)
+        if cfg.use_peft:
+            model = add_lora_adapter(model, r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout,
+                                     target_modules=cfg.lora_target_modules)
+        if self.resume_from is not None and cfg.use_peft:
+            load_adapter_weights(model, self.resume_from / "model")
+        elif self.resume_from is not None:
             model.load_state_dict(type(model).from_pretrained(self.resume_from / "model", dtype=model.dtype, use_safetensors=True).state_dict())
-        optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+        # Only the trainable parameters: all of them, or under LoRA the adapter's.
+        optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
         scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.warmup_steps,
                                   num_training_steps=cfg.max_steps * cfg.num_iterations)
         self.model, self.optimizer, self.scheduler = self.accelerator.prepare(model, optimizer, scheduler)
@@ -299,14 +323,13 @@ class GRPOTrainer:
         n_tokens = int(rollout.completion_mask.sum())
 
         def logps(model: Any, sl: slice, entropy: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
-            return token_logprobs(model, rollout.prompt_ids[sl], rollout.prompt_mask[sl], rollout.completion_ids[sl],
-                                  rollout.completion_mask[sl], temperature=cfg.temperature, with_entropy=entropy)
+            return self.logprobs(model, rollout, sl, with_entropy=entropy)
 
         with torch.no_grad():
             # On-policy (mu = 1) the old policy *is* the current one: ratio = exp(logp - logp.detach()) = 1,
             # so there is nothing to recompute. Off-policy, the old log-probs are taken once, before any update.
             old = torch.cat([logps(self.model, sl)[0] for sl in slices]) if cfg.num_iterations > 1 else None
-            ref = torch.cat([logps(self.ref_model, sl)[0] for sl in slices]) if self.ref_model is not None else None
+            ref = self.reference_logprobs(rollout, slices) if cfg.beta > 0 else None
         totals: dict[str, float] = {"loss": 0.0, "approx_kl": 0.0, "clip_ratio/low_mean": 0.0, "clip_ratio/high_mean": 0.0,
                                     "clip_ratio/region_mean": 0.0, "kl": 0.0, "entropy": 0.0, "grad_norm": 0.0,
                                     "nonfinite_skipped": 0.0}
@@ -346,9 +369,29 @@ class GRPOTrainer:
                 totals["nonfinite_skipped"] += 1
                 self.nonfinite_streak += 1
             self.optimizer.zero_grad(set_to_none=True)
-        if self.ref_model is None:
+        if cfg.beta == 0:
             del totals["kl"]
         return totals
+
+    def logprobs(self, model: Any, rollout: Rollout, sl: slice, with_entropy: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Per-token log-probs [b, T] (and entropies) of rows ``sl`` of the rollout under ``model``."""
+        return token_logprobs(model, rollout.prompt_ids[sl], rollout.prompt_mask[sl], rollout.completion_ids[sl],
+                              rollout.completion_mask[sl], temperature=self.cfg.temperature, with_entropy=with_entropy,
+                              chunk_size=self.cfg.logprob_chunk_size)
+
+    @torch.no_grad()
+    def reference_logprobs(self, rollout: Rollout, slices: list[slice]) -> torch.Tensor:
+        """Log-probs [B, T] under the reference: the frozen copy, or under LoRA the base model (adapter off, eval mode, as the copy)."""
+        if self.ref_model is not None:
+            return torch.cat([self.logprobs(self.ref_model, rollout, sl)[0] for sl in slices])
+        policy = self.accelerator.unwrap_model(self.model)
+        was_training = policy.training
+        policy.eval()
+        try:
+            with policy.disable_adapter():
+                return torch.cat([self.logprobs(policy, rollout, sl)[0] for sl in slices])
+        finally:
+            policy.train(was_training)
 
     def step_metrics(self, rollout: Rollout, batch: dict[str, Any], losses: dict[str, float], step_time: float) -> dict[str, Any]:
         """The per-step row of metrics.jsonl (names as TRL's where the concept is the same)."""
@@ -375,6 +418,7 @@ class GRPOTrainer:
             **losses,
             "learning_rate": float(self.scheduler.get_last_lr()[0]),
             "step_time": step_time,
+            "memory/peak_mb": peak_memory_mb(self.accelerator.device),
         })
         return row
 
@@ -427,6 +471,8 @@ class GRPOTrainer:
         """One generation step and its updates, metrics and logs; returns the latest held-out scores."""
         cfg = self.cfg
         t0 = time.time()
+        if self.accelerator.device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats(self.accelerator.device)  # so memory/peak_mb is this step's
         rollout, batch = self.generate_and_score()
         losses = self.optimize(rollout, batch["advantages"])
         self.step += 1
@@ -459,6 +505,10 @@ class GRPOTrainer:
             {k[len("eval/"):]: v for k, v in r.items() if k.startswith("eval/")} for r in reversed(rows) if "eval/accuracy" in r
         ), None) or self.evaluate()
         policy = self.accelerator.unwrap_model(self.model)
+        if cfg.use_peft and cfg.merge_adapter_on_save:
+            # Training is over, so the adapter can be folded into the base weights in place (no copy):
+            # final/ is then a plain model, as without LoRA.
+            policy = policy.merge_and_unload()
         policy.save_pretrained(self.output_dir / "final")
         self.tokenizer.save_pretrained(self.output_dir / "final")
         summary = {
