@@ -257,3 +257,25 @@ def test_every_torch_load_is_weights_only():
                 calls.append((str(path.relative_to(REPO)), node.lineno, safe))
     assert calls and all(safe for *_, safe in calls), calls
 
+
+
+def test_hub_id_without_a_hub_fails_at_once_with_one_line(tiny_model_dir, sevens_jsonl, tmp_path, capsys, monkeypatch):
+    """No network: the hub id is looked up in the local hub cache only, not retried against the hub for ~50 s."""
+    import grpo_lm.lm.models as models
+
+    calls = []
+    real = models.AutoModelForCausalLM.from_pretrained
+
+    def spy(*args, **kwargs):
+        calls.append(kwargs.get("local_files_only"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(models, "hub_reachable", lambda timeout=3.0: False)
+    monkeypatch.setattr(models.AutoModelForCausalLM, "from_pretrained", spy)
+    args = ["eval", "--model_name_or_path", "someorg/some-model", "--dataset_name", str(sevens_jsonl), "--num_eval_prompts", "2"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "the hub cannot be reached from here and it is not in the local hub cache" in err, err
+    # A local directory is never treated as offline-only, whatever the network.
+    models.load_model_and_tokenizer(str(tiny_model_dir))
+    assert calls[-1] is False

@@ -18,6 +18,36 @@ from grpo_lm.lm.tiny_model import BUILTIN_TINY, builtin_tiny
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
+def hub_reachable(timeout: float = 3.0) -> bool:
+    """Whether the hub's host name resolves, within ``timeout`` seconds.
+
+    Without this, a hub id on a machine with no network spends about 50 s in the hub client's
+    retries before failing. A failed lookup is immediate, so the probe costs nothing when offline.
+    """
+    import socket
+    import threading
+    from urllib.parse import urlparse
+
+    from huggingface_hub import constants
+
+    if constants.HF_HUB_OFFLINE:
+        return False
+    host = urlparse(constants.ENDPOINT).hostname or "huggingface.co"
+    found: list[bool] = []
+
+    def lookup() -> None:
+        try:
+            socket.getaddrinfo(host, 443)
+            found.append(True)
+        except OSError:
+            found.append(False)
+
+    worker = threading.Thread(target=lookup, daemon=True)  # getaddrinfo has no timeout of its own
+    worker.start()
+    worker.join(timeout)
+    return bool(found and found[0])
+
+
 def resolve_model_path(
     model_name_or_path: str,
     *,
@@ -51,11 +81,16 @@ def load_model_and_tokenizer(
     if local.is_dir() and any(local.glob("pytorch_model*.bin")) and not any(local.glob("*.safetensors")):
         raise ConfigError(f"model_name_or_path: '{path}' has only pickled pytorch_model.bin weights, which can run code when loaded; "
                           "convert them to safetensors (save_pretrained writes them)")
+    # A hub id with no hub in reach can still be in the local hub cache; look only there.
+    offline = not local.is_dir() and not hub_reachable()
     try:
-        tokenizer = AutoTokenizer.from_pretrained(path, trust_remote_code=trust_remote_code)
+        tokenizer = AutoTokenizer.from_pretrained(path, trust_remote_code=trust_remote_code, local_files_only=offline)
         model = AutoModelForCausalLM.from_pretrained(path, dtype=DTYPES[dtype], trust_remote_code=trust_remote_code,
-                                                     use_safetensors=True)
+                                                     use_safetensors=True, local_files_only=offline)
     except (OSError, ValueError) as exc:
+        if offline:
+            raise ConfigError(f"model_name_or_path: '{path}' is not a local directory, the hub cannot be reached from here and it is not "
+                              "in the local hub cache; give a local path") from None
         first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise ConfigError(
             f"model_name_or_path: could not load '{path}' as a local directory or from the hub ({first_line[:200]})"
