@@ -157,3 +157,22 @@ class StopSignals:
             # None: the handler was not installed from Python; the default is the closest equivalent.
             signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
         self._previous = {}
+
+
+def check_run_dir(out: Path, *, markers: tuple[str, ...], resume: bool, overwrite: bool) -> None:
+    """Refuse ``out``, leaving it untouched, when it holds a run (one of ``markers`` or a checkpoint) and
+    neither resume nor overwrite was asked for, or when resume was asked for and there is no checkpoint."""
+    if resume and not list_checkpoints(out):
+        raise ConfigError(f"resume: '{out}' has no checkpoint to resume from; drop --resume to start a new run")
+    holds_run = out.is_dir() and (any((out / m).exists() for m in markers) or bool(list_checkpoints(out)))
+    if holds_run and not resume and not overwrite:
+        raise ConfigError(f"output_dir: '{out}' already holds a run; pass --resume to continue it or --overwrite to replace it")
+
+
+def prepare_run_dir(out: Path, *, own: tuple[str, ...], overwrite: bool) -> None:
+    """Create ``out``; with overwrite, first delete the run's ``own`` files and its checkpoints, and nothing else."""
+    if overwrite and out.is_dir():
+        for item in out.iterdir():
+            if item.name in own or item.name.startswith(("checkpoint-", ".checkpoint-")):
+                shutil.rmtree(item) if item.is_dir() else item.unlink()
+    out.mkdir(parents=True, exist_ok=True)

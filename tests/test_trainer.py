@@ -120,8 +120,10 @@ def test_same_seed_same_run_and_kl_and_off_policy_paths(tiny_model_dir, sevens_j
     for name in ("a", "b"):
         GRPOTrainer(small_config(tiny_model_dir, sevens_jsonl, tmp_path / name, **kw), log=quiet).train()
         runs.append([json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()])
-    strip = [{k: v for k, v in r.items() if k != "step_time"} for r in runs[0]]
-    assert strip == [{k: v for k, v in r.items() if k != "step_time"} for r in runs[1]]
+    def measured(rows: list[dict]) -> list[dict]:  # what the machine measures (time, memory) may differ run to run
+        return [{k: v for k, v in r.items() if k != "step_time" and not k.startswith("memory/")} for r in rows]
+
+    assert measured(runs[0]) == measured(runs[1])
     assert runs[0][0]["kl"] >= 0 and runs[0][1]["kl"] > 0  # the policy moved away from the reference
     assert runs[0][0]["approx_kl"] > 0  # the second iteration is off-policy
 
@@ -191,13 +193,13 @@ def wait_until(condition, proc, log, timeout=120.0):
 
 
 def assert_same_run(reference, out):
-    """Same metrics.jsonl values (all but the wall-clock step_time) and the same final weights, within float tolerance."""
+    """Same metrics.jsonl values (all but what the machine measures: step_time, memory/peak_mb) and the same final weights, within float tolerance."""
     a = [json.loads(line) for line in (reference / "metrics.jsonl").read_text().splitlines()]
     b = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in b] == [r["step"] for r in a] == [1, 2, 3, 4, 5, 6]
     for ra, rb in zip(a, b):
         assert ra.keys() == rb.keys()
-        for key in ra.keys() - {"step_time"}:
+        for key in ra.keys() - {"step_time", "memory/peak_mb"}:
             assert (ra[key] is None and rb[key] is None) or ra[key] == pytest.approx(rb[key], rel=1e-5, abs=1e-6), (ra["step"], key)
     wa = AutoModelForCausalLM.from_pretrained(reference / "final").state_dict()
     wb = AutoModelForCausalLM.from_pretrained(out / "final").state_dict()

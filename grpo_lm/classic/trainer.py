@@ -33,7 +33,6 @@ return is the one number that is normalised within the group, constant over the 
 from __future__ import annotations
 
 import math
-import shutil
 import time
 from collections import deque
 from datetime import datetime
@@ -43,7 +42,7 @@ from typing import Any
 import torch
 
 from grpo_lm.advantages import EMABaseline, group_advantages, group_stats
-from grpo_lm.checkpoints import StopSignals, list_checkpoints, load_trainer_state, set_rng_state, write_checkpoint
+from grpo_lm.checkpoints import StopSignals, check_run_dir, list_checkpoints, load_trainer_state, prepare_run_dir, set_rng_state, write_checkpoint
 from grpo_lm.classic.config import ClassicConfig
 from grpo_lm.classic.policy import Critic, policy_for
 from grpo_lm.classic.returns import discounted_return, gae, hybrid_advantages
@@ -145,25 +144,11 @@ class ClassicTrainer:
         if cfg.output_dir is None:
             cfg.output_dir = str(Path("runs") / f"classic-{cfg.env_id}-{cfg.algo}-{datetime.now():%Y%m%d-%H%M%S}")
         out = Path(cfg.output_dir)
-        if cfg.resume and not list_checkpoints(out):
-            raise ConfigError(f"resume: '{out}' has no checkpoint to resume from; drop --resume to start a new run")
-        if not cfg.resume and not cfg.overwrite and self._holds_run(out):
-            raise ConfigError(f"output_dir: '{out}' already holds a run; pass --resume to continue it or --overwrite to replace it")
+        check_run_dir(out, markers=RUN_FILES, resume=cfg.resume, overwrite=cfg.overwrite)
         return out
 
-    @staticmethod
-    def _holds_run(out: Path) -> bool:
-        """Whether ``out`` has any of a run's files or a checkpoint: either is work someone may want back."""
-        return out.is_dir() and (any((out / f).exists() for f in RUN_FILES) or bool(list_checkpoints(out)))
-
     def _prepare_output_dir(self) -> None:
-        """Create the output directory; with --overwrite, first delete the run's own files (and nothing else)."""
-        out = self.output_dir
-        if self.cfg.overwrite and out.is_dir():
-            for item in out.iterdir():
-                if item.name in (*RUN_FILES, "final_policy.pt") or item.name.startswith(("checkpoint-", ".checkpoint-")):
-                    shutil.rmtree(item) if item.is_dir() else item.unlink()
-        out.mkdir(parents=True, exist_ok=True)
+        prepare_run_dir(self.output_dir, own=(*RUN_FILES, "final_policy.pt"), overwrite=self.cfg.overwrite)
 
     def _checkpoint(self) -> Path:
         """Save everything the next update depends on, so a resumed run goes on as this one would have."""

@@ -25,7 +25,6 @@ from __future__ import annotations
 import copy
 import math
 import resource
-import shutil
 import sys
 import time
 from datetime import datetime
@@ -40,7 +39,7 @@ from tqdm.auto import tqdm
 from transformers import get_scheduler
 
 from grpo_lm.advantages import EMABaseline, group_advantages, group_stats, informative_groups
-from grpo_lm.checkpoints import StopSignals, list_checkpoints, load_trainer_state, save_checkpoint, set_rng_state
+from grpo_lm.checkpoints import StopSignals, check_run_dir, list_checkpoints, load_trainer_state, prepare_run_dir, save_checkpoint, set_rng_state
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
 from grpo_lm.lm.evaluation import evaluate
@@ -184,25 +183,11 @@ class GRPOTrainer:
             name = Path(cfg.dataset_name).stem if cfg.dataset_name else cfg.task
             cfg.output_dir = str(Path("runs") / f"{name}-{datetime.now():%Y%m%d-%H%M%S}")
         out = Path(cfg.output_dir)
-        if cfg.resume and not list_checkpoints(out):
-            raise ConfigError(f"resume: '{out}' has no checkpoint to resume from; drop --resume to start a new run")
-        if not cfg.resume and not cfg.overwrite and self._holds_run(out):
-            raise ConfigError(f"output_dir: '{out}' already holds a run; pass --resume to continue it or --overwrite to replace it")
+        check_run_dir(out, markers=RUN_MARKERS, resume=cfg.resume, overwrite=cfg.overwrite)
         return out
 
-    @staticmethod
-    def _holds_run(out: Path) -> bool:
-        return out.is_dir() and (any((out / m).exists() for m in RUN_MARKERS) or bool(list_checkpoints(out)))
-
     def _prepare_output_dir(self) -> None:
-        """Create the output directory; with --overwrite, first delete the run's own files (and nothing else)."""
-        out = self.output_dir
-        if self.cfg.overwrite and self._holds_run(out):
-            for item in out.iterdir():
-                ours = item.name in (*RUN_MARKERS, "completions.jsonl", "training_curves.png")
-                if ours or item.name.startswith(("checkpoint-", ".checkpoint-")):
-                    shutil.rmtree(item) if item.is_dir() else item.unlink()
-        out.mkdir(parents=True, exist_ok=True)
+        prepare_run_dir(self.output_dir, own=(*RUN_MARKERS, "completions.jsonl", "training_curves.png"), overwrite=self.cfg.overwrite)
 
     def _restore(self) -> None:
         assert self.resume_from is not None
