@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from faults import broken_policy_loss
+from support import broken_policy_loss, quiet, snapshot, write
 
 import grpo_lm.classic.trainer as trainer_module
 from grpo_lm.argparsing import field_docs
@@ -23,22 +23,6 @@ from grpo_lm.classic.config import ClassicConfig
 from grpo_lm.classic.trainer import ClassicTrainer
 from grpo_lm.cli import main
 from grpo_lm.outputs import read_jsonl
-
-
-def quiet(*_args: object) -> None:
-    pass
-
-
-def write(path: Path, text: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
-    return path
-
-
-def snapshot(root: Path) -> dict[str, tuple[bytes, int] | None]:
-    """Every file (bytes and mtime) and folder under ``root``, to show that a refused run touched nothing."""
-    return {str(p.relative_to(root)): (p.read_bytes(), p.stat().st_mtime_ns) if p.is_file() else None for p in sorted(root.rglob("*"))}
-
 
 BASE = ["--progress", "false", "--num_generations", "4", "--total_timesteps", "300"]
 

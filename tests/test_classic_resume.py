@@ -8,8 +8,6 @@ import random
 import signal
 import subprocess
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
@@ -17,6 +15,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
+from support import quiet, wait_until
 
 from grpo_lm.checkpoints import list_checkpoints, load_trainer_state
 from grpo_lm.classic.config import ClassicConfig
@@ -25,10 +24,6 @@ from grpo_lm.classic.rollout import StepCollector
 from grpo_lm.classic.trainer import ClassicTrainer
 from grpo_lm.cli import main
 from grpo_lm.outputs import read_jsonl
-
-
-def quiet(*_args: object) -> None:
-    pass
 
 
 def assert_same_run(reference: Path, out: Path) -> None:
@@ -230,14 +225,6 @@ def start_run(launcher: Path, args: list[str], tmp_path: Path) -> tuple[subproce
     log = (tmp_path / "child.log").open("w")
     return subprocess.Popen([sys.executable, str(launcher), *args], stdout=log, stderr=subprocess.STDOUT, env=env, cwd=tmp_path), \
         tmp_path / "child.log"
-
-
-def wait_until(condition: Callable[[], bool], proc: subprocess.Popen, log: Path, timeout: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert proc.poll() is None, f"the run ended first:\n{log.read_text()}"
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.01)
 
 
 def test_sigkill_mid_run_then_resume_matches_the_uninterrupted_run(paced, tmp_path):

@@ -19,7 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
-from faults import broken_policy_loss
+from support import broken_policy_loss, quiet, snapshot, write
 from transformers import AutoModelForCausalLM, AutoTokenizer
 
 import grpo_lm.lm.trainer as trainer_module
@@ -32,23 +32,8 @@ from grpo_lm.lm.trainer import GRPOTrainer
 REPO = Path(__file__).resolve().parent.parent
 
 
-def quiet(*_args: object) -> None:
-    pass
-
-
-def write(path: Path, text: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
-    return path
-
-
 def jsonl(path: Path, rows: list[dict]) -> Path:
     return write(path, "".join(json.dumps(r) + "\n" for r in rows))
-
-
-def snapshot(root: Path) -> dict[str, tuple[bytes, int] | None]:
-    """Every file (bytes and mtime) and folder under ``root``, to show that a refused run touched nothing."""
-    return {str(p.relative_to(root)): (p.read_bytes(), p.stat().st_mtime_ns) if p.is_file() else None for p in sorted(root.rglob("*"))}
 
 
 def copy_model(src: Path, dst: Path) -> Path:

@@ -5,6 +5,7 @@ import json
 import pytest
 import torch
 from peft import PeftModel
+from support import CRASHED, quiet
 from transformers import AutoModelForCausalLM
 
 from grpo_lm.checkpoints import list_checkpoints
@@ -12,21 +13,8 @@ from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError, RewardFunctionError
 from grpo_lm.lm.generation import token_logprobs
 from grpo_lm.lm.trainer import GRPOTrainer
-from reward_fns.registry import REWARD_FUNCS, register
 
-CRASHED: list[bool] = []
 LLAMA_LINEAR = ["down_proj", "gate_proj", "k_proj", "o_proj", "q_proj", "up_proj", "v_proj"]
-
-if "test_lora_crash_at_step_3" not in REWARD_FUNCS:
-
-    @register("test_lora_crash_at_step_3")
-    def crash_at_step_3(prompts, completions, completion_ids=None, *, trainer_state, **kwargs):
-        """Zero reward, but raises the first time it sees step 3: a LoRA run that dies mid-way."""
-        if trainer_state["step"] == 3 and not CRASHED:
-            CRASHED.append(True)
-            raise RuntimeError("simulated crash")
-        return [0.0] * len(completions)
-
 
 def lora_config(model_dir, data, out, **overrides):
     """A LoRA run whose rewards differ within every group (completion length), so each update moves the adapter."""
@@ -36,10 +24,6 @@ def lora_config(model_dir, data, out, **overrides):
                 warmup_steps=0, seed=0, use_peft=True, lora_r=4, lora_alpha=8, beta=0.04)
     base.update(overrides)
     return GRPOConfig(**base)
-
-
-def quiet(*_args):
-    pass
 
 
 @pytest.fixture(scope="module")
@@ -111,7 +95,8 @@ def test_killed_lora_run_resumes_to_the_same_result(tiny_model_dir, sevens_jsonl
     kw = dict(max_steps=6, lora_dropout=0.1, beta=0.0, num_iterations=2)  # dropout and mu = 2: the RNG and optimizer state matter
     GRPOTrainer(lora_config(tiny_model_dir, sevens_jsonl, tmp_path / "ref", **kw), log=quiet).train()
     out = tmp_path / "resumed"
-    crash = lora_config(tiny_model_dir, sevens_jsonl, out, reward_funcs=["length_penalty", "test_lora_crash_at_step_3"],
+    CRASHED.clear()
+    crash = lora_config(tiny_model_dir, sevens_jsonl, out, reward_funcs=["length_penalty", "test_crash_at_step_3"],
                         reward_weights=[1.0, 0.0], **kw)
     with pytest.raises(RewardFunctionError, match="simulated crash"):
         GRPOTrainer(crash, log=quiet).train()

@@ -5,10 +5,10 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import pytest
 import torch
+from support import CRASHED, quiet, wait_until
 from transformers import AutoModelForCausalLM
 
 from grpo_lm.checkpoints import list_checkpoints, load_trainer_state
@@ -18,22 +18,12 @@ from grpo_lm.errors import RewardFunctionError
 from grpo_lm.lm.trainer import GRPOTrainer
 from reward_fns.registry import REWARD_FUNCS, register
 
-CRASHED: list[bool] = []
-
 if "test_sevens" not in REWARD_FUNCS:
 
     @register("test_sevens")
     def sevens(prompts, completions, completion_ids=None, **kwargs):
         """Fraction of the completion's characters that are '7' (0 for an empty one)."""
         return [c.count("7") / len(c) if c else 0.0 for c in completions]
-
-    @register("test_crash_at_step_3")
-    def crash_at_step_3(prompts, completions, completion_ids=None, *, trainer_state, **kwargs):
-        """Zero reward, but raises the first time it sees step 3: simulates a run that dies mid-way."""
-        if trainer_state["step"] == 3 and not CRASHED:
-            CRASHED.append(True)
-            raise RuntimeError("simulated crash")
-        return [0.0] * len(completions)
 
 
 def small_config(model_dir, data, out, **overrides):
@@ -42,10 +32,6 @@ def small_config(model_dir, data, out, **overrides):
                 eval_steps=2, save_steps=2, log_completions_steps=2, learning_rate=3e-3, warmup_steps=0, seed=0)
     base.update(overrides)
     return GRPOConfig(**base)
-
-
-def quiet(*_args):
-    pass
 
 
 def test_reward_rises_so_the_loss_has_the_right_sign(tiny_model_dir, sevens_jsonl, tmp_path):
@@ -97,6 +83,7 @@ def test_killed_run_resumes_to_the_same_result(tiny_model_dir, sevens_jsonl, tmp
     GRPOTrainer(ref, log=quiet).train()
     # Same run, but it dies at step 3 (after checkpoint-2), then is resumed.
     out = tmp_path / "resumed"
+    CRASHED.clear()
     crash = small_config(tiny_model_dir, sevens_jsonl, out, max_steps=6, reward_funcs=["test_sevens", "test_crash_at_step_3"],
                          reward_weights=[1.0, 0.0])
     with pytest.raises(RewardFunctionError, match="simulated crash"):
@@ -182,14 +169,6 @@ def start_run(args, tmp_path):
     log = (tmp_path / "child.log").open("w")
     return subprocess.Popen([sys.executable, "-m", "grpo_lm.cli", *args], stdout=log, stderr=subprocess.STDOUT,
                             env=env, cwd=tmp_path), tmp_path / "child.log"
-
-
-def wait_until(condition, proc, log, timeout=120.0):
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert proc.poll() is None, f"the run ended first:\n{log.read_text()}"
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.02)
 
 
 def assert_same_run(reference, out):

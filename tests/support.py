@@ -1,0 +1,75 @@
+"""What several test files share: a silent logger, output-dir snapshots, waiting on a child run,
+a reward that crashes a run once, and a policy loss that turns NaN on cue."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from reward_fns.registry import REWARD_FUNCS, register
+
+CRASHED: list[bool] = []  # clear it before a run that should crash at step 3
+
+
+def quiet(*_args: object) -> None:
+    pass
+
+
+def write(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return path
+
+
+def snapshot(root: Path) -> dict[str, tuple[bytes, int] | None]:
+    """Every file (bytes and mtime) and folder under ``root``, to show that a refused run touched nothing."""
+    return {str(p.relative_to(root)): (p.read_bytes(), p.stat().st_mtime_ns) if p.is_file() else None for p in sorted(root.rglob("*"))}
+
+
+def wait_until(condition: Callable[[], bool], proc: subprocess.Popen, log: Path, timeout: float = 120.0) -> None:
+    """Poll ``condition`` while the child run lives; fail with its log if it ends first, or on timeout."""
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert proc.poll() is None, f"the run ended first:\n{log.read_text()}"
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.01)
+
+
+if "test_crash_at_step_3" not in REWARD_FUNCS:
+
+    @register("test_crash_at_step_3")
+    def crash_at_step_3(prompts, completions, completion_ids=None, *, trainer_state, **kwargs):
+        """Zero reward, but raises the first time it sees step 3 after CRASHED was cleared: a run that dies mid-way."""
+        if trainer_state["step"] == 3 and not CRASHED:
+            CRASHED.append(True)
+            raise RuntimeError("simulated crash")
+        return [0.0] * len(completions)
+
+
+def nan_loss(out: Any) -> Any:
+    return dataclasses.replace(out, loss=out.loss * float("nan"))
+
+
+def nan_gradient(out: Any, logp: torch.Tensor) -> Any:
+    # The value stays finite (sqrt(0) = 0) but its gradient is inf * 0 = NaN: a fault only the gradient shows.
+    return dataclasses.replace(out, loss=out.loss + torch.sqrt((logp * 0).sum()))
+
+
+def broken_policy_loss(real: Callable[..., Any], kind: str, from_call: int = 1) -> Callable[..., Any]:
+    """``real`` (a policy_loss), made non-finite in its loss or its gradient from its ``from_call``-th call on."""
+    calls: list[int] = []
+
+    def policy_loss(logp: torch.Tensor, *args: Any, **kwargs: Any) -> Any:
+        out = real(logp, *args, **kwargs)
+        calls.append(1)
+        if len(calls) < from_call:
+            return out
+        return nan_loss(out) if kind == "loss" else nan_gradient(out, logp)
+
+    return policy_loss
