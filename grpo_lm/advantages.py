@@ -196,15 +196,17 @@ def baseline_advantages(
 class EMABaseline:
     """Bias-corrected exponential moving average of batch mean rewards (Adam-style correction).
 
-    ``value`` is the baseline for the current batch; call :meth:`update` with the batch's mean
-    reward after using it. Before the first update there is no history, and the value is the mean
-    of the batch being scored (the caller passes it).
+    :meth:`baseline_for` is the baseline for the current batch; call :meth:`update` with the
+    batch's mean reward after using it. Before the first update there is no history, and the
+    baseline is the mean of the batch being scored.
 
     >>> ema = EMABaseline(decay=0.9)
     >>> ema.update(1.0); round(ema.value, 6)   # 0.1 / (1 - 0.9): exactly the first mean
     1.0
     >>> ema.update(0.0); round(ema.value, 6)   # (0.09 + 0) / (1 - 0.81)
     0.473684
+    >>> EMABaseline().baseline_for(0.25)   # no history yet: the batch's own mean
+    0.25
     """
 
     def __init__(self, decay: float = 0.9):
@@ -219,6 +221,10 @@ class EMABaseline:
     @property
     def value(self) -> float:
         return self.average / (1 - self.decay**self.count) if self.count else float("nan")
+
+    def baseline_for(self, batch_mean: float) -> float:
+        """The baseline to subtract from a batch whose mean reward is ``batch_mean``."""
+        return self.value if self.count else batch_mean
 
     def state_dict(self) -> dict[str, float]:
         return {"decay": self.decay, "average": self.average, "count": self.count}

@@ -107,6 +107,12 @@ def list_checkpoints(output_dir: Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
+def last_checkpoint_note(output_dir: Path) -> str:
+    """Where a run that stops on an error can be resumed from, for its message."""
+    kept = list_checkpoints(output_dir)
+    return f"{kept[-1]} is intact" if kept else "no checkpoint had been written yet"
+
+
 def load_trainer_state(checkpoint: Path) -> dict[str, Any]:
     """Read ``trainer_state.pt`` with ``weights_only=True``; a file that needs more is refused, not run."""
     path = checkpoint / "trainer_state.pt"

@@ -42,7 +42,16 @@ from typing import Any
 import torch
 
 from grpo_lm.advantages import EMABaseline, group_advantages, group_stats
-from grpo_lm.checkpoints import StopSignals, check_run_dir, list_checkpoints, load_trainer_state, prepare_run_dir, set_rng_state, write_checkpoint
+from grpo_lm.checkpoints import (
+    StopSignals,
+    check_run_dir,
+    last_checkpoint_note,
+    list_checkpoints,
+    load_trainer_state,
+    prepare_run_dir,
+    set_rng_state,
+    write_checkpoint,
+)
 from grpo_lm.classic.config import ClassicConfig
 from grpo_lm.classic.policy import Critic, policy_for
 from grpo_lm.classic.returns import discounted_return, gae, hybrid_advantages
@@ -111,9 +120,8 @@ class ClassicTrainer:
                                  init_log_std=cfg.init_log_std if cfg.init_log_std is not None else 0.0)
         obs_dim = int(math.prod(self.collector.observation_space.shape))  # type: ignore[attr-defined]
         self.critic = Critic(obs_dim, cfg.hidden_sizes) if cfg.algo != "grpo" else None
-        params = list(self.policy.parameters()) + (list(self.critic.parameters()) if self.critic else [])
-        self.params = params
-        self.optimizer = torch.optim.Adam(params, lr=cfg.learning_rate, eps=1e-5)
+        self.params = list(self.policy.parameters()) + (list(self.critic.parameters()) if self.critic else [])
+        self.optimizer = torch.optim.Adam(self.params, lr=cfg.learning_rate, eps=1e-5)
         self.ema = EMABaseline(cfg.baseline_ema_decay)
         self.threshold = cfg.return_threshold if cfg.return_threshold is not None else self._env_threshold()
         self.tracker = ReturnTracker(self.threshold)
@@ -195,9 +203,8 @@ class ClassicTrainer:
     def group_signal(self, batch: EpisodeBatch) -> tuple[torch.Tensor, dict[str, float]]:
         """One advantage per episode from the shared core: [E], contiguous groups of G."""
         cfg = self.cfg
-        gamma = cfg.gamma
-        returns = torch.tensor([discounted_return(batch.episode_rewards(k), gamma) for k in range(batch.lengths.numel())])
-        ema_value = (self.ema.value if self.ema.count else float(returns.mean())) if cfg.baseline == "ema" else None
+        returns = torch.tensor([discounted_return(batch.episode_rewards(k), cfg.gamma) for k in range(batch.lengths.numel())])
+        ema_value = self.ema.baseline_for(float(returns.mean())) if cfg.baseline == "ema" else None
         adv = group_advantages(returns, cfg.num_generations, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std,
                                baseline=cfg.baseline, ema_value=ema_value, generator=self.generator)
         self.ema.update(float(returns.mean()))
@@ -352,8 +359,7 @@ class ClassicTrainer:
                     self.metrics.write(row)
                     if self.nonfinite_streak >= cfg.max_nonfinite_steps:
                         # No checkpoint of this state: the last one written is the one to go back to.
-                        kept = list_checkpoints(self.output_dir)
-                        where = f"{kept[-1]} is intact" if kept else "no checkpoint had been written yet"
+                        where = last_checkpoint_note(self.output_dir)
                         raise NonFiniteLossError(
                             f"max_nonfinite_steps: {self.nonfinite_streak} updates in a row (through update {self.update}) had an optimizer step "
                             f"with a NaN or inf loss or gradient, each skipped, so the run stopped; {where}. Lower learning_rate, check the "

@@ -39,7 +39,16 @@ from tqdm.auto import tqdm
 from transformers import get_scheduler
 
 from grpo_lm.advantages import EMABaseline, group_advantages, group_stats, informative_groups
-from grpo_lm.checkpoints import StopSignals, check_run_dir, list_checkpoints, load_trainer_state, prepare_run_dir, save_checkpoint, set_rng_state
+from grpo_lm.checkpoints import (
+    StopSignals,
+    check_run_dir,
+    last_checkpoint_note,
+    list_checkpoints,
+    load_trainer_state,
+    prepare_run_dir,
+    save_checkpoint,
+    set_rng_state,
+)
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
 from grpo_lm.lm.evaluation import evaluate
@@ -280,9 +289,7 @@ class GRPOTrainer:
             batch["sampling_stats"] = stats
         abstained = torch.isnan(batch["total"])
         rewards = batch["total"].nan_to_num(0.0)  # [B]
-        ema_value = None
-        if self.ema is not None:
-            ema_value = self.ema.value if self.ema.count else float(rewards.mean())
+        ema_value = self.ema.baseline_for(float(rewards.mean())) if self.ema is not None else None
         advantages = group_advantages(rewards, g, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std,
                                       corpo_threshold=cfg.corpo_threshold, baseline=cfg.baseline, ema_value=ema_value)
         if self.ema is not None:
@@ -473,8 +480,7 @@ class GRPOTrainer:
             self.log_completions(batch, rollout)
         if self.nonfinite_streak >= cfg.max_nonfinite_steps:
             # No checkpoint of this state: the last one written is the one to go back to.
-            kept = list_checkpoints(self.output_dir)
-            where = f"{kept[-1]} is intact" if kept else "no checkpoint had been written yet"
+            where = last_checkpoint_note(self.output_dir)
             raise NonFiniteLossError(
                 f"max_nonfinite_steps: {self.nonfinite_streak} optimizer updates in a row (through step {self.step}) had a NaN or inf "
                 f"loss or gradient and were skipped, so the run stopped; {where}. Lower learning_rate, use dtype float32, "
