@@ -31,6 +31,9 @@ Choices and departures, each on purpose:
   per group from N(group mean, group std)) and ``none`` (A = R). These subtract something that is
   not the group's own mean, so a group of equal rewards need not get 0 and its std may be 0: they
   take ``scale="batch"`` or ``"none"``.
+* ``mask`` leaves some members out of their group's statistics (they get 0). Classic mode's
+  ``return_type="reward_to_go"`` forms one group per time step from the G episodes of a group, of
+  which only those still running at that step are members.
 """
 
 from __future__ import annotations
@@ -59,17 +62,33 @@ def _check_groups(rewards: torch.Tensor, group_size: int) -> int:
     return rewards.numel() // group_size
 
 
-def group_stats(rewards: torch.Tensor, group_size: int, *, unbiased_std: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+def group_stats(rewards: torch.Tensor, group_size: int, *, unbiased_std: bool = False,
+                mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Per-group mean and std, each broadcast back to the flat shape [N*G].
+
+    ``mask`` ([N*G] bool) restricts each group's statistics to its members marked True; a group
+    with one member (or, for the sample std, none to spare) has std 0.
 
     >>> m, s = group_stats(torch.tensor([1.0, 0.0, 0.0, 1.0]), 4)
     >>> m.tolist(), s.tolist()
     ([0.5, 0.5, 0.5, 0.5], [0.5, 0.5, 0.5, 0.5])
+    >>> m, s = group_stats(torch.tensor([1.0, 3.0, 9.0, 0.0]), 4, mask=torch.tensor([True, True, False, False]))
+    >>> m.tolist(), s.tolist()
+    ([2.0, 2.0, 2.0, 2.0], [1.0, 1.0, 1.0, 1.0])
     """
     n_groups = _check_groups(rewards, group_size)
     grouped = rewards.float().view(n_groups, group_size)  # [N, G]
-    mean = grouped.mean(dim=1, keepdim=True)  # [N, 1]
-    std = grouped.std(dim=1, unbiased=unbiased_std, keepdim=True)  # [N, 1]
+    if mask is None:
+        mean = grouped.mean(dim=1, keepdim=True)  # [N, 1]
+        std = grouped.std(dim=1, unbiased=unbiased_std, keepdim=True)  # [N, 1]
+    else:
+        if mask.shape != rewards.shape:
+            raise ValueError(f"mask must have the shape of rewards, {tuple(rewards.shape)}; got {tuple(mask.shape)}")
+        m = mask.view(n_groups, group_size).float()  # [N, G]
+        count = m.sum(dim=1, keepdim=True)  # [N, 1] members of each group
+        mean = (grouped * m).sum(dim=1, keepdim=True) / count.clamp(min=1)
+        dof = (count - 1 if unbiased_std else count).clamp(min=1)
+        std = (((grouped - mean) ** 2 * m).sum(dim=1, keepdim=True) / dof).sqrt()
     return mean.expand_as(grouped).reshape(-1), std.expand_as(grouped).reshape(-1)
 
 
@@ -84,6 +103,7 @@ def group_advantages(
     baseline: Baseline = "group_mean",
     ema_value: float | None = None,
     generator: torch.Generator | None = None,
+    mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Group-relative advantages for N contiguous groups of ``group_size`` returns.
 
@@ -98,6 +118,9 @@ def group_advantages(
         baseline: what is subtracted; anything but ``group_mean`` dispatches to :func:`baseline_advantages`.
         ema_value: the EMA baseline's current value (``baseline="ema"``).
         generator: RNG for ``baseline="gaussian"``, for reproducible draws.
+        mask: [N*G] bool; only the members marked True take part in their group's mean and std
+            (and in the batch std), and the others get 0. Classic mode's per-step returns use it
+            for the episodes of a group that are still running at a time step. Group mean only.
 
     Returns:
         A float32 tensor of shape [N*G]; every sample of a group of equal rewards gets 0.
@@ -109,6 +132,8 @@ def group_advantages(
     """
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {', '.join(SCALES)}; got {scale!r}")
+    if mask is not None and (corpo_threshold is not None or baseline != "group_mean"):
+        raise ValueError("mask works with the group-mean baseline only (no corpo_threshold, baseline='group_mean')")
     if corpo_threshold is not None:
         if scale != "none":
             raise ValueError("CoRPO's advantage R - max(mean, threshold) is unscaled: use scale='none' with corpo_threshold")
@@ -116,18 +141,25 @@ def group_advantages(
     if baseline != "group_mean":
         return baseline_advantages(rewards, group_size, baseline=baseline, scale=scale, eps=eps, unbiased_std=unbiased_std,
                                    ema_value=ema_value, generator=generator)
-    mean, group_std = group_stats(rewards, group_size, unbiased_std=unbiased_std)
+    mean, group_std = group_stats(rewards, group_size, unbiased_std=unbiased_std, mask=mask)
     grouped = rewards.float().view(-1, group_size)  # [N, G]
     # Float rounding can leave (R - mean) at ~1e-9 for a group of equal rewards such as
-    # [0.1, 0.1, 0.1]; such a group carries no signal, so it is pinned to exactly 0.
+    # [0.1, 0.1, 0.1]; such a group carries no signal, so it is pinned to exactly 0. Under a mask
+    # "equal" means among the members (the others are filled with a member's value).
+    if mask is not None:
+        grouped = torch.where(mask.view_as(grouped), grouped, mean.view_as(grouped))
     all_equal = (grouped.amax(dim=1) == grouped.amin(dim=1)).repeat_interleave(group_size)  # [N*G]
     centred = torch.where(all_equal, torch.zeros_like(mean), rewards.float() - mean)  # [N*G]
+    if mask is not None:
+        centred = torch.where(mask, centred, torch.zeros_like(centred))
     if scale == "none":
         return centred
     if scale == "group":
         std = group_std
-    else:
+    elif mask is None:
         std = rewards.float().std(unbiased=unbiased_std).expand_as(centred)
+    else:
+        _, std = group_stats(rewards, rewards.numel(), unbiased_std=unbiased_std, mask=mask)
     return centred / (std + eps)
 
 

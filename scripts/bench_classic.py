@@ -1,12 +1,15 @@
 """Our GRPO and PPO against Stable-Baselines3's PPO on CartPole-v1, side by side in one run.
 
     .venv/bin/pip install -e '.[bench]'
-    .venv/bin/python scripts/bench_classic.py --seeds 0 1 2 3 4
+    .venv/bin/python scripts/bench_classic.py
 
-Per seed the three arms run one after another (ours GRPO, ours PPO, SB3 PPO, then the next seed),
-one process at a time and one torch thread each, so machine noise hits them alike:
+Per seed (default 0-9) the four arms run one after another (then the next seed), one process at a
+time and one torch thread each, so machine noise hits them alike:
 
-* ours GRPO: `grpo-lm classic --config configs/classic/cartpole.yaml` (the preset, no critic);
+* ours GRPO: `grpo-lm classic --config configs/classic/cartpole_reward_to_go.yaml` (no critic;
+  per-step returns against a per-time-step group baseline), the headline `ours_grpo`;
+* ours GRPO, episode returns: `grpo-lm classic --config configs/classic/cartpole.yaml` (the
+  overview's GRPO and the command's defaults: one return per episode), `ours_grpo_episode`;
 * ours PPO:  `grpo-lm classic --config configs/classic/cartpole_ppo.yaml` (rl-zoo settings);
 * SB3 PPO:   `stable_baselines3.PPO("MlpPolicy")` with rl-baselines3-zoo's CartPole-v1 settings
   (8 envs, n_steps 32, batch 256, 20 epochs, gamma 0.98, GAE lambda 0.8, lr and clip range
@@ -81,15 +84,16 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4])
+    parser.add_argument("--seeds", nargs="+", type=int, default=list(range(10)))
     parser.add_argument("--sb3_timesteps", type=int, default=100_000, help="SB3's budget (rl-zoo: 1e5)")
     parser.add_argument("--extra_flags", nargs=argparse.REMAINDER, default=[],
                         help="appended to both `grpo-lm classic` commands (the smoke test shortens the runs this way)")
     parser.add_argument("--runs", type=Path, default=Path("runs/bench_classic"))
     parser.add_argument("--out", type=Path, default=Path("benchmarks"))
     args = parser.parse_args()
-    arms: dict[str, list[dict[str, Any]]] = {"ours_grpo": [], "ours_ppo": [], "sb3_ppo": []}
-    configs = {"ours_grpo": "configs/classic/cartpole.yaml", "ours_ppo": "configs/classic/cartpole_ppo.yaml"}
+    arms: dict[str, list[dict[str, Any]]] = {"ours_grpo": [], "ours_grpo_episode": [], "ours_ppo": [], "sb3_ppo": []}
+    configs = {"ours_grpo": "configs/classic/cartpole_reward_to_go.yaml", "ours_grpo_episode": "configs/classic/cartpole.yaml",
+               "ours_ppo": "configs/classic/cartpole_ppo.yaml"}
     for seed in args.seeds:
         for arm in arms:
             if arm == "sb3_ppo":
@@ -107,14 +111,17 @@ def main() -> int:
         return x / y if x and y else None
 
     results |= {"ratio_steps_to_threshold_grpo_over_sb3": ratio("median_env_steps_to_threshold", "ours_grpo"),
+                "ratio_steps_to_threshold_grpo_episode_over_sb3": ratio("median_env_steps_to_threshold", "ours_grpo_episode"),
                 "ratio_steps_to_threshold_ppo_over_sb3": ratio("median_env_steps_to_threshold", "ours_ppo"),
-                "ratio_sps_grpo_over_sb3": ratio("sps", "ours_grpo"), "ratio_sps_ppo_over_sb3": ratio("sps", "ours_ppo"),
+                "ratio_sps_grpo_over_sb3": ratio("sps", "ours_grpo"), "ratio_sps_grpo_episode_over_sb3": ratio("sps", "ours_grpo_episode"),
+                "ratio_sps_ppo_over_sb3": ratio("sps", "ours_ppo"),
                 "seeds": args.seeds, "date": time.strftime("%Y-%m-%d")}
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "classic.json").write_text(json.dumps(results, indent=2) + "\n")
     lines = ["| arm | median env steps to 475 (reached) | env steps/s, median (min-max) | steps ratio vs SB3 | steps/s ratio vs SB3 |",
              "|---|---|---|---|---|"]
-    for arm, label in (("ours_grpo", "ours, GRPO preset"), ("ours_ppo", "ours, PPO (rl-zoo settings)"), ("sb3_ppo", "SB3 PPO (rl-zoo settings)")):
+    for arm, label in (("ours_grpo", "ours, GRPO reward-to-go preset"), ("ours_grpo_episode", "ours, GRPO episode-return preset"),
+                       ("ours_ppo", "ours, PPO (rl-zoo settings)"), ("sb3_ppo", "SB3 PPO (rl-zoo settings)")):
         r = results[arm]
         steps = f"{r['median_env_steps_to_threshold']:,.0f}" if r["median_env_steps_to_threshold"] else "-"
         rs = ratio("median_env_steps_to_threshold", arm) if arm != "sb3_ppo" else 1.0

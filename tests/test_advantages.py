@@ -73,3 +73,49 @@ def test_bad_layout_raises(rewards, g, match):
 def test_unknown_scale_lists_valid_ones():
     with pytest.raises(ValueError, match="group, batch, none"):
         group_advantages(torch.zeros(4), 2, scale="std")  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------- masked groups (classic mode's per-step returns)
+
+
+def test_a_mask_leaves_non_members_out_of_the_statistics_and_gives_them_zero():
+    # group 1: members 1 and 3 (mean 2, population std 1); 9 and 0 are not members.
+    # group 2: members 4, 4, 7 (mean 5, std sqrt(2)); the -50 is not one.
+    r = torch.tensor([1.0, 3.0, 9.0, 0.0, 4.0, 4.0, -50.0, 7.0])
+    mask = torch.tensor([True, True, False, False, True, True, False, True])
+    adv = group_advantages(r, 4, mask=mask)
+    s2 = 2 ** 0.5
+    assert adv.tolist() == pytest.approx([-1 / (1 + EPS), 1 / (1 + EPS), 0.0, 0.0, -1 / (s2 + EPS), -1 / (s2 + EPS), 0.0, 2 / (s2 + EPS)], rel=1e-6)
+    # the sample std divides by (members - 1): group 1 has std sqrt(2), group 2 sqrt(3)
+    adv = group_advantages(r, 4, mask=mask, unbiased_std=True)
+    assert adv[[0, 7]].tolist() == pytest.approx([-1 / (s2 + EPS), 2 / (3 ** 0.5 + EPS)], rel=1e-6)
+
+
+def test_a_group_with_one_member_or_equal_members_gets_exactly_zero():
+    r = torch.tensor([5.0, 2.0, 0.1, 0.1, 0.1, 8.0])
+    mask = torch.tensor([True, False, True, True, True, False])
+    assert torch.equal(group_advantages(r, 2, mask=mask), torch.zeros(6))
+    # no members at all: still 0, not NaN
+    assert torch.equal(group_advantages(r, 2, mask=torch.zeros(6, dtype=torch.bool)), torch.zeros(6))
+
+
+def test_a_full_mask_changes_nothing():
+    r = torch.tensor([3.0, 1.0, 2.0, 2.0, 5.0, -1.0])
+    for scale in ("group", "batch", "none"):
+        expected = group_advantages(r, 3, scale=scale)
+        assert group_advantages(r, 3, scale=scale, mask=torch.ones(6, dtype=torch.bool)).tolist() == pytest.approx(expected.tolist(), rel=1e-6)
+
+
+def test_a_masked_batch_scale_takes_the_std_of_the_members_only():
+    r = torch.tensor([0.0, 2.0, 100.0, 1.0, 3.0, -100.0])
+    mask = torch.tensor([True, True, False, True, True, False])
+    std = torch.tensor([0.0, 2.0, 1.0, 3.0]).std(unbiased=False).item()
+    assert group_advantages(r, 3, scale="batch", mask=mask).tolist() == pytest.approx(
+        [-1 / (std + EPS), 1 / (std + EPS), 0.0, -1 / (std + EPS), 1 / (std + EPS), 0.0], rel=1e-6)
+
+
+def test_a_mask_refuses_the_other_baselines_and_a_wrong_shape():
+    with pytest.raises(ValueError, match="group-mean baseline only"):
+        group_advantages(torch.zeros(4), 2, scale="batch", baseline="none", mask=torch.ones(4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="mask must have the shape"):
+        group_advantages(torch.zeros(4), 2, mask=torch.ones(3, dtype=torch.bool))

@@ -56,3 +56,53 @@ def test_bench_lm_script_runs(tmp_path):
     assert result["roofline"]["flops_per_generated_token"] > 0 and result["roofline"]["raw_generate"]["tokens_per_s"] > 0
     assert {"settings", "machine", "date", "differences", "targets"} <= set(result)
     assert "| ours / TRL |" in (tmp_path / "lm.md").read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("loss_type", ["grpo", "dapo", "dr_grpo"])
+def test_one_update_has_trls_loss_and_gradient(tmp_path, loss_type):
+    """The benchmark compares like with like: on one batch of sampled completions (left-padded prompts of different
+    lengths, completions ending at EOS or clipped), our loss and every parameter's gradient equal TRL's."""
+    trl = pytest.importorskip("trl")
+    import torch
+    from datasets import Dataset
+    from transformers import AutoModelForCausalLM
+
+    from grpo_lm.advantages import group_advantages
+    from grpo_lm.lm.generation import sample, token_logprobs
+    from grpo_lm.losses import policy_loss
+
+    torch.manual_seed(0)
+    tokenizer = build_tokenizer()
+    build_model(tokenizer).save_pretrained(tmp_path / "model")
+    tokenizer.save_pretrained(tmp_path / "model")
+    ours = AutoModelForCausalLM.from_pretrained(tmp_path / "model", dtype=torch.float32)
+    g, prompts = 4, ["7+5=", "12+34=", "3+80=", "99+99="]
+    rollout = sample(ours, tokenizer, [p for p in prompts for _ in range(g)], max_completion_length=6)
+    assert rollout.prompt_mask.sum(dim=1).unique().numel() > 1 and rollout.clipped.any() and not rollout.clipped.all()
+    advantages = group_advantages(torch.rand(len(prompts) * g), g, unbiased_std=True)
+
+    ours.train()
+    logp, _ = token_logprobs(ours, rollout.prompt_ids, rollout.prompt_mask, rollout.completion_ids, rollout.completion_mask,
+                             temperature=1.0, group_size=g)
+    loss = policy_loss(logp, logp.detach(), advantages, rollout.completion_mask, loss_type=loss_type, epsilon=0.2,
+                       max_completion_length=6).loss
+    loss.backward()
+
+    config = trl.GRPOConfig(output_dir=str(tmp_path / "trl"), use_cpu=True, bf16=False, model_init_kwargs={"dtype": torch.float32},
+                            per_device_train_batch_size=len(prompts) * g, num_generations=g, max_completion_length=6,
+                            loss_type=loss_type, epsilon=0.2, beta=0.0, report_to="none", activation_checkpointing=False)
+    trainer = trl.GRPOTrainer(model=str(tmp_path / "model"), reward_funcs=lambda completions, **_: [0.0] * len(completions), args=config,
+                              train_dataset=Dataset.from_list([{"prompt": p} for p in prompts]), processing_class=tokenizer)
+    trainer.model.train()
+    trainer.current_gradient_accumulation_steps = 1  # what TRL's training loop sets before each step (nothing accumulated)
+    inputs = {"prompt_ids": rollout.prompt_ids, "prompt_mask": rollout.prompt_mask, "completion_ids": rollout.completion_ids,
+              "completion_mask": rollout.completion_mask, "advantages": advantages,
+              "num_items_in_batch": rollout.completion_mask.sum()}  # dapo's normaliser: the generation batch's tokens
+    trl_loss = trainer.compute_loss(trainer.model, inputs)
+    trl_loss.backward()
+
+    assert float(loss) == pytest.approx(float(trl_loss), rel=1e-5, abs=1e-7)
+    theirs = dict(trainer.model.named_parameters())
+    for name, p in ours.named_parameters():
+        assert torch.allclose(p.grad, theirs[name].grad, rtol=1e-4, atol=1e-7), name

@@ -24,6 +24,8 @@ from grpo_lm.cli import main
 from grpo_lm.errors import ConfigError
 from grpo_lm.outputs import read_jsonl
 
+PRESETS = Path(__file__).parent.parent / "configs" / "classic"
+
 
 def run(tmp_path, name: str = "run", **overrides) -> tuple[ClassicTrainer, dict]:
     cfg = ClassicConfig(output_dir=str(tmp_path / name), progress=False, **overrides)
@@ -195,6 +197,36 @@ def test_an_episode_advantage_is_constant_over_its_steps(tmp_path, monkeypatch):
     assert torch.allclose(per_episode, grpo_lm.advantages.group_advantages(returns, 4))
 
 
+def test_reward_to_go_compares_each_step_with_the_same_step_of_the_group_episodes_still_running(tmp_path, monkeypatch):
+    seen = {}
+    real = ClassicTrainer.optimize
+
+    def spy(self, obs, actions, old_logp, advantages, *args, **kwargs):
+        seen["adv"] = advantages.clone()
+        return real(self, obs, actions, old_logp, advantages, *args, **kwargs)
+
+    monkeypatch.setattr(ClassicTrainer, "optimize", spy)
+    # gamma = 1 makes CartPole's return from step t the steps left, T_i - t: at step t the
+    # advantage of episode i is (T_i - mean T_j) / (std T_j + eps) over the episodes j of its group
+    # with T_j > t, and 0 once it alone is left.
+    trainer = ClassicTrainer(ClassicConfig(output_dir=str(tmp_path / "r"), progress=False, num_generations=3, num_groups=2,
+                                           return_type="reward_to_go", gamma=1.0, total_timesteps=10), log=lambda *_: None)
+    batch = trainer.collector.collect(trainer.policy, trainer.generator)
+    trainer.collector.collect = lambda *a, **k: batch  # type: ignore[method-assign]
+    trainer.update_episodes()
+    lengths = batch.lengths.tolist()
+    assert len(set(lengths[:3])) == 3, "the check below wants a group whose episodes differ in length"
+    expected = []
+    for k, n in enumerate(lengths):
+        group = lengths[k // 3 * 3 : k // 3 * 3 + 3]
+        for t in range(n):
+            running = [m for m in group if m > t]
+            mean = sum(running) / len(running)
+            std = (sum((m - mean) ** 2 for m in running) / len(running)) ** 0.5
+            expected.append(0.0 if len(running) == 1 else (n - mean) / (std + 1e-4))
+    assert seen["adv"].tolist() == pytest.approx(expected, rel=1e-5, abs=1e-6)
+
+
 # ---------------------------------------------------------------- runs, outputs, determinism
 
 
@@ -214,9 +246,9 @@ def _comparable(rows: list[dict]) -> list[dict]:
     return [{k: v for k, v in r.items() if k not in ("sps", "wall_seconds")} for r in rows]
 
 
-@pytest.mark.parametrize("algo", ["grpo", "ppo", "hybrid_grpo"])
-def test_same_seed_gives_identical_metrics(tmp_path, algo):
-    kwargs = dict(algo=algo, total_timesteps=700, num_generations=4, num_envs=2, num_steps=64, seed=5)
+@pytest.mark.parametrize(("algo", "return_type"), [("grpo", "episode"), ("grpo", "reward_to_go"), ("ppo", "episode"), ("hybrid_grpo", "episode")])
+def test_same_seed_gives_identical_metrics(tmp_path, algo, return_type):
+    kwargs = dict(algo=algo, return_type=return_type, total_timesteps=700, num_generations=4, num_envs=2, num_steps=64, seed=5)
     a, _ = run(tmp_path, "a", **kwargs)
     b, _ = run(tmp_path, "b", **kwargs)
     c, _ = run(tmp_path, "c", **{**kwargs, "seed": 6})
@@ -252,6 +284,14 @@ def test_default_preset_solves_cartpole(tmp_path):
     assert summary["env_steps_to_threshold"] is not None and summary["final_return_mean"] >= 400
 
 
+def test_reward_to_go_preset_solves_cartpole(tmp_path):
+    """configs/classic/cartpole_reward_to_go.yaml reaches 475 on CartPole-v1 (seed 0), as the benchmark's headline GRPO arm."""
+    cfg = parse_args(ClassicConfig, ["--config", str(PRESETS / "cartpole_reward_to_go.yaml"), "--output_dir", str(tmp_path / "r"),
+                                     "--progress", "false"], "grpo-lm classic", "")
+    summary = ClassicTrainer(cfg, log=lambda *_: None).train()
+    assert summary["env_steps_to_threshold"] is not None and summary["final_return_mean"] >= 400
+
+
 # ---------------------------------------------------------------- bad input
 
 
@@ -261,6 +301,8 @@ def test_default_preset_solves_cartpole(tmp_path):
     (["--baseline", "ema"], "baseline: 'ema' does not centre each group"),
     (["--gamma", "1.5"], "gamma: must be in [0, 1]"),
     (["--algo", "a2c"], "algo: must be one of grpo, ppo, hybrid_grpo"),
+    (["--algo", "ppo", "--return_type", "reward_to_go"], "return_type: reward_to_go is an advantage of algo grpo"),
+    (["--return_type", "reward_to_go", "--baseline", "none", "--scale_rewards", "none"], "return_type: reward_to_go compares each step"),
     (["--env_id", "Blackjack-v1"], "observation space; classic mode needs Box observations"),
 ])
 def test_bad_input_is_one_line_with_exit_2(tmp_path, capsys, argv, message):
@@ -276,9 +318,6 @@ def test_an_existing_run_is_refused_and_left_untouched(tmp_path):
     with pytest.raises(ConfigError, match="already holds a run"):
         ClassicTrainer(ClassicConfig(output_dir=str(out), progress=False))
     assert (out / "summary.json").read_text() == "{}"
-
-
-PRESETS = Path(__file__).parent.parent / "configs" / "classic"
 
 
 @pytest.mark.parametrize("preset", sorted(PRESETS.glob("*.yaml")), ids=lambda p: p.name)
@@ -303,5 +342,5 @@ def test_bench_classic_script_runs(tmp_path):
     subprocess.run([sys.executable, "scripts/bench_classic.py", "--seeds", "0", "--sb3_timesteps", "2000", "--runs", str(tmp_path / "runs"),
                     "--out", str(tmp_path), "--extra_flags", "--total_timesteps", "2000"], cwd=root, check=True, capture_output=True)
     result = json.loads((tmp_path / "classic.json").read_text())
-    for arm in ("ours_grpo", "ours_ppo", "sb3_ppo"):
+    for arm in ("ours_grpo", "ours_grpo_episode", "ours_ppo", "sb3_ppo"):
         assert {"median_env_steps_to_threshold", "sps"} <= set(result[arm])

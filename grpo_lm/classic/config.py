@@ -18,6 +18,7 @@ from grpo_lm.advantages import BASELINES, SCALES
 from grpo_lm.errors import ConfigError
 
 ALGOS: tuple[str, ...] = ("grpo", "ppo", "hybrid_grpo")
+RETURN_TYPES: tuple[str, ...] = ("episode", "reward_to_go")
 
 
 @dataclass
@@ -41,6 +42,8 @@ class ClassicConfig:
     """batch = every episode starts from its own random state, as in the classic-control study; start_state = the G environments of a group are reset with one seed, so they share a start state, like G completions of one prompt."""
     gamma: float = 0.99
     """Discount of the Monte Carlo return sum_t gamma^t r_t (1 = the undiscounted return); PPO's and the critic's discount too."""
+    return_type: Literal["episode", "reward_to_go"] = "episode"
+    """grpo: episode = one discounted return per episode, normalised within the group and given to each of its steps (the overview's GRPO); reward_to_go = each step's discounted return from that step on, normalised against the same time step of the group's episodes still running then (a per-time-step group baseline)."""
     scale_rewards: Literal["group", "batch", "none"] = "group"
     """Divide centred returns by the std of each group (GRPO), of the whole update, or not at all."""
     unbiased_std: bool = False
@@ -127,6 +130,10 @@ class ClassicConfig:
             raise ConfigError(f"baseline: '{self.baseline}' does not centre each group, so a group's std may be 0; set scale_rewards to batch or none")
         if not 0 < self.baseline_ema_decay < 1:
             raise ConfigError(f"baseline_ema_decay: must be in (0, 1), got {self.baseline_ema_decay}")
+        if self.return_type == "reward_to_go" and self.algo != "grpo":
+            raise ConfigError(f"return_type: reward_to_go is an advantage of algo grpo; {self.algo} takes return_type episode")
+        if self.return_type == "reward_to_go" and self.baseline != "group_mean":
+            raise ConfigError(f"return_type: reward_to_go compares each step with the group's same step; use baseline group_mean, not {self.baseline}")
         if self.algo == "hybrid_grpo" and self.baseline != "group_mean":
             raise ConfigError("baseline: hybrid_grpo's group signal is the group-standardised return; leave baseline at group_mean")
         if self.init_log_std is not None and not math.isfinite(self.init_log_std):
@@ -134,7 +141,7 @@ class ClassicConfig:
         if self.resume and self.overwrite:
             raise ConfigError("resume and overwrite: choose one")
         check_env_id(self.env_id)
-        assert self.algo in ALGOS and self.scale_rewards in SCALES and self.baseline in BASELINES
+        assert self.algo in ALGOS and self.scale_rewards in SCALES and self.baseline in BASELINES and self.return_type in RETURN_TYPES
 
     @property
     def episodes_per_update(self) -> int:

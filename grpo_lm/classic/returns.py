@@ -5,6 +5,9 @@ function LM mode calls, applied to one discounted return per episode.
 
 * :func:`discounted_return` is the overview's R(tau) = sum_{t=0}^{H-1} gamma^t r_t, one number per
   episode; with gamma = 1 it is the plain sum.
+* :func:`reward_to_go` is G_t = sum_{k>=t} gamma^(k-t) r_k for every step of every episode, laid
+  out [E, T] with a mask of the steps that exist, so that the G episodes of a group can be compared
+  at the same time step t.
 * :func:`gae` is generalised advantage estimation (Schulman et al. 2016), with SB3's handling of
   time limits: a step that was *truncated* bootstraps from V(final observation), one that
   *terminated* does not, and neither leaks into the next episode.
@@ -31,6 +34,32 @@ def discounted_return(rewards: torch.Tensor, gamma: float) -> float:
     """
     t = torch.arange(rewards.numel(), dtype=torch.float64)
     return float((rewards.double() * torch.pow(torch.tensor(gamma, dtype=torch.float64), t)).sum())
+
+
+def reward_to_go(rewards: torch.Tensor, lengths: torch.Tensor, gamma: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Discounted return from each step on, for episodes stored one after another.
+
+    Args:
+        rewards: [S] the steps' rewards, episode after episode (S = lengths.sum()).
+        lengths: [E] steps per episode.
+
+    Returns:
+        ([E, T] returns G_t, 0 past an episode's end; [E, T] bool, True where step t exists),
+        with T the longest episode. ``returns[mask]`` gives back the [S] steps in storage order.
+
+    >>> g, m = reward_to_go(torch.tensor([1.0, 1.0, 1.0, 2.0]), torch.tensor([3, 1]), 0.5)
+    >>> g.tolist(), m.tolist()
+    ([[1.75, 1.5, 1.0], [2.0, 0.0, 0.0]], [[True, True, True], [True, False, False]])
+    """
+    mask = torch.arange(int(lengths.max()))[None, :] < lengths[:, None]  # [E, T]
+    padded = torch.zeros(mask.shape, dtype=torch.float64)
+    padded[mask] = rewards.double()
+    returns = torch.zeros_like(padded)
+    running = torch.zeros(mask.shape[0], dtype=torch.float64)  # [E]
+    for t in reversed(range(mask.shape[1])):
+        running = padded[:, t] + gamma * running  # zero past the end, so nothing leaks backwards
+        returns[:, t] = running
+    return returns.float(), mask
 
 
 def gae(

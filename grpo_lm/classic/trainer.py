@@ -26,8 +26,12 @@ updates in a row with one stop the run with its checkpoints intact.
 
 Departure from the classic-control study's code (Oliveira et al., arXiv 2511.03527), on purpose:
 its episode mode weights each step by the discounted reward-to-go from that step minus the
-baseline; here, as in the project's overview and in LM mode, the whole episode's discounted
-return is the one number that is normalised within the group, constant over the episode.
+baseline; here, by default and as in the project's overview and in LM mode, the whole episode's
+discounted return is the one number that is normalised within the group, constant over the
+episode. ``return_type="reward_to_go"`` (opt-in) takes the reward-to-go instead, but with a
+baseline per time step: step t of an episode is normalised against step t of the group's other
+episodes still running then, not against whole-episode returns (the study's mix of the two was
+slower on CartPole here; see the README's classic-control section).
 """
 
 from __future__ import annotations
@@ -54,7 +58,7 @@ from grpo_lm.checkpoints import (
 )
 from grpo_lm.classic.config import ClassicConfig
 from grpo_lm.classic.policy import Critic, policy_for
-from grpo_lm.classic.returns import discounted_return, gae, hybrid_advantages
+from grpo_lm.classic.returns import discounted_return, gae, hybrid_advantages, reward_to_go
 from grpo_lm.classic.rollout import EpisodeBatch, EpisodeCollector, StepCollector
 from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
 from grpo_lm.losses import policy_loss
@@ -201,17 +205,28 @@ class ClassicTrainer:
     # ----------------------------------------------------------------- advantages, per algorithm
 
     def group_signal(self, batch: EpisodeBatch) -> tuple[torch.Tensor, dict[str, float]]:
-        """One advantage per episode from the shared core: [E], contiguous groups of G."""
+        """[S] advantages of the update's steps from the shared core (contiguous groups of G episodes)."""
         cfg = self.cfg
-        returns = torch.tensor([discounted_return(batch.episode_rewards(k), cfg.gamma) for k in range(batch.lengths.numel())])
-        ema_value = self.ema.baseline_for(float(returns.mean())) if cfg.baseline == "ema" else None
-        adv = group_advantages(returns, cfg.num_generations, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std,
-                               baseline=cfg.baseline, ema_value=ema_value, generator=self.generator)
+        g = cfg.num_generations
+        returns = torch.tensor([discounted_return(batch.episode_rewards(k), cfg.gamma) for k in range(batch.lengths.numel())])  # [E]
+        if cfg.return_type == "reward_to_go":
+            to_go, exists = reward_to_go(batch.rewards, batch.lengths, cfg.gamma)  # [E, T] each
+            # One group per (group of G episodes, time step t), whose members are the episodes
+            # still running at t. Flattening time-major ([T, E] -> [T*E]) keeps each group's G
+            # episodes contiguous, the layout group_advantages takes.
+            adv = group_advantages(to_go.T.reshape(-1), g, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std,
+                                   mask=exists.T.reshape(-1))
+            step_adv = adv.view(exists.shape[1], exists.shape[0]).T[exists]  # [S], storage order
+        else:
+            ema_value = self.ema.baseline_for(float(returns.mean())) if cfg.baseline == "ema" else None
+            adv = group_advantages(returns, g, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std,
+                                   baseline=cfg.baseline, ema_value=ema_value, generator=self.generator)
+            step_adv = adv[batch.episode_index]  # [S], constant over each episode
         self.ema.update(float(returns.mean()))
-        _, std = group_stats(returns, cfg.num_generations)
+        _, std = group_stats(returns, g)
         stats = {"discounted_return": float(returns.mean()),
-                 "frac_reward_zero_std": float((std.view(-1, cfg.num_generations)[:, 0] == 0).float().mean())}
-        return adv, stats
+                 "frac_reward_zero_std": float((std.view(-1, g)[:, 0] == 0).float().mean())}
+        return step_adv, stats
 
     def episode_critic_targets(self, batch: EpisodeBatch) -> tuple[torch.Tensor, torch.Tensor]:
         """GAE advantages [S] and old values [S] over whole episodes (Hybrid GRPO's critic term)."""
@@ -291,8 +306,7 @@ class ClassicTrainer:
         """GRPO or Hybrid GRPO: collect the groups' episodes, score them, optimise. Returns (stats, env steps)."""
         assert isinstance(self.collector, EpisodeCollector)
         batch = self.collector.collect(self.policy, self.generator)
-        group_adv, stats = self.group_signal(batch)
-        step_adv = group_adv[batch.episode_index]  # [S], constant over each episode
+        step_adv, stats = self.group_signal(batch)
         if self.cfg.algo == "hybrid_grpo":
             critic_adv, values = self.episode_critic_targets(batch)
             stats |= self.optimize(batch.obs, batch.actions, batch.logp, hybrid_advantages(step_adv, critic_adv),
