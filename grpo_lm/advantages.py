@@ -67,7 +67,7 @@ def group_stats(rewards: torch.Tensor, group_size: int, *, unbiased_std: bool = 
     """Per-group mean and std, each broadcast back to the flat shape [N*G].
 
     ``mask`` ([N*G] bool) restricts each group's statistics to its members marked True; a group
-    with one member (or, for the sample std, none to spare) has std 0.
+    with fewer than two members has std 0 (and, with no member, mean 0).
 
     >>> m, s = group_stats(torch.tensor([1.0, 0.0, 0.0, 1.0]), 4)
     >>> m.tolist(), s.tolist()
@@ -145,7 +145,8 @@ def group_advantages(
     grouped = rewards.float().view(-1, group_size)  # [N, G]
     # Float rounding can leave (R - mean) at ~1e-9 for a group of equal rewards such as
     # [0.1, 0.1, 0.1]; such a group carries no signal, so it is pinned to exactly 0. Under a mask
-    # "equal" means among the members (the others are filled with a member's value).
+    # "equal" means among the members: the others are filled with the members' mean, which lies
+    # between the members' values and so changes neither the max nor the min.
     if mask is not None:
         grouped = torch.where(mask.view_as(grouped), grouped, mean.view_as(grouped))
     all_equal = (grouped.amax(dim=1) == grouped.amin(dim=1)).repeat_interleave(group_size)  # [N*G]

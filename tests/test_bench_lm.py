@@ -40,6 +40,26 @@ def test_bench_options_parse_the_project_way_and_each_is_documented():
     assert set(field_docs(bench_lm.BenchArgs)) == {f for f in bench_lm.BenchArgs.__dataclass_fields__}
 
 
+def test_pool_lm_seeds_pairs_the_seeds_of_several_runs(tmp_path):
+    import pool_lm_seeds
+
+    assert pool_lm_seeds.sign_test_p(0, 0) == 1.0
+    assert pool_lm_seeds.sign_test_p(5, 0) == pytest.approx(2 / 32)  # 2 * (1/2)^5
+    assert pool_lm_seeds.sign_test_p(2, 4) == pytest.approx(2 * (1 + 6 + 15) / 64)
+
+    def lm_json(name: str, pairs: dict[int, tuple[float, float]]) -> Path:
+        runs = [{"side": side, "seed": seed, "heldout_accuracy": acc[i]} for seed, acc in pairs.items() for i, side in enumerate(("ours", "trl"))]
+        (tmp_path / name).write_text(json.dumps({"runs": runs}))
+        return tmp_path / name
+
+    a, b = lm_json("a.json", {0: (0.5, 0.4), 1: (0.3, 0.4)}), lm_json("b.json", {2: (0.6, 0.5)})
+    out = subprocess.run([sys.executable, "scripts/pool_lm_seeds.py", str(a), str(b)], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    assert "| 1 | 0.300 | 0.400 | -0.100 |" in out and "3 seeds. Median: ours 0.500, TRL 0.400" in out
+    assert "Ours higher on 2, TRL higher on 1, ties 0; two-sided sign test p = 1.00" in out
+    again = subprocess.run([sys.executable, "scripts/pool_lm_seeds.py", str(a), str(a)], cwd=ROOT, capture_output=True, text=True)
+    assert again.returncode == 2 and "seed 0 of ours is already in an earlier file" in again.stderr
+
+
 @pytest.mark.slow
 def test_bench_lm_script_runs(tmp_path):
     """A one-round, one-repetition run of both sides plus the roofline and profile: every documented key is written."""
