@@ -6,7 +6,7 @@ Each lm.json holds one run per side and seed. The seeds must not repeat across t
 seed the script pairs our held-out accuracy with TRL's (same prompts, same order, same budget of
 completions). It prints the pairs, the medians and means of each side, the wins, and a two-sided
 sign test of "neither side wins more often" (ties dropped). It also prints the mean difference
-with its standard error over seeds. Writes nothing.
+with its standard error, paired by seed and unpaired. Writes nothing.
 """
 
 from __future__ import annotations
@@ -46,10 +46,14 @@ def main() -> int:
         print(f"| {s} | {acc['ours'][s]:.3f} | {acc['trl'][s]:.3f} | {d:+.3f} |")
     wins, losses = sum(d > 0 for d in diffs), sum(d < 0 for d in diffs)
     ours, trl = [acc["ours"][s] for s in seeds], [acc["trl"][s] for s in seeds]
-    sem = statistics.stdev(diffs) / math.sqrt(len(diffs)) if len(diffs) > 1 else float("nan")
-    print(f"\n{len(seeds)} seeds. Median: ours {statistics.median(ours):.3f}, TRL {statistics.median(trl):.3f}. "
-          f"Mean: ours {statistics.mean(ours):.4f}, TRL {statistics.mean(trl):.4f}; difference {statistics.mean(diffs):+.4f} "
-          f"+- {sem:.4f} (standard error over seeds).")
+    n = len(seeds)
+    paired = statistics.stdev(diffs) / math.sqrt(n) if n > 1 else float("nan")
+    # The two libraries draw different random streams from one seed, so the pairing shares only the
+    # prompts: the unpaired error of the difference of means is the more cautious one.
+    unpaired = math.sqrt((statistics.variance(ours) + statistics.variance(trl)) / n) if n > 1 else float("nan")
+    print(f"\n{n} seeds. Median: ours {statistics.median(ours):.3f}, TRL {statistics.median(trl):.3f}. "
+          f"Mean: ours {statistics.mean(ours):.4f}, TRL {statistics.mean(trl):.4f}; difference {statistics.mean(diffs):+.4f}, "
+          f"standard error {paired:.4f} paired by seed, {unpaired:.4f} unpaired.")
     print(f"Ours higher on {wins}, TRL higher on {losses}, ties {len(seeds) - wins - losses}; "
           f"two-sided sign test p = {sign_test_p(wins, losses):.2f}.")
     return 0

@@ -126,3 +126,32 @@ def test_one_update_has_trls_loss_and_gradient(tmp_path, loss_type):
     theirs = dict(trainer.model.named_parameters())
     for name, p in ours.named_parameters():
         assert torch.allclose(p.grad, theirs[name].grad, rtol=1e-4, atol=1e-7), name
+
+
+@pytest.mark.slow
+def test_trls_generation_draws_our_samples_under_one_seed(tmp_path):
+    """The benchmark's sampling settings give TRL's generation path and ours one distribution: seeded alike, the same tokens."""
+    trl = pytest.importorskip("trl")
+    import torch
+    from datasets import Dataset
+
+    from grpo_lm.lm.generation import sample
+    from grpo_lm.lm.models import load_model_and_tokenizer
+
+    tokenizer = build_tokenizer()
+    build_model(tokenizer).save_pretrained(tmp_path / "model")
+    tokenizer.save_pretrained(tmp_path / "model")
+    model, tokenizer = load_model_and_tokenizer(str(tmp_path / "model"))
+    args = bench_lm.BenchArgs(num_generations=4, max_completion_length=6)
+    rows = [{"prompt": p} for p in ["7+5=", "12+34=", "3+80="]]
+    trainer = trl.GRPOTrainer(model=str(tmp_path / "model"), reward_funcs=lambda completions, **_: [0.0] * len(completions),
+                              args=bench_lm.trl_config(args, 0, tmp_path / "trl"), train_dataset=Dataset.from_list(rows),
+                              processing_class=tokenizer)
+    prompts = [r["prompt"] for r in rows for _ in range(4)]
+    for seed in range(3):
+        torch.manual_seed(seed)
+        ours = sample(model, tokenizer, prompts, max_completion_length=6)
+        torch.manual_seed(seed)
+        prompt_ids, _, fields = trainer._tokenize_prompts(prompts)
+        theirs, _ = trainer._generate_single_turn(prompt_ids, None, fields, 4)
+        assert ours.completion_id_lists() == theirs, seed
