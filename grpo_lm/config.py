@@ -163,7 +163,7 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     logprob_chunk_size: int = 0
     """Score completion tokens this many positions at a time, recomputing each chunk's logits in the backward pass, so no [batch, completion, vocab] float32 tensor is held; 0 = all at once."""
     share_prompt_forward: bool = True
-    """Score each group's prompt once and reuse its keys and values for the G completions (same log-probs and gradients, fewer prompt forwards). Off under gradient_checkpointing or logprob_chunk_size, whose passes take no cache."""
+    """Run each group's prompt once and reuse its keys and values for the G completions, in generation's prefill and in scoring (the same samples, log-probs and gradients, fewer prompt forwards). Scoring does not share under gradient_checkpointing or logprob_chunk_size, whose passes take no cache."""
 
     use_peft: bool = False
     """Train a LoRA adapter (peft) on the frozen model instead of all its weights; with beta > 0 the reference is the same model with the adapter switched off, so no copy is stored."""

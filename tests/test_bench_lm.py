@@ -129,7 +129,8 @@ def test_one_update_has_trls_loss_and_gradient(tmp_path, loss_type):
 
 
 @pytest.mark.slow
-def test_trls_generation_draws_our_samples_under_one_seed(tmp_path):
+@pytest.mark.parametrize("group_size", [1, 4])  # 4: our trainer's path, each distinct prompt prefilled once
+def test_trls_generation_draws_our_samples_under_one_seed(tmp_path, group_size):
     """The benchmark's sampling settings give TRL's generation path and ours one distribution: seeded alike, the same tokens."""
     trl = pytest.importorskip("trl")
     import torch
@@ -150,7 +151,7 @@ def test_trls_generation_draws_our_samples_under_one_seed(tmp_path):
     prompts = [r["prompt"] for r in rows for _ in range(4)]
     for seed in range(3):
         torch.manual_seed(seed)
-        ours = sample(model, tokenizer, prompts, max_completion_length=6)
+        ours = sample(model, tokenizer, prompts, max_completion_length=6, group_size=group_size)
         torch.manual_seed(seed)
         prompt_ids, _, fields = trainer._tokenize_prompts(prompts)
         theirs, _ = trainer._generate_single_turn(prompt_ids, None, fields, 4)

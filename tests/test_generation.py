@@ -99,6 +99,32 @@ def test_shared_prompt_forward_gives_the_plain_log_probs_and_gradients(tiny_mode
     assert any(float(g.abs().max()) > 0 for g in plain_grads.values())
 
 
+def test_a_shared_prefill_samples_what_the_plain_one_does(tiny_model_dir, monkeypatch):
+    """group_size prefills each distinct prompt once; seeded alike, the samples are the same tokens."""
+    import grpo_lm.lm.generation as generation
+
+    model, tok = load(tiny_model_dir)
+    calls = []
+    real = generation.shared_prompt_cache
+    monkeypatch.setattr(generation, "shared_prompt_cache", lambda *a, **k: calls.append(a[1].shape) or real(*a, **k))
+    prompts = [p for p in ["1+1=", "12+34=", "7+5="] for _ in range(4)]  # left-padded to different widths
+    for seed in range(3):
+        torch.manual_seed(seed)
+        plain = sample(model, tok, prompts, max_completion_length=6, temperature=1.0)
+        torch.manual_seed(seed)
+        shared = sample(model, tok, prompts, max_completion_length=6, temperature=1.0, group_size=4)
+        assert shared.completion_id_lists() == plain.completion_id_lists() and shared.texts == plain.texts
+        assert torch.equal(shared.prompt_ids, plain.prompt_ids) and torch.equal(shared.clipped, plain.clipped)
+    assert calls == [torch.Size([12, 6])] * 3  # the shared path ran, on all B = 12 rows, prefilling N = 3
+    # Not in runs of G equal prompts, or a prompt of one token: the plain prefill, the same samples.
+    for rows in ([p for p in ["1+1=", "12+34="] for _ in range(2)] * 2, [p for p in ["7", "12+34="] for _ in range(4)]):
+        torch.manual_seed(0)
+        plain = sample(model, tok, rows, max_completion_length=6)
+        torch.manual_seed(0)
+        assert sample(model, tok, rows, max_completion_length=6, group_size=len(rows) // 2).completion_id_lists() == plain.completion_id_lists()
+    assert len(calls) == 3
+
+
 def test_prompts_in_groups_needs_runs_of_equal_rows():
     ids = torch.tensor([[1, 2], [1, 2], [3, 4], [3, 4]])
     mask = torch.ones_like(ids)

@@ -5,8 +5,9 @@ completion's first EOS is masked out, and the EOS itself is kept, so the policy 
 Log-probs are recomputed with a forward pass over prompt + completion, with the logits divided by
 the sampling temperature so that the ratio in the loss compares the distributions that were
 actually sampled from. A group's G rows share one prompt, so by default the prompt runs once per
-group and its keys and values are repeated for the G completions (``group_size``): the same
-log-probs and gradients, with G - 1 of every G prompt forwards saved. Position ids are counted
+group and its keys and values are repeated for the G completions (``group_size``), in both calls:
+generate's prefill, and the scoring forward (the same log-probs and gradients). G - 1 of every G
+prompt forwards are saved. Position ids are counted
 over the unpadded tokens in both calls, so a left-padded prompt sees the same positions as it
 would alone.
 """
@@ -108,8 +109,13 @@ def sample(
     temperature: float = 1.0,
     top_p: float = 1.0,
     top_k: int = 0,
+    group_size: int = 1,
 ) -> Rollout:
-    """Sample (or greedily decode) one completion per prompt; repeat prompts for a group."""
+    """Sample (or greedily decode) one completion per prompt; repeat prompts for a group.
+
+    With ``group_size`` G > 1 and the prompts in runs of G equal ones, each distinct prompt is
+    prefilled once (see :func:`shared_prompt_cache`); the samples are drawn as without it.
+    """
     device = next(model.parameters()).device
     tokenizer.padding_side = "left"
     enc = tokenizer(prompts, return_tensors="pt", padding=True, add_special_tokens=False).to(device)
@@ -117,6 +123,11 @@ def sample(
     model.eval()
     # top_k=0 switches top-k off; None would fall back to generation_config's default of 50.
     sampling = {} if greedy else {"temperature": temperature, "top_p": top_p, "top_k": top_k}
+    cache = {}
+    # Every prompt needs a real token before the last column, or its prefill row would be all padding.
+    if (group_size > 1 and enc["input_ids"].shape[1] > 1 and bool(enc["attention_mask"][:, -2].all())
+            and prompts_in_groups(enc["input_ids"], enc["attention_mask"], group_size)):
+        cache = shared_prompt_cache(model, enc["input_ids"], enc["attention_mask"], group_size)
     out = model.generate(
         input_ids=enc["input_ids"],
         attention_mask=enc["attention_mask"],
@@ -126,6 +137,7 @@ def sample(
         pad_token_id=tokenizer.pad_token_id,
         eos_token_id=tokenizer.eos_token_id,
         use_cache=True,
+        **cache,
         **sampling,
     )
     model.train(was_training)
@@ -192,6 +204,23 @@ def prompts_in_groups(prompt_ids: torch.Tensor, prompt_mask: torch.Tensor, group
     first = slice(None, None, group_size)
     return bool((prompt_ids.view(b // group_size, group_size, -1) == prompt_ids[first].unsqueeze(1)).all()
                 and (prompt_mask.view(b // group_size, group_size, -1) == prompt_mask[first].unsqueeze(1)).all())
+
+
+def shared_prompt_cache(model: PreTrainedModel, prompt_ids: torch.Tensor, prompt_mask: torch.Tensor, group_size: int) -> dict[str, DynamicCache]:
+    """A KV cache of the [B, P] prompts' first P - 1 columns, computed once per group and repeated G times.
+
+    ``generate`` given this cache runs only the last prompt column (real for every row, as the
+    prompts are left-padded) and the new tokens. The prefill of B rows, the one forward of a
+    rollout whose cost grows with the prompt (P positions against one per decode step), shrinks to
+    B / G rows. The caller makes sure that every prompt has at least two tokens.
+    """
+    g = group_size
+    first = slice(None, None, g)
+    ids, mask = prompt_ids[first, :-1], prompt_mask[first, :-1]  # [N, P-1]
+    cache = DynamicCache(config=model.config)
+    model(input_ids=ids, attention_mask=mask, position_ids=position_ids_from_mask(mask), use_cache=True, **{_cache_argument(model): cache})
+    cache.batch_repeat_interleave(g)  # [N, heads, P-1, d] -> [B, heads, P-1, d], each prompt's G copies adjacent
+    return {_cache_argument(model): cache}
 
 
 def shared_prompt_logits(

@@ -292,7 +292,7 @@ class GRPOTrainer:
         columns = {k: [r[k] for r in rows for _ in range(g)] for k in rows[0] if k != "prompt"}
         with dist.generation_view(self.accelerator, self.model) as policy, dist.seeded_sampling(seed, self.accelerator.device):
             rollout = sample(policy, self.tokenizer, prompts, max_completion_length=cfg.max_completion_length,
-                             temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k)
+                             temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k, group_size=self.prompt_group_size)
         # Every sampled completion counts, also those dynamic sampling drops; the processes sample equal shares.
         self.completions_sampled += len(prompts) * self.accelerator.num_processes
         state = {"step": self.step, "epoch": self.prompts_consumed / len(self.train_rows)}
