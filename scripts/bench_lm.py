@@ -176,24 +176,25 @@ def launch(spec: dict[str, Any], work: Path, name: str, threads: int) -> dict[st
     return {**json.loads(result_path.read_text()), "peak_rss_mb_process": usage.ru_maxrss / 1024}
 
 
-def clock_generate(model: Any, batch_size: int) -> dict[str, float]:
-    """Time spent in ``model.generate`` on training batches (``batch_size`` rows; evaluation batches are other sizes).
+def clock_sampling(owner: Any, name: str, batch_size: int, rows: Callable[[tuple, dict], int]) -> dict[str, float]:
+    """Time spent in ``owner.name``, each side's rollout call, on training batches (``batch_size`` rows; evaluation batches are other sizes).
 
-    The same light wrapper goes on both sides' model, so each run also says how its step time splits
+    Ours is grpo_lm's ``sample`` (model.generate plus the shared prompt prefill before it); TRL's is
+    ``model.generate``, which is its whole rollout. So each run also says how its step time splits
     between sampling and the rest (scoring, forward, backward, optimizer, bookkeeping).
     """
     clock = {"seconds": 0.0, "calls": 0}
-    generate = model.generate
+    call = getattr(owner, name)
 
     def timed(*a: Any, **k: Any) -> Any:
         start = time.perf_counter()
-        out = generate(*a, **k)
-        if k["input_ids"].shape[0] == batch_size:
+        out = call(*a, **k)
+        if rows(a, k) == batch_size:
             clock["seconds"] += time.perf_counter() - start
             clock["calls"] += 1
         return out
 
-    model.generate = timed
+    setattr(owner, name, timed)
     return clock
 
 
@@ -245,7 +246,9 @@ def run_ours(spec: dict[str, Any]) -> dict[str, Any]:
         return rows
 
     trainer.next_prompts = recording  # type: ignore[method-assign]
-    generate = clock_generate(trainer.accelerator.unwrap_model(trainer.model), args.batch_size)
+    import grpo_lm.lm.trainer as trainer_module
+
+    generate = clock_sampling(trainer_module, "sample", args.batch_size, lambda a, k: len(a[2]))  # sample(model, tokenizer, prompts, ...)
     start = time.perf_counter()
     summary = trainer.train()
     wall = time.perf_counter() - start
@@ -336,7 +339,7 @@ def run_trl(spec: dict[str, Any]) -> dict[str, Any]:
     rows = json.loads(Path(spec["prompts_file"]).read_text())
     trainer = trl.GRPOTrainer(model=spec["model_path"], reward_funcs=exact_match, args=trl_config(args, spec["seed"], Path(spec["run_dir"])),
                               train_dataset=Dataset.from_list(rows), processing_class=tokenizer, callbacks=[clock])
-    generate = clock_generate(trainer.model, args.batch_size)
+    generate = clock_sampling(trainer.model, "generate", args.batch_size, lambda a, k: k["input_ids"].shape[0])
     start = time.perf_counter()
     trainer.train()
     wall = time.perf_counter() - start
@@ -486,7 +489,7 @@ def run_profile(spec: dict[str, Any]) -> dict[str, Any]:
     ops = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)[:12]
     top_ops = [{"op": e.key, "self_cpu_ms_per_step": e.self_cpu_time_total / 1e3 / 2, "calls_per_step": e.count / 2} for e in ops]
 
-    # 4. Generation on one step's batch: raw model.generate (the ceiling of an HF-generate loop) and our sample().
+    # 4. Generation on one step's batch: raw model.generate and our sample() as the trainer calls it (prefill shared per group).
     rows = trainer.next_prompts(args.prompts_per_step)
     prompts = [r["prompt"] for r in rows for _ in range(args.num_generations)]
     tokenizer.padding_side = "left"
@@ -504,7 +507,8 @@ def run_profile(spec: dict[str, Any]) -> dict[str, Any]:
 
     raw = time_generation(model, raw_generate, args.generate_repeats)
     ours_sample = time_generation(
-        model, lambda: int(sample(model, tokenizer, prompts, max_completion_length=args.max_completion_length).completion_mask.sum()),
+        model, lambda: int(sample(model, tokenizer, prompts, max_completion_length=args.max_completion_length,
+                                  group_size=trainer.prompt_group_size).completion_mask.sum()),
         args.generate_repeats)
 
     # 5. The roofline: FLOPs per generated token at the mean attended context of the rollouts.
@@ -609,8 +613,11 @@ def settings(args: BenchArgs) -> dict[str, Any]:
 
 
 DIFFERENCES = [
-    "Optimizer kernel: TRL keeps transformers' default optim, adamw_torch_fused; ours calls torch.optim.AdamW (for-each/loop kernel). "
-    "Same update maths and hyperparameters; for 1M parameters the step is a small share of either side's time.",
+    "Optimizer: the same kernel on both sides, torch's fused AdamW (TRL: transformers' default optim, adamw_torch_fused; "
+    "ours: torch.optim.AdamW(fused=True) off the sharded engines).",
+    "Prompt prefill in generation: ours runs each group's prompt once and repeats its KV cache for the G completions before "
+    "model.generate (share_prompt_forward, our default); TRL prefills all prompts * G rows. Seeded alike the two draw the same "
+    "tokens (a slow test checks it); the difference is work, not samples.",
     "Step timing source: ours is the trainer's own step_time (it also covers the step's metrics row); TRL's is on_step_begin -> on_step_end, "
     "which covers generation, scoring, forward, backward, clipping, optimizer and scheduler but not the log call after it.",
     "Prompt order: ours draws its seeded per-epoch shuffle; TRL gets exactly those rows in that order with shuffle_dataset=False, "
@@ -653,11 +660,12 @@ def why(results: dict[str, Any]) -> str:
                  f"With mu = {s['num_iterations']} and beta = {s['beta']}, the old/reference log-probs cost {recompute_ms:.1f} ms per step.")
     return (
         f"Both trainers drive the same Hugging Face model eagerly through the same kinds of call (model.generate, then a forward "
-        f"and a backward over prompt + completion), so both are bounded by what that model costs per call; model.generate is "
+        f"and a backward over prompt + completion), so both are bounded by what that model costs per call; sampling is "
         f"{100 * ours['generate_share']:.0f}% of our training time and {100 * trl['generate_share']:.0f}% of TRL's, and the gap "
         f"between the two trainers is the work one of them skips. "
-        f"Our rollout runs at {100 * roof['ours_rollout_fraction_of_raw_generate']:.0f}% of raw model.generate on the same batch, "
-        f"the ceiling of any HF-generate loop, and {100 * roof['raw_generate']['fraction_in_model_forward']:.0f}% of generate is "
+        f"Our rollout runs at {100 * roof['ours_rollout_fraction_of_raw_generate']:.0f}% of raw model.generate on the same batch "
+        f"(above 100% only by the prompt prefill shared per group, which runs outside generate), "
+        f"and {100 * roof['raw_generate']['fraction_in_model_forward']:.0f}% of generate is "
         f"model.forward itself; yet that forward computes at only {effective:.1f} GFLOP/s against {roof['matmul_gflops_best']:.0f} for a "
         f"matmul: at d_model {roof['d_model']} every operator of a decode step is too small to keep the matmul units busy, so "
         f"per-operator overhead, not FLOPs, sets the pace. Forward + backward are {fwd_bwd:.0f}% of our step; they run over "
@@ -698,7 +706,7 @@ def markdown(results: dict[str, Any]) -> str:
               "", f"Held-out accuracy of the starting model: {results['initial_heldout_accuracy']:.3f} "
               f"({s['num_eval_prompts']} prompts, greedy). Resident set once each child has imported its libraries, before "
               f"the model loads: ours {ours['rss_mb_after_imports']:,.0f} MB, TRL {trl['rss_mb_after_imports']:,.0f} MB. "
-              f"Share of training time inside model.generate: ours {100 * ours['generate_share']:.0f}%, "
+              f"Share of training time in sampling (ours: sample(), prefill included; TRL: model.generate): ours {100 * ours['generate_share']:.0f}%, "
               f"TRL {100 * trl['generate_share']:.0f}%.", "", "## Targets", ""]
     lines += [f"- {t['target']}: **{'met' if t['met'] else 'not met'}** ({t['measured']})" for t in results["targets"]]
     lines += ["", "## Why", "", why(results), "", "## Roofline", "",
@@ -729,7 +737,7 @@ def markdown(results: dict[str, Any]) -> str:
     lines += ["", "Every other option is at its default on each side; lm.json has both full configs as resolved "
               "(settings.ours_full_config, settings.trl_full_config)."]
     lines += ["", "## What differs, and why", ""] + [f"- {d}" for d in results["differences"]]
-    lines += ["", "## Runs", "", "| run | side | seed | train s | of it in model.generate | completions/s | tokens/s | peak RSS MB | "
+    lines += ["", "## Runs", "", "| run | side | seed | train s | of it sampling | completions/s | tokens/s | peak RSS MB | "
               "held-out acc | train reward (last 10) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results["runs"]:
         share = 100 * r["generate_seconds"] / r["train_seconds"]

@@ -179,7 +179,11 @@ class GRPOTrainer:
         # Only the trainable parameters: all of them, or under LoRA the adapter's.
         self.prompt_group_size = cfg.num_generations if cfg.share_prompt_forward else 1
         self.trainable = [p for p in model.parameters() if p.requires_grad]
-        optimizer = torch.optim.AdamW(self.trainable, lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+        # torch's fused AdamW (TRL's default too) is one kernel for all tensors: 0.8 ms against 4.3 ms
+        # for the built-in model's 38 on this 2-core CPU. The engines keep the for-each kernel,
+        # whose path through them is the tested one.
+        fused = not self.sharded and self.accelerator.device.type in ("cpu", "cuda")
+        optimizer = torch.optim.AdamW(self.trainable, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, fused=fused or None)
         # The scheduler stays ours, not accelerate's: its wrapper steps once per process per update.
         self.scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.warmup_steps,
                                        num_training_steps=cfg.max_steps * cfg.num_iterations)
