@@ -6,10 +6,9 @@ Log-probs are recomputed with a forward pass over prompt + completion, with the 
 the sampling temperature so that the ratio in the loss compares the distributions that were
 actually sampled from. A group's G rows share one prompt, so by default the prompt runs once per
 group and its keys and values are repeated for the G completions (``group_size``), in both calls:
-generate's prefill, and the scoring forward (the same log-probs and gradients). G - 1 of every G
-prompt forwards are saved. Position ids are counted
-over the unpadded tokens in both calls, so a left-padded prompt sees the same positions as it
-would alone.
+generate's prefill (the same samples) and the scoring forward (the same log-probs and gradients).
+G - 1 of every G prompt forwards are saved. Position ids are counted over the unpadded tokens in
+both calls, so a left-padded prompt sees the same positions as it would alone.
 """
 
 from __future__ import annotations
@@ -123,7 +122,7 @@ def sample(
     model.eval()
     # top_k=0 switches top-k off; None would fall back to generation_config's default of 50.
     sampling = {} if greedy else {"temperature": temperature, "top_p": top_p, "top_k": top_k}
-    cache = {}
+    cache: dict[str, DynamicCache] = {}
     # Every prompt needs a real token before the last column, or its prefill row would be all padding.
     if (group_size > 1 and enc["input_ids"].shape[1] > 1 and bool(enc["attention_mask"][:, -2].all())
             and prompts_in_groups(enc["input_ids"], enc["attention_mask"], group_size)):
