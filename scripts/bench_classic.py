@@ -17,13 +17,15 @@ time and one torch thread each, so machine noise hits them alike:
 
 For each it reports the env steps at which the mean of the last 20 episode returns first reached
 475, and env steps per second (steps over the training wall time, start-up excluded), with the
-medians and the ratios ours / SB3. Writes benchmarks/classic.json and benchmarks/classic.md.
+medians and the ratios ours / SB3. Writes benchmarks/classic.json, benchmarks/classic.md and the
+learning curves of every seed, benchmarks/classic.png.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import sys
 import time
@@ -54,11 +56,13 @@ def sb3_ppo(seed: int, total_timesteps: int) -> dict[str, Any]:
             super().__init__()
             self.recent: deque[float] = deque(maxlen=WINDOW)
             self.hit: int | None = None
+            self.curve: list[tuple[int, float]] = []  # (env step, last-20 mean) at every finished episode
 
         def _on_step(self) -> bool:
             for info in self.locals["infos"]:
                 if "episode" in info:
                     self.recent.append(float(info["episode"]["r"]))
+                    self.curve.append((int(self.num_timesteps), sum(self.recent) / len(self.recent)))
                     if self.hit is None and len(self.recent) == WINDOW and sum(self.recent) / WINDOW >= THRESHOLD:
                         self.hit = int(self.num_timesteps)
             return True
@@ -70,13 +74,17 @@ def sb3_ppo(seed: int, total_timesteps: int) -> dict[str, Any]:
     start = time.perf_counter()
     model.learn(total_timesteps=total_timesteps, callback=callback)
     wall = time.perf_counter() - start
+    stride = max(1, len(callback.curve) // 100)  # about 100 points, as classic_run keeps of ours
     return {"seed": seed, "env_steps_to_threshold": callback.hit, "final_return_mean": statistics.mean(callback.recent),
-            "sps": model.num_timesteps / wall, "wall_seconds": wall, "env_steps": int(model.num_timesteps)}
+            "sps": model.num_timesteps / wall, "wall_seconds": wall, "env_steps": int(model.num_timesteps),
+            "curve": callback.curve[::stride]}
 
 
 def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Medians over the seeds; a seed that never reached the threshold sorts after every one that did."""
     hits = [r["env_steps_to_threshold"] for r in runs if r["env_steps_to_threshold"] is not None]
-    return {"median_env_steps_to_threshold": statistics.median(hits) if hits else None, "reached": f"{len(hits)}/{len(runs)}",
+    med = statistics.median(sorted(math.inf if r["env_steps_to_threshold"] is None else r["env_steps_to_threshold"] for r in runs))
+    return {"median_env_steps_to_threshold": None if math.isinf(med) else med, "reached": f"{len(hits)}/{len(runs)}",
             "sps": statistics.median(r["sps"] for r in runs), "sps_min": min(r["sps"] for r in runs),
             "sps_max": max(r["sps"] for r in runs),
             "runs": [{k: r[k] for k in ("seed", "env_steps_to_threshold", "final_return_mean", "sps", "wall_seconds")} for r in runs]}
@@ -128,10 +136,37 @@ def main() -> int:
         rp = ratio("sps", arm) if arm != "sb3_ppo" else 1.0
         lines.append(f"| {label} | {steps} ({r['reached']}) | {r['sps']:,.0f} ({r['sps_min']:,.0f}-{r['sps_max']:,.0f}) "
                      f"| {f'{rs:.2f}' if rs else '-'} | {f'{rp:.2f}' if rp else '-'} |")
+    lines += ["", "A seed that never reached 475 counts as slower than every one that did; the median is taken over all seeds.", "",
+              "![last-20 mean return against env steps, every seed of every arm](classic.png)"]
     table = "\n".join(lines)
     (args.out / "classic.md").write_text(table + "\n")
+    plot_curves(arms, args.out / "classic.png")
     print(table)
     return 0
+
+
+def plot_curves(arms: dict[str, list[dict[str, Any]]], path: Path) -> None:
+    """The mean of the last 20 returns against env steps: one thin line per seed, one colour per arm."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for (arm, runs), colour in zip(arms.items(), ("tab:green", "tab:olive", "tab:blue", "tab:red")):
+        for i, run in enumerate(runs):
+            steps, means = zip(*run["curve"]) if run["curve"] else ((), ())
+            ax.plot(steps, means, lw=0.9, alpha=0.55, color=colour, label=arm if i == 0 else None)
+    ax.axhline(THRESHOLD, ls="--", lw=1, color="black", label=f"threshold {THRESHOLD:g}")
+    ax.set_xlim(0, 100_000)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel(f"mean return of the last {WINDOW} episodes")
+    ax.set_title("CartPole-v1, every seed of every arm")
+    ax.legend(loc="lower right", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

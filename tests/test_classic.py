@@ -331,6 +331,21 @@ def test_the_cartpole_preset_file_is_the_commands_defaults():
     assert preset == ClassicConfig()
 
 
+def test_bench_classic_medians_count_a_seed_that_never_reached_as_the_slowest():
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent.parent / "scripts"))
+    import bench_classic
+
+    def runs(*steps):
+        return [{"seed": i, "env_steps_to_threshold": s, "final_return_mean": 0.0, "sps": 1.0, "wall_seconds": 1.0} for i, s in enumerate(steps)]
+
+    assert bench_classic.summarise(runs(30, None, 10))["median_env_steps_to_threshold"] == 30  # of 10, 30, never
+    assert bench_classic.summarise(runs(30, None, 10, 20))["median_env_steps_to_threshold"] == 25
+    assert bench_classic.summarise(runs(None, None, 10))["median_env_steps_to_threshold"] is None
+    assert bench_classic.summarise(runs(None, None, 10))["reached"] == "1/3"
+
+
 @pytest.mark.slow
 def test_bench_classic_script_runs(tmp_path):
     """A smoke run of scripts/bench_classic.py (needs the bench extra): every arm runs and the JSON has the documented keys."""
@@ -344,3 +359,4 @@ def test_bench_classic_script_runs(tmp_path):
     result = json.loads((tmp_path / "classic.json").read_text())
     for arm in ("ours_grpo", "ours_grpo_episode", "ours_ppo", "sb3_ppo"):
         assert {"median_env_steps_to_threshold", "sps"} <= set(result[arm])
+    assert (tmp_path / "classic.png").stat().st_size > 0
