@@ -175,7 +175,8 @@ def test_classic_grpo_calls_the_shared_core(tmp_path, monkeypatch):
     assert calls["adv"] == updates and calls["loss"] == updates * 2 * 2
 
 
-def test_an_episode_advantage_is_constant_over_its_steps(tmp_path, monkeypatch):
+def one_update_advantages(tmp_path, monkeypatch, **overrides) -> tuple:
+    """Collect one update's episodes, run the update on them, and return (batch, the [S] advantages it optimised)."""
     seen = {}
     real = ClassicTrainer.optimize
 
@@ -184,36 +185,29 @@ def test_an_episode_advantage_is_constant_over_its_steps(tmp_path, monkeypatch):
         return real(self, obs, actions, old_logp, advantages, *args, **kwargs)
 
     monkeypatch.setattr(ClassicTrainer, "optimize", spy)
-    trainer = ClassicTrainer(ClassicConfig(output_dir=str(tmp_path / "r"), progress=False, num_generations=4, total_timesteps=10),
+    trainer = ClassicTrainer(ClassicConfig(output_dir=str(tmp_path / "r"), progress=False, total_timesteps=10, **overrides),
                              log=lambda *_: None)
     batch = trainer.collector.collect(trainer.policy, trainer.generator)
     trainer.collector.collect = lambda *a, **k: batch  # type: ignore[method-assign]
     trainer.update_episodes()
+    return batch, seen["adv"]
+
+
+def test_an_episode_advantage_is_constant_over_its_steps(tmp_path, monkeypatch):
+    batch, adv = one_update_advantages(tmp_path, monkeypatch, num_generations=4)
     for k in range(4):
         start, n = int(batch.starts[k]), int(batch.lengths[k])
-        assert torch.unique(seen["adv"][start : start + n]).numel() == 1
+        assert torch.unique(adv[start : start + n]).numel() == 1
     returns = torch.tensor([discounted_return(batch.episode_rewards(k), 0.99) for k in range(4)])
-    per_episode = seen["adv"][batch.starts]
+    per_episode = adv[batch.starts]
     assert torch.allclose(per_episode, grpo_lm.advantages.group_advantages(returns, 4))
 
 
 def test_reward_to_go_compares_each_step_with_the_same_step_of_the_group_episodes_still_running(tmp_path, monkeypatch):
-    seen = {}
-    real = ClassicTrainer.optimize
-
-    def spy(self, obs, actions, old_logp, advantages, *args, **kwargs):
-        seen["adv"] = advantages.clone()
-        return real(self, obs, actions, old_logp, advantages, *args, **kwargs)
-
-    monkeypatch.setattr(ClassicTrainer, "optimize", spy)
     # gamma = 1 makes CartPole's return from step t the steps left, T_i - t: at step t the
     # advantage of episode i is (T_i - mean T_j) / (std T_j + eps) over the episodes j of its group
     # with T_j > t, and 0 once it alone is left.
-    trainer = ClassicTrainer(ClassicConfig(output_dir=str(tmp_path / "r"), progress=False, num_generations=3, num_groups=2,
-                                           return_type="reward_to_go", gamma=1.0, total_timesteps=10), log=lambda *_: None)
-    batch = trainer.collector.collect(trainer.policy, trainer.generator)
-    trainer.collector.collect = lambda *a, **k: batch  # type: ignore[method-assign]
-    trainer.update_episodes()
+    batch, adv = one_update_advantages(tmp_path, monkeypatch, num_generations=3, num_groups=2, return_type="reward_to_go", gamma=1.0)
     lengths = batch.lengths.tolist()
     assert len(set(lengths[:3])) == 3, "the check below wants a group whose episodes differ in length"
     expected = []
@@ -224,7 +218,7 @@ def test_reward_to_go_compares_each_step_with_the_same_step_of_the_group_episode
             mean = sum(running) / len(running)
             std = (sum((m - mean) ** 2 for m in running) / len(running)) ** 0.5
             expected.append(0.0 if len(running) == 1 else (n - mean) / (std + 1e-4))
-    assert seen["adv"].tolist() == pytest.approx(expected, rel=1e-5, abs=1e-6)
+    assert adv.tolist() == pytest.approx(expected, rel=1e-5, abs=1e-6)
 
 
 # ---------------------------------------------------------------- runs, outputs, determinism
