@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import statistics
 import sys
 import time
@@ -33,7 +32,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-from run_utils import classic_run
+from run_utils import classic_run, median_steps_to_threshold
 
 THRESHOLD = 475.0
 WINDOW = 20
@@ -83,8 +82,8 @@ def sb3_ppo(seed: int, total_timesteps: int) -> dict[str, Any]:
 def summarise(runs: list[dict[str, Any]]) -> dict[str, Any]:
     """Medians over the seeds; a seed that never reached the threshold sorts after every one that did."""
     hits = [r["env_steps_to_threshold"] for r in runs if r["env_steps_to_threshold"] is not None]
-    med = statistics.median(sorted(math.inf if r["env_steps_to_threshold"] is None else r["env_steps_to_threshold"] for r in runs))
-    return {"median_env_steps_to_threshold": None if math.isinf(med) else med, "reached": f"{len(hits)}/{len(runs)}",
+    return {"median_env_steps_to_threshold": median_steps_to_threshold([r["env_steps_to_threshold"] for r in runs]),
+            "reached": f"{len(hits)}/{len(runs)}",
             "sps": statistics.median(r["sps"] for r in runs), "sps_min": min(r["sps"] for r in runs),
             "sps_max": max(r["sps"] for r in runs),
             "runs": [{k: r[k] for k in ("seed", "env_steps_to_threshold", "final_return_mean", "sps", "wall_seconds")} for r in runs]}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import statistics
 import subprocess
 import sys
@@ -44,3 +45,10 @@ def save_results(out: Path, table_lines: list[str], payload: dict[str, Any]) -> 
 
 def median(values: list[float]) -> float:
     return statistics.median(values) if values else float("nan")
+
+
+def median_steps_to_threshold(steps: list[int | None]) -> float | None:
+    """Median env steps to the threshold over seeds; a seed that never reached it (None) sorts after every one that did,
+    and a median that falls among those is None (not reached)."""
+    med = statistics.median(sorted(math.inf if s is None else s for s in steps))
+    return None if math.isinf(med) else med

@@ -18,13 +18,12 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import math
-import statistics
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from run_utils import classic_run
+from run_utils import classic_run, median_steps_to_threshold
+
 
 def run(config: Path, setting: tuple[float, int, int], seed: int, runs: Path) -> dict[str, Any]:
     lr, iterations, g = setting
@@ -55,9 +54,7 @@ def main() -> None:
     for (lr, iterations, g), runs in table.items():
         steps = [r["env_steps_to_threshold"] for r in runs]
         reached = [s for s in steps if s is not None]
-        # A seed that never reached 475 sorts after every one that did; a median among those is "not reached".
-        med = statistics.median(sorted(math.inf if s is None else s for s in steps))
-        med = None if math.isinf(med) else med
+        med = median_steps_to_threshold(steps)
         rows.append({"learning_rate": lr, "num_iterations": iterations, "num_generations": g, "median_env_steps_to_threshold": med,
                      "reached": len(reached), "seeds": len(runs), "final_return_mean": [round(r["final_return_mean"]) for r in runs]})
     args.out.mkdir(parents=True, exist_ok=True)
