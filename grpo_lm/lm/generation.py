@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import inspect
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -213,13 +214,22 @@ def shared_prompt_cache(model: PreTrainedModel, prompt_ids: torch.Tensor, prompt
     rollout whose cost grows with the prompt (P positions against one per decode step), shrinks to
     B / G rows. The caller makes sure that every prompt has at least two tokens.
     """
-    g = group_size
-    first = slice(None, None, g)
-    ids, mask = prompt_ids[first, :-1], prompt_mask[first, :-1]  # [N, P-1]
-    cache = DynamicCache(config=model.config)
-    model(input_ids=ids, attention_mask=mask, position_ids=position_ids_from_mask(mask), use_cache=True, **{_cache_argument(model): cache})
-    cache.batch_repeat_interleave(g)  # [N, heads, P-1, d] -> [B, heads, P-1, d], each prompt's G copies adjacent
+    first = slice(None, None, group_size)
+    _, cache = _prefill_groups(model, prompt_ids[first, :-1], prompt_mask[first, :-1], group_size)  # [N, P-1] prefilled
     return {_cache_argument(model): cache}
+
+
+def _prefill_groups(model: PreTrainedModel, ids: torch.Tensor, mask: torch.Tensor, group_size: int) -> tuple[Any, DynamicCache]:
+    """Run the N distinct prompts [N, L] once with the KV cache on; returns the model output and the cache repeated G times.
+
+    The repeat keeps each prompt's G copies adjacent, [N, heads, L, d] -> [N*G, heads, L, d], the
+    layout of a rollout's groups. Under autograd the repeated keys and values stay in the graph.
+    """
+    cache = DynamicCache(config=model.config)
+    out = model(input_ids=ids, attention_mask=mask, position_ids=position_ids_from_mask(mask), use_cache=True,
+                **{_cache_argument(model): cache})  # fills the cache in place
+    cache.batch_repeat_interleave(group_size)
+    return out, cache
 
 
 def shared_prompt_logits(
@@ -240,15 +250,11 @@ def shared_prompt_logits(
     """
     g = group_size
     first = slice(None, None, g)
-    cache = DynamicCache(config=model.config)
-    pass_cache = {_cache_argument(model): cache}  # filled in place by the prompt pass, read by the completion pass
-    head = model(input_ids=prompt_ids[first], attention_mask=prompt_mask[first],
-                 position_ids=position_ids_from_mask(prompt_mask[first]), use_cache=True, **pass_cache)
-    cache.batch_repeat_interleave(g)  # [N, heads, P, d] -> [B, heads, P, d], each prompt's G copies adjacent
+    head, cache = _prefill_groups(model, prompt_ids[first], prompt_mask[first], g)  # prompts [N, P], cache for [B, P]
     attention_mask = torch.cat([prompt_mask, completion_mask], dim=1)  # [B, P+T]
     p = prompt_ids.shape[1]
     tail = model(input_ids=completion_ids, attention_mask=attention_mask, position_ids=position_ids_from_mask(attention_mask)[:, p:],
-                 use_cache=True, **pass_cache)
+                 use_cache=True, **{_cache_argument(model): cache})
     return torch.cat([head.logits[:, -1:, :].repeat_interleave(g, dim=0), tail.logits[:, :-1, :]], dim=1)
 
 
