@@ -706,8 +706,8 @@ def markdown(results: dict[str, Any]) -> str:
               "", f"Held-out accuracy of the starting model: {results['initial_heldout_accuracy']:.3f} "
               f"({s['num_eval_prompts']} prompts, greedy). Resident set once each child has imported its libraries, before "
               f"the model loads: ours {ours['rss_mb_after_imports']:,.0f} MB, TRL {trl['rss_mb_after_imports']:,.0f} MB. "
-              f"Share of training time in sampling (ours: sample(), prefill included; TRL: model.generate): ours {100 * ours['generate_share']:.0f}%, "
-              f"TRL {100 * trl['generate_share']:.0f}%.", "", "## Targets", ""]
+              "Share of training time in sampling (ours: sample(), prefill included; TRL: model.generate): "
+              f"ours {100 * ours['generate_share']:.0f}%, TRL {100 * trl['generate_share']:.0f}%.", "", "## Targets", ""]
     lines += [f"- {t['target']}: **{'met' if t['met'] else 'not met'}** ({t['measured']})" for t in results["targets"]]
     lines += ["", "## Why", "", why(results), "", "## Roofline", "",
               "| quantity | value |", "|---|---|",

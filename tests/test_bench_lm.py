@@ -80,7 +80,7 @@ def test_bench_lm_script_runs(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("loss_type", ["grpo", "dapo", "dr_grpo"])
-def test_one_update_has_trls_loss_and_gradient(tmp_path, loss_type):
+def test_one_update_has_trls_loss_and_gradient(tmp_path, tiny_model_dir, loss_type):
     """The benchmark compares like with like: on one batch of sampled completions (left-padded prompts of different
     lengths, completions ending at EOS or clipped), our loss and every parameter's gradient equal TRL's."""
     trl = pytest.importorskip("trl")
@@ -92,11 +92,9 @@ def test_one_update_has_trls_loss_and_gradient(tmp_path, loss_type):
     from grpo_lm.lm.generation import sample, token_logprobs
     from grpo_lm.losses import policy_loss
 
-    torch.manual_seed(0)
     tokenizer = build_tokenizer()
-    build_model(tokenizer).save_pretrained(tmp_path / "model")
-    tokenizer.save_pretrained(tmp_path / "model")
-    ours = AutoModelForCausalLM.from_pretrained(tmp_path / "model", dtype=torch.float32)
+    ours = AutoModelForCausalLM.from_pretrained(tiny_model_dir, dtype=torch.float32)
+    torch.manual_seed(0)
     g, prompts = 4, ["7+5=", "12+34=", "3+80=", "99+99="]
     rollout = sample(ours, tokenizer, [p for p in prompts for _ in range(g)], max_completion_length=6)
     assert rollout.prompt_mask.sum(dim=1).unique().numel() > 1 and rollout.clipped.any() and not rollout.clipped.all()
@@ -112,7 +110,7 @@ def test_one_update_has_trls_loss_and_gradient(tmp_path, loss_type):
     config = trl.GRPOConfig(output_dir=str(tmp_path / "trl"), use_cpu=True, bf16=False, model_init_kwargs={"dtype": torch.float32},
                             per_device_train_batch_size=len(prompts) * g, num_generations=g, max_completion_length=6,
                             loss_type=loss_type, epsilon=0.2, beta=0.0, report_to="none", activation_checkpointing=False)
-    trainer = trl.GRPOTrainer(model=str(tmp_path / "model"), reward_funcs=lambda completions, **_: [0.0] * len(completions), args=config,
+    trainer = trl.GRPOTrainer(model=str(tiny_model_dir), reward_funcs=lambda completions, **_: [0.0] * len(completions), args=config,
                               train_dataset=Dataset.from_list([{"prompt": p} for p in prompts]), processing_class=tokenizer)
     trainer.model.train()
     trainer.current_gradient_accumulation_steps = 1  # what TRL's training loop sets before each step (nothing accumulated)
@@ -130,7 +128,7 @@ def test_one_update_has_trls_loss_and_gradient(tmp_path, loss_type):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("group_size", [1, 4])  # 4: our trainer's path, each distinct prompt prefilled once
-def test_trls_generation_draws_our_samples_under_one_seed(tmp_path, group_size):
+def test_trls_generation_draws_our_samples_under_one_seed(tmp_path, tiny_model_dir, group_size):
     """The benchmark's sampling settings give TRL's generation path and ours one distribution: seeded alike, the same tokens."""
     trl = pytest.importorskip("trl")
     import torch
@@ -139,13 +137,10 @@ def test_trls_generation_draws_our_samples_under_one_seed(tmp_path, group_size):
     from grpo_lm.lm.generation import sample
     from grpo_lm.lm.models import load_model_and_tokenizer
 
-    tokenizer = build_tokenizer()
-    build_model(tokenizer).save_pretrained(tmp_path / "model")
-    tokenizer.save_pretrained(tmp_path / "model")
-    model, tokenizer = load_model_and_tokenizer(str(tmp_path / "model"))
+    model, tokenizer = load_model_and_tokenizer(str(tiny_model_dir))
     args = bench_lm.BenchArgs(num_generations=4, max_completion_length=6)
     rows = [{"prompt": p} for p in ["7+5=", "12+34=", "3+80="]]
-    trainer = trl.GRPOTrainer(model=str(tmp_path / "model"), reward_funcs=lambda completions, **_: [0.0] * len(completions),
+    trainer = trl.GRPOTrainer(model=str(tiny_model_dir), reward_funcs=lambda completions, **_: [0.0] * len(completions),
                               args=bench_lm.trl_config(args, 0, tmp_path / "trl"), train_dataset=Dataset.from_list(rows),
                               processing_class=tokenizer)
     prompts = [r["prompt"] for r in rows for _ in range(4)]
