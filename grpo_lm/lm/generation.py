@@ -23,6 +23,7 @@ from torch.utils.checkpoint import checkpoint
 from transformers import DynamicCache, PreTrainedModel, PreTrainedTokenizerBase
 
 from grpo_lm.errors import ConfigError
+from grpo_lm.lm import fast_llama
 
 
 @dataclass
@@ -110,11 +111,14 @@ def sample(
     top_p: float = 1.0,
     top_k: int = 0,
     group_size: int = 1,
+    fast: bool = False,
 ) -> Rollout:
     """Sample (or greedily decode) one completion per prompt; repeat prompts for a group.
 
     With ``group_size`` G > 1 and the prompts in runs of G equal ones, each distinct prompt is
-    prefilled once (see :func:`shared_prompt_cache`); the samples are drawn as without it.
+    prefilled once (see :func:`shared_prompt_cache`); the samples are drawn as without it. With
+    ``fast`` (the caller checks ``fast_llama.unsupported_reason``) the tokens come from
+    :func:`fast_llama.decode` instead of ``model.generate``: the same draws, fewer operators.
     """
     device = next(model.parameters()).device
     tokenizer.padding_side = "left"
@@ -123,10 +127,16 @@ def sample(
     model.eval()
     # top_k=0 switches top-k off; None would fall back to generation_config's default of 50.
     sampling = {} if greedy else {"temperature": temperature, "top_p": top_p, "top_k": top_k}
+    grouped = group_size > 1 and prompts_in_groups(enc["input_ids"], enc["attention_mask"], group_size)
+    if fast:
+        out = fast_llama.decode(model, enc["input_ids"], enc["attention_mask"], max_new_tokens=max_completion_length,
+                                eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id, greedy=greedy,
+                                temperature=temperature, top_p=top_p, top_k=top_k, group_size=group_size if grouped else 1)
+        model.train(was_training)
+        return _rollout(tokenizer, enc, out)
     cache: dict[str, DynamicCache] = {}
     # Every prompt needs a real token before the last column, or its prefill row would be all padding.
-    if (group_size > 1 and enc["input_ids"].shape[1] > 1 and bool(enc["attention_mask"][:, -2].all())
-            and prompts_in_groups(enc["input_ids"], enc["attention_mask"], group_size)):
+    if grouped and enc["input_ids"].shape[1] > 1 and bool(enc["attention_mask"][:, -2].all()):
         cache = shared_prompt_cache(model, enc["input_ids"], enc["attention_mask"], group_size)
     out = model.generate(
         input_ids=enc["input_ids"],
@@ -141,9 +151,15 @@ def sample(
         **sampling,
     )
     model.train(was_training)
-    # [B, <= max_completion_length]: generate stops once every row has its EOS, so a narrower
-    # batch means every completion ended (none is clipped).
-    completion_ids = out[:, enc["input_ids"].shape[1]:]
+    return _rollout(tokenizer, enc, out[:, enc["input_ids"].shape[1]:])
+
+
+def _rollout(tokenizer: PreTrainedTokenizerBase, enc: Any, completion_ids: torch.Tensor) -> Rollout:
+    """The Rollout of the encoded prompts and the new tokens [B, <= max_completion_length].
+
+    Generation stops once every row has its EOS, so a batch narrower than max_completion_length
+    means every completion ended (none is clipped).
+    """
     mask, clipped = completion_mask(completion_ids, tokenizer.eos_token_id)
     completion_ids = completion_ids.masked_fill(mask == 0, tokenizer.pad_token_id)
     texts = tokenizer.batch_decode(completion_ids, skip_special_tokens=True)
@@ -161,6 +177,7 @@ def token_logprobs(
     with_entropy: bool = False,
     chunk_size: int = 0,
     group_size: int = 1,
+    fast: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Log-probs [B, T] of the completion tokens (and their entropies [B, T] if asked).
 
@@ -169,7 +186,8 @@ def token_logprobs(
     ``chunk_size`` > 0 even that is avoided: see :func:`chunked_token_logprobs`. With
     ``group_size`` G > 1, rows that come in runs of G equal prompts share one prompt forward:
     see :func:`shared_prompt_logits`. Not under gradient checkpointing, which switches the KV
-    cache off in training, so the completion pass would lose its prompt.
+    cache off in training, so the completion pass would lose its prompt. With ``fast`` the logits
+    come from :func:`fast_llama.shared_prompt_logits` (prompts shared the same way).
     """
     input_ids = torch.cat([prompt_ids, completion_ids], dim=1)  # [B, P+T]
     attention_mask = torch.cat([prompt_mask, completion_mask], dim=1)
@@ -177,8 +195,11 @@ def token_logprobs(
     if chunk_size > 0:
         return chunked_token_logprobs(model, input_ids, attention_mask, completion_ids, temperature=temperature,
                                       with_entropy=with_entropy, chunk_size=chunk_size)
-    shareable = group_size > 1 and not _checkpointing(model)
-    if shareable and prompts_in_groups(prompt_ids, prompt_mask, group_size):
+    shareable = group_size > 1 and not _checkpointing(model) and prompts_in_groups(prompt_ids, prompt_mask, group_size)
+    if fast:
+        logits = fast_llama.shared_prompt_logits(model, prompt_ids, prompt_mask, completion_ids, completion_mask,
+                                                 group_size if shareable else 1, position_ids_from_mask(attention_mask))
+    elif shareable:
         logits = shared_prompt_logits(model, prompt_ids, prompt_mask, completion_ids, completion_mask, group_size)
     else:
         logits = model(

@@ -55,6 +55,7 @@ from grpo_lm.checkpoints import (
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError, NonFiniteLossError, RewardFunctionError, TrainingInterrupted
 from grpo_lm.lm import distributed as dist
+from grpo_lm.lm import fast_llama
 from grpo_lm.lm.evaluation import evaluate
 from grpo_lm.lm.generation import Rollout, sample, select_rollouts, token_logprobs
 from grpo_lm.lm.models import add_lora_adapter, enable_gradient_checkpointing, load_adapter_weights, load_model_and_tokenizer, resolve_model_path
@@ -178,6 +179,7 @@ class GRPOTrainer:
             model.load_state_dict(type(model).from_pretrained(self.resume_from / "model", dtype=model.dtype, use_safetensors=True).state_dict())
         # Only the trainable parameters: all of them, or under LoRA the adapter's.
         self.prompt_group_size = cfg.num_generations if cfg.share_prompt_forward else 1
+        self.fast = self._fast_forward(model)
         self.trainable = [p for p in model.parameters() if p.requires_grad]
         # torch's fused AdamW (TRL's default too) is one kernel for all tensors: 0.8 ms against 4.3 ms
         # for the built-in model's 38 on this 2-core CPU. The engines keep the for-each kernel,
@@ -207,6 +209,15 @@ class GRPOTrainer:
         self._perm_cache: dict[int, list[int]] = {}
 
     # ----------------------------------------------------------------------------- set-up ----
+    def _fast_forward(self, model: Any) -> bool:
+        """Whether sampling and scoring run through fast_llama (``fast_llama`` and a model it covers); logs the choice."""
+        cfg = self.cfg
+        reason = ("fast_llama is off" if not cfg.fast_llama else "gradient_checkpointing" if cfg.gradient_checkpointing
+                  else "logprob_chunk_size" if cfg.logprob_chunk_size else "a sharded engine" if self.sharded
+                  else fast_llama.unsupported_reason(model))
+        self.log("forward: grpo_lm fast_llama" if reason is None else f"forward: the model's own ({reason})")
+        return reason is None
+
     def _check_output_dir(self) -> Path:
         """The output directory, refused (untouched) if it holds a run and neither --resume nor --overwrite is given."""
         cfg = self.cfg
@@ -296,7 +307,8 @@ class GRPOTrainer:
         columns = {k: [r[k] for r in rows for _ in range(g)] for k in rows[0] if k != "prompt"}
         with dist.generation_view(self.accelerator, self.model) as policy, dist.seeded_sampling(seed, self.accelerator.device):
             rollout = sample(policy, self.tokenizer, prompts, max_completion_length=cfg.max_completion_length,
-                             temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k, group_size=self.prompt_group_size)
+                             temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k, group_size=self.prompt_group_size,
+                             fast=self.fast)
         # Every sampled completion counts, also those dynamic sampling drops; the processes sample equal shares.
         self.completions_sampled += len(prompts) * self.accelerator.num_processes
         state = {"step": self.step, "epoch": self.prompts_consumed / len(self.train_rows)}
@@ -490,7 +502,7 @@ class GRPOTrainer:
         """Per-token log-probs [b, T] (and entropies) of rows ``sl`` of the rollout under ``model``."""
         return token_logprobs(model, rollout.prompt_ids[sl], rollout.prompt_mask[sl], rollout.completion_ids[sl],
                               rollout.completion_mask[sl], temperature=self.cfg.temperature, with_entropy=with_entropy,
-                              chunk_size=self.cfg.logprob_chunk_size, group_size=self.prompt_group_size)
+                              chunk_size=self.cfg.logprob_chunk_size, group_size=self.prompt_group_size, fast=self.fast)
 
     @torch.no_grad()
     def reference_logprobs(self, rollout: Rollout, slices: list[slice]) -> torch.Tensor:

@@ -1,0 +1,315 @@
+"""A lean forward pass and decode loop for Llama models, run on the model's own parameters.
+
+For a small model on a CPU, ``transformers``' ``LlamaForCausalLM`` spends most of its time between the
+matmuls. A decode step of the built-in tiny model (width 128, 4 layers) is 2 MFLOP per token, and
+around 45 operators per layer. This module computes the same function as ``modeling_llama``:
+RMSNorm, rotary position embeddings, grouped-query attention, a SwiGLU MLP, and a tied or untied
+head. It does so with fewer operators:
+
+* **q, k and v take one matmul**, from weights concatenated on each call. In training the concatenation is inside
+  autograd, so the gradients land on the model's own ``q_proj``/``k_proj``/``v_proj``. The same
+  goes for ``gate_proj`` and ``up_proj``.
+* **The rotary embedding is one complex multiply.** The q and k rows of each head are permuted from
+  transformers' half-split layout (dims i and i + d/2 rotate together) into adjacent pairs. One
+  permutation is applied to both q and k, so every q.k dot product, and hence the attention, is
+  unchanged. v and the output projection are left alone.
+* **The 1/sqrt(d) scale sits in the q weights**, and attention is written out: two matmuls and a
+  float32 softmax. At a few dozen keys this beats the fused CPU kernel.
+* **Decoding writes into a preallocated KV cache** (:class:`StaticKV`) instead of concatenating,
+  builds its mask once, and samples the way ``generate`` does (:func:`decode`).
+
+The maths is the same. Results match ``transformers`` to float rounding: tests compare logits,
+gradients and sampled tokens. :func:`unsupported_reason` lists what is covered: a plain
+``LlamaForCausalLM`` with ``nn.Linear`` projections, no biases, silu, and a rotary table that does
+not depend on the sequence length. Everything else runs through the model's own forward: peft
+adapters, other architectures, and (the trainer decides) gradient checkpointing and sharded engines.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from transformers import LlamaForCausalLM, PreTrainedModel
+from transformers.generation.logits_process import LogitsProcessorList, TemperatureLogitsWarper, TopKLogitsWarper, TopPLogitsWarper
+
+STATIC_ROPE = ("default", "linear", "llama3", "yarn")  # inv_freq fixed at init; "dynamic" and "longrope" change it with length
+PLAIN_GENERATION = {  # generation_config fields whose non-default values would make generate() differ from decode()
+    "repetition_penalty": (None, 1.0), "no_repeat_ngram_size": (None, 0), "encoder_repetition_penalty": (None, 1.0),
+    "bad_words_ids": (None,), "suppress_tokens": (None,), "begin_suppress_tokens": (None,), "forced_bos_token_id": (None,),
+    "forced_eos_token_id": (None,), "sequence_bias": (None,), "min_p": (None,), "typical_p": (None, 1.0),
+    "epsilon_cutoff": (None, 0.0), "eta_cutoff": (None, 0.0), "exponential_decay_length_penalty": (None,),
+    "renormalize_logits": (None, False), "min_length": (None, 0), "watermarking_config": (None,),
+}
+
+
+def unsupported_reason(model: PreTrainedModel) -> str | None:
+    """Why this module cannot run ``model`` (None when it can)."""
+    if type(model) is not LlamaForCausalLM:
+        return f"{type(model).__name__} is not a plain LlamaForCausalLM"
+    cfg = model.config
+    if getattr(cfg, "attention_bias", False) or getattr(cfg, "mlp_bias", False):
+        return "the projections have biases"
+    if getattr(cfg, "attention_dropout", 0.0):
+        return f"attention_dropout {cfg.attention_dropout} (the fast forward has no dropout)"
+    if cfg.hidden_act != "silu" or getattr(cfg, "pretraining_tp", 1) != 1:
+        return f"hidden_act {cfg.hidden_act} / pretraining_tp {getattr(cfg, 'pretraining_tp', 1)}"
+    rope_type = getattr(model.model.rotary_emb, "rope_type", "default")
+    if rope_type not in STATIC_ROPE:
+        return f"rope type '{rope_type}' changes its frequencies with the sequence length"
+    linears = [m for layer in model.model.layers for m in (*layer.self_attn.children(), *layer.mlp.children()) if m is not layer.mlp.act_fn]
+    if any(type(m) is not nn.Linear for m in linears) or type(model.lm_head) is not nn.Linear:
+        return "a projection is not a plain nn.Linear (an adapter or a quantised layer)"
+    gen = model.generation_config
+    for name, defaults in PLAIN_GENERATION.items():
+        if getattr(gen, name, None) not in defaults:
+            return f"generation_config.{name} = {getattr(gen, name)!r}, which only generate() applies"
+    return None
+
+
+@dataclass
+class Weights:
+    """The model's parameters arranged for :func:`forward`; build with :func:`weights` once per call (training) or per rollout."""
+
+    embed: torch.Tensor
+    """[V, D] token embeddings."""
+    layers: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
+    """Per layer: input norm [D], qkv [(H + 2 KV) hd, D] (q scaled; q, k rows paired), o [D, H hd], post norm [D], gate+up [2 I, D], down [D, I]."""
+    norm: torch.Tensor
+    """[D] final norm weight."""
+    head: torch.Tensor
+    """[V, D] output head."""
+    inv_freq: torch.Tensor
+    """[hd / 2] rotary frequencies (float32), in the paired order."""
+    rope_scale: float
+    """The rotary embedding's attention scaling (1 except for yarn and longrope)."""
+    heads: int
+    kv_heads: int
+    head_dim: int
+    eps: float
+
+
+def weights(model: LlamaForCausalLM) -> Weights:
+    """Gather and fuse the model's parameters (differentiable: gradients reach the model's own tensors)."""
+    cfg = model.config
+    heads, kv_heads = cfg.num_attention_heads, cfg.num_key_value_heads
+    head_dim = getattr(cfg, "head_dim", None) or cfg.hidden_size // heads
+    half = head_dim // 2
+    # Row order within a head: (0, half), (1, half + 1), ... so that dims 2i, 2i + 1 rotate together.
+    paired = torch.stack([torch.arange(half), torch.arange(half) + half], dim=1).flatten().to(model.lm_head.weight.device)
+
+    def pair_rows(w: torch.Tensor, n: int) -> torch.Tensor:
+        return w.view(n, head_dim, -1)[:, paired].reshape(n * head_dim, -1)
+
+    layers = []
+    for layer in model.model.layers:
+        attn, mlp = layer.self_attn, layer.mlp
+        qkv = torch.cat([pair_rows(attn.q_proj.weight, heads) * attn.scaling, pair_rows(attn.k_proj.weight, kv_heads), attn.v_proj.weight])
+        layers.append((layer.input_layernorm.weight, qkv, attn.o_proj.weight, layer.post_attention_layernorm.weight,
+                       torch.cat([mlp.gate_proj.weight, mlp.up_proj.weight]), mlp.down_proj.weight))
+    rotary = model.model.rotary_emb
+    return Weights(model.model.embed_tokens.weight, layers, model.model.norm.weight, model.lm_head.weight,
+                   rotary.inv_freq.float(), float(rotary.attention_scaling), heads, kv_heads, head_dim, cfg.rms_norm_eps)
+
+
+class StaticKV:
+    """A preallocated cache [B, KV, max_len, hd] per layer, written in place (no autograd): a decode step costs no concatenation."""
+
+    def __init__(self, w: Weights, batch: int, max_len: int, like: torch.Tensor):
+        shape = (batch, w.kv_heads, max_len, w.head_dim)
+        self.layers = [(like.new_empty(shape), like.new_empty(shape)) for _ in w.layers]
+        self.length = 0
+
+    def extend(self, i: int, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        ck, cv = self.layers[i]
+        end = self.length + k.shape[2]
+        ck[:, :, self.length:end] = k
+        cv[:, :, self.length:end] = v
+        if i == len(self.layers) - 1:
+            self.length = end
+        return ck[:, :, :end], cv[:, :, :end]
+
+
+def attention_bias(key_mask: torch.Tensor, num_queries: int, dtype: torch.dtype) -> torch.Tensor:
+    """Additive mask [B, 1, S, K] for S queries that are the last S of K keys: 0 where attended, -inf elsewhere.
+
+    A query attends to real keys at or before its own position, and always to itself, so a padding
+    query's row is never all -inf (its output is garbage that nothing reads, but not NaN, which
+    would reach the gradients).
+    """
+    k = key_mask.shape[1]
+    q_pos = torch.arange(k - num_queries, k, device=key_mask.device).unsqueeze(1)  # [S, 1]
+    k_pos = torch.arange(k, device=key_mask.device).unsqueeze(0)  # [1, K]
+    allowed = ((k_pos <= q_pos) & key_mask.bool().unsqueeze(1)) | (k_pos == q_pos)  # [B, S, K]
+    return torch.zeros(allowed.shape, dtype=dtype, device=key_mask.device).masked_fill_(~allowed, float("-inf")).unsqueeze(1)
+
+
+@dataclass
+class Segment:
+    """Rows [b, s] of tokens that go through one :func:`forward` pass together with other segments.
+
+    The segments share every per-token operator (norms, projections, MLP), which then run once on
+    all their tokens; each attends only within itself and to its ``kv``.
+    """
+
+    ids: torch.Tensor
+    """[b, s] token ids."""
+    positions: torch.Tensor
+    """[b, s] position ids."""
+    bias: torch.Tensor
+    """[b, 1, s, K] additive mask over the K keys: ``kv``'s, then these s (see :func:`attention_bias`)."""
+    kv: StaticKV | int | None = None
+    """Earlier keys and values: a cache, or G (an int) for the previous segment's own ones, repeated G times along the batch."""
+    keep: slice | None = None
+    """The positions whose logits are returned (all by default)."""
+
+
+def forward(w: Weights, segments: list[Segment]) -> tuple[list[torch.Tensor], list[list[tuple[torch.Tensor, torch.Tensor]]]]:
+    """Logits [b, s', V] per segment, and per segment each layer's own keys and values, [b, KV, s, hd].
+
+    The residual stream is one [n, D] matrix over all the segments' n tokens, so a projection is a
+    single matmul however many segments there are (a group's prompt and its completions, say).
+    """
+    h, kvh, hd = w.heads, w.kv_heads, w.head_dim
+    g = h // kvh
+    sizes = [seg.ids.numel() for seg in segments]
+    angles = _flat([seg.positions for seg in segments]).unsqueeze(-1).float() * w.inv_freq  # [n, hd/2]
+    rot = torch.polar(torch.full_like(angles, w.rope_scale), angles).unsqueeze(1)  # [n, 1, hd/2] complex
+    biases = []
+    for seg in segments:  # queries of one kv head side by side, [b, 1, g*s, K]
+        b, s = seg.ids.shape
+        biases.append(seg.bias if g == 1 else seg.bias.unsqueeze(2).expand(b, 1, g, s, seg.bias.shape[-1]).reshape(b, 1, g * s, -1))
+    x = F.embedding(_flat([seg.ids for seg in segments]), w.embed)  # [n, D]
+    new_kv: list[list[tuple[torch.Tensor, torch.Tensor]]] = [[] for _ in segments]
+    for i, (norm1, qkv_w, o_w, norm2, gate_up_w, down_w) in enumerate(w.layers):
+        qkv = F.linear(F.rms_norm(x, (x.shape[-1],), norm1, w.eps), qkv_w).view(-1, h + 2 * kvh, hd)  # [n, H + 2 KV, hd]
+        qk = torch.view_as_real(torch.view_as_complex(qkv[:, :h + kvh].float().unflatten(-1, (hd // 2, 2))) * rot).flatten(-2).to(x.dtype)
+        outs = []
+        for j, (seg, bias, q_rows, v_rows) in enumerate(zip(segments, biases, qk.split(sizes), qkv.split(sizes))):
+            b, s = seg.ids.shape
+            q = q_rows[:, :h].view(b, s, h, hd).transpose(1, 2)  # [b, H, s, hd]
+            k = q_rows[:, h:].view(b, s, kvh, hd).transpose(1, 2)  # [b, KV, s, hd]
+            v = v_rows[:, h + kvh:].view(b, s, kvh, hd).transpose(1, 2)
+            new_kv[j].append((k, v))
+            if isinstance(seg.kv, int):
+                pk, pv = new_kv[j - 1][i]
+                k, v = torch.cat([pk.repeat_interleave(seg.kv, dim=0), k], dim=2), torch.cat([pv.repeat_interleave(seg.kv, dim=0), v], dim=2)
+            elif seg.kv is not None:
+                k, v = seg.kv.extend(i, k, v)  # [b, KV, K, hd]
+            scores = torch.matmul(q.reshape(b, kvh, g * s, hd), k.transpose(-1, -2)) + bias  # [b, KV, g*s, K]
+            out = torch.matmul(torch.softmax(scores, dim=-1, dtype=torch.float32).to(v.dtype), v)  # [b, KV, g*s, hd]
+            outs.append(out.view(b, h, s, hd).transpose(1, 2).reshape(b * s, h * hd))
+        x = x + F.linear(outs[0] if len(outs) == 1 else torch.cat(outs), o_w)
+        gate, up = F.linear(F.rms_norm(x, (x.shape[-1],), norm2, w.eps), gate_up_w).chunk(2, dim=-1)
+        x = x + F.linear(F.silu(gate) * up, down_w)
+    kept = [rows.view(*seg.ids.shape, -1)[:, seg.keep] if seg.keep is not None else rows.view(*seg.ids.shape, -1)
+            for seg, rows in zip(segments, x.split(sizes))]
+    logits = F.linear(F.rms_norm(_flat(kept), (x.shape[-1],), w.norm, w.eps), w.head)
+    return [part.view(*r.shape[:2], -1) for part, r in zip(logits.split([r.shape[0] * r.shape[1] for r in kept]), kept)], new_kv
+
+
+def _flat(parts: list[torch.Tensor]) -> torch.Tensor:
+    """The parts' [b, s, ...] entries as one [sum b s, ...] tensor (no copy for a single part)."""
+    flat = [t.reshape(-1, *t.shape[2:]) for t in parts]
+    return flat[0] if len(flat) == 1 else torch.cat(flat)
+
+
+def shared_prompt_logits(
+    model: LlamaForCausalLM,
+    prompt_ids: torch.Tensor,
+    prompt_mask: torch.Tensor,
+    completion_ids: torch.Tensor,
+    completion_mask: torch.Tensor,
+    group_size: int,
+    positions: torch.Tensor,
+) -> torch.Tensor:
+    """The [B, T, V] logits that predict the completion tokens, each group's prompt run once (as ``generation.shared_prompt_logits``).
+
+    ``positions`` [B, P + T] are the rows' position ids. The N distinct prompts and the B
+    completions are two segments of one pass; the completions attend to their prompt's keys and
+    values repeated G times. With ``group_size`` 1 it is one plain forward over prompt + completion.
+    """
+    w = weights(model)
+    p, t = prompt_ids.shape[1], completion_ids.shape[1]
+    key_mask = torch.cat([prompt_mask, completion_mask], dim=1)  # [B, P+T]
+    dtype = w.embed.dtype
+    if group_size == 1:
+        whole = Segment(torch.cat([prompt_ids, completion_ids], dim=1), positions, attention_bias(key_mask, p + t, dtype), keep=slice(p - 1, -1))
+        return forward(w, [whole])[0][0]
+    first = slice(None, None, group_size)
+    prompts = Segment(prompt_ids[first], positions[first, :p], attention_bias(prompt_mask[first], p, dtype), keep=slice(-1, None))
+    completions = Segment(completion_ids, positions[:, p:], attention_bias(key_mask, t, dtype), kv=group_size, keep=slice(None, -1))
+    (head, tail), _ = forward(w, [prompts, completions])
+    return torch.cat([head.repeat_interleave(group_size, dim=0), tail], dim=1)
+
+
+@torch.no_grad()
+def decode(
+    model: LlamaForCausalLM,
+    prompt_ids: torch.Tensor,
+    prompt_mask: torch.Tensor,
+    *,
+    max_new_tokens: int,
+    eos_token_id: int,
+    pad_token_id: int,
+    greedy: bool = False,
+    temperature: float = 1.0,
+    top_p: float = 1.0,
+    top_k: int = 0,
+    group_size: int = 1,
+) -> torch.Tensor:
+    """New tokens [B, <= max_new_tokens] after the left-padded prompts [B, P], sampled as ``model.generate`` samples them.
+
+    Per step, as in ``generate``: the last logits in float32, EOS forbidden before the first new
+    token (``min_new_tokens`` = 1), then temperature, top-k and top-p (transformers' own warpers,
+    in generate's order), then softmax and one ``torch.multinomial`` draw per row (or argmax).
+    Finished rows get ``pad_token_id``, and the loop stops once every row has its EOS. So under one seed the tokens are
+    generate's, up to float rounding in the logits. With ``group_size`` G > 1 the prompts must come
+    in runs of G equal rows; each distinct prompt is prefilled once and its cache written G times.
+    """
+    w = weights(model)
+    b, p = prompt_ids.shape
+    dtype = w.embed.dtype
+    positions = (prompt_mask.long().cumsum(dim=1) - 1).clamp(min=0)  # [B, P]
+    cache = StaticKV(w, b, p + max_new_tokens, w.embed)
+    if group_size > 1:
+        first = slice(None, None, group_size)
+        (logits,), (prompt_kv,) = forward(w, [Segment(prompt_ids[first], positions[first], attention_bias(prompt_mask[first], p, dtype),
+                                                      keep=slice(-1, None))])
+        for (ck, cv), (k, v) in zip(cache.layers, prompt_kv):
+            ck[:, :, :p] = k.repeat_interleave(group_size, dim=0)
+            cv[:, :, :p] = v.repeat_interleave(group_size, dim=0)
+        cache.length = p
+        logits = logits[:, -1].repeat_interleave(group_size, dim=0)  # [B, V]
+    else:
+        logits = forward(w, [Segment(prompt_ids, positions, attention_bias(prompt_mask, p, dtype), kv=cache, keep=slice(-1, None))])[0][0][:, -1]
+    warpers = LogitsProcessorList()
+    if not greedy:
+        if temperature != 1.0:
+            warpers.append(TemperatureLogitsWarper(temperature))
+        if top_k:
+            warpers.append(TopKLogitsWarper(top_k))
+        if top_p < 1.0:
+            warpers.append(TopPLogitsWarper(top_p))
+    # Every generated position is a real key; the prompts keep their padding masked. [B, 1, 1, P + N]
+    key_bias = torch.zeros(b, 1, 1, p + max_new_tokens, dtype=dtype, device=prompt_ids.device)
+    key_bias[:, 0, 0, :p].masked_fill_(prompt_mask == 0, float("-inf"))
+    position = positions[:, -1:]  # [B, 1]
+    running = torch.ones(b, dtype=torch.bool, device=prompt_ids.device)
+    tokens = []
+    for step in range(max_new_tokens):
+        scores = logits.float()  # [B, V]
+        if step == 0:
+            scores[:, eos_token_id] = float("-inf")
+        scores = warpers(prompt_ids, scores)  # the warpers ignore input_ids
+        new = scores.argmax(dim=-1) if greedy else torch.multinomial(torch.softmax(scores, dim=-1), num_samples=1).squeeze(1)
+        new = torch.where(running, new, pad_token_id)  # [B]
+        tokens.append(new)
+        running &= new != eos_token_id
+        if step == max_new_tokens - 1 or not bool(running.any()):
+            break
+        position = position + 1
+        logits = forward(w, [Segment(new.unsqueeze(1), position, key_bias[..., :cache.length + 1], kv=cache)])[0][0][:, -1]
+    return torch.stack(tokens, dim=1)

@@ -1,0 +1,122 @@
+"""fast_llama computes what transformers' LlamaForCausalLM computes (log-probs, gradients, samples) and refuses what it does not cover."""
+
+import json
+
+import pytest
+import torch
+from peft import LoraConfig, get_peft_model
+from transformers import AutoModelForCausalLM, AutoTokenizer, GPT2Config, GPT2LMHeadModel, LlamaConfig, LlamaForCausalLM
+
+from grpo_lm.config import GRPOConfig
+from grpo_lm.lm import fast_llama
+from grpo_lm.lm.generation import sample, token_logprobs
+from grpo_lm.lm.tiny_model import build_tokenizer
+from grpo_lm.lm.trainer import GRPOTrainer
+
+PROMPTS = [p for p in ["1+1=", "12+34=", "7+5="] for _ in range(4)]  # 3 groups of G = 4, left-padded to different widths
+
+
+def gqa_llama(**overrides) -> LlamaForCausalLM:
+    """Grouped-query attention (4 query heads on 2 kv heads), an untied head and llama3 rope scaling: the paths the built-in model skips."""
+    tok = build_tokenizer()
+    rope = {"rope_type": "llama3", "rope_theta": 500000.0, "factor": 8.0, "low_freq_factor": 1.0, "high_freq_factor": 4.0,
+            "original_max_position_embeddings": 16}
+    config = dict(vocab_size=len(tok), hidden_size=64, intermediate_size=96, num_hidden_layers=2, num_attention_heads=4,
+                  num_key_value_heads=2, max_position_embeddings=64, tie_word_embeddings=False, rope_parameters=rope,
+                  pad_token_id=tok.pad_token_id, eos_token_id=tok.eos_token_id, bos_token_id=None)
+    config.update(overrides)
+    torch.manual_seed(1)
+    return LlamaForCausalLM(LlamaConfig(**config)).eval()
+
+
+@pytest.fixture(params=["builtin", "gqa"])
+def model_and_tokenizer(request, tiny_model_dir):
+    tok = AutoTokenizer.from_pretrained(tiny_model_dir)
+    model = AutoModelForCausalLM.from_pretrained(tiny_model_dir) if request.param == "builtin" else gqa_llama()
+    assert fast_llama.unsupported_reason(model) is None
+    return model.eval(), tok
+
+
+@pytest.mark.parametrize("group_size", [1, 4])
+def test_log_probs_entropies_and_gradients_are_transformers(model_and_tokenizer, group_size):
+    model, tok = model_and_tokenizer
+    torch.manual_seed(0)
+    r = sample(model, tok, PROMPTS, max_completion_length=6)
+    args = (r.prompt_ids, r.prompt_mask, r.completion_ids, r.completion_mask)
+    results = []
+    for fast in (False, True):
+        model.zero_grad()
+        logp, entropy = token_logprobs(model, *args, temperature=0.7, with_entropy=True, group_size=group_size, fast=fast)
+        (logp * r.completion_mask).sum().backward()
+        results.append((logp.detach(), entropy, {n: p.grad.clone() for n, p in model.named_parameters()}))
+    (ref, ref_h, ref_grads), (ours, ours_h, ours_grads) = results
+    m = r.completion_mask.bool()
+    assert torch.allclose(ref[m], ours[m], atol=1e-5) and torch.allclose(ref_h[m], ours_h[m], atol=1e-5)
+    for name, grad in ref_grads.items():
+        assert torch.allclose(grad, ours_grads[name], atol=1e-5, rtol=1e-4), name
+    assert all(float(g.abs().max()) > 0 for g in ref_grads.values())  # every parameter is reached, q/k/v and gate/up included
+
+
+@pytest.mark.parametrize("sampling", [{}, {"temperature": 0.7, "top_k": 5, "top_p": 0.9}, {"greedy": True}])
+@pytest.mark.parametrize("group_size", [1, 4])
+def test_decode_draws_generates_tokens_under_one_seed(model_and_tokenizer, sampling, group_size):
+    model, tok = model_and_tokenizer
+    for seed in range(3):
+        torch.manual_seed(seed)
+        ref = sample(model, tok, PROMPTS, max_completion_length=6, group_size=group_size, **sampling)
+        torch.manual_seed(seed)
+        ours = sample(model, tok, PROMPTS, max_completion_length=6, group_size=group_size, fast=True, **sampling)
+        assert ours.completion_id_lists() == ref.completion_id_lists() and ours.texts == ref.texts
+        # The same width too: both stop once every row has its EOS, and pad the finished rows.
+        assert torch.equal(ours.completion_ids, ref.completion_ids) and torch.equal(ours.clipped, ref.clipped)
+
+
+@pytest.mark.parametrize("make, reason", [
+    (lambda: gqa_llama(attention_bias=True), "biases"),
+    (lambda: gqa_llama(attention_dropout=0.1), "attention_dropout"),
+    (lambda: gqa_llama(rope_parameters={"rope_type": "dynamic", "rope_theta": 10000.0, "factor": 2.0}), "rope type 'dynamic'"),
+    (lambda: get_peft_model(gqa_llama(), LoraConfig(r=2, target_modules=["q_proj"])), "not a plain LlamaForCausalLM"),
+    (lambda: GPT2LMHeadModel(GPT2Config(n_layer=1, n_embd=32, n_head=2, vocab_size=98)), "GPT2LMHeadModel"),
+])
+def test_what_it_does_not_cover_is_named(make, reason):
+    assert reason in fast_llama.unsupported_reason(make())
+
+
+def test_a_generation_config_that_only_generate_applies_is_refused():
+    model = gqa_llama()
+    model.generation_config.repetition_penalty = 1.3
+    assert "generation_config.repetition_penalty" in fast_llama.unsupported_reason(model)
+
+
+def test_a_lora_adapter_is_refused_at_layer_level_too():
+    model = gqa_llama()
+    peft = get_peft_model(model, LoraConfig(r=2, target_modules=["q_proj"]))
+    assert "not a plain nn.Linear" in fast_llama.unsupported_reason(peft.get_base_model())
+
+
+def test_the_trainer_takes_the_fast_path_and_learns_the_same(tiny_model_dir, sevens_jsonl, tmp_path):
+    """Seeded alike, the fast and the transformers paths sample the same tokens and take the same updates (to float rounding)."""
+    runs = []
+    for fast in (True, False):
+        lines: list[str] = []
+        cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / str(fast)),
+                         reward_funcs=["char_credit"], num_generations=4, prompts_per_step=4, max_completion_length=4, max_steps=3,
+                         num_eval_prompts=4, eval_steps=0, save_steps=0, learning_rate=3e-3, warmup_steps=0, seed=0, fast_llama=fast)
+        GRPOTrainer(cfg, log=lambda *a, **k: lines.append(" ".join(map(str, a)))).train()
+        runs.append([json.loads(row) for row in (tmp_path / str(fast) / "metrics.jsonl").read_text().splitlines()])
+        assert ("forward: grpo_lm fast_llama" if fast else "forward: the model's own (fast_llama is off)") in lines
+    fast_rows, plain_rows = runs
+    assert [r["reward"] for r in fast_rows] == [r["reward"] for r in plain_rows]
+    assert [r["completions/mean_length"] for r in fast_rows] == [r["completions/mean_length"] for r in plain_rows]
+    assert [r["loss"] for r in fast_rows] == pytest.approx([r["loss"] for r in plain_rows], abs=1e-5)
+    assert [r["grad_norm"] for r in fast_rows] == pytest.approx([r["grad_norm"] for r in plain_rows], rel=1e-4)
+    assert all(r["grad_norm"] > 0 for r in fast_rows)  # the rewards differ within groups: real updates
+
+
+def test_the_trainer_falls_back_under_lora(tiny_model_dir, sevens_jsonl, tmp_path):
+    lines: list[str] = []
+    cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / "run"),
+                     reward_funcs=["char_credit"], num_generations=2, prompts_per_step=2, max_completion_length=3, max_steps=1,
+                     num_eval_prompts=2, eval_steps=0, save_steps=0, use_peft=True, lora_r=2, seed=0)
+    GRPOTrainer(cfg, log=lambda *a, **k: lines.append(" ".join(map(str, a)))).train()
+    assert any(line.startswith("forward: the model's own (PeftModel") for line in lines)
