@@ -164,6 +164,13 @@ class Segment:
     """Earlier keys and values: a cache, or G (an int) for the previous segment's own ones, repeated G times along the batch."""
     keep: slice | None = None
     """The positions whose logits are returned (all by default)."""
+    real: torch.Tensor | None = None
+    """[b, s] bool, where given: only these tokens go through the per-token operators. The others
+    (padding, finished rows) enter attention as zero vectors, which their masks hide, and come out as zeros."""
+
+    def rows(self) -> torch.Tensor | None:
+        """Indices [n] of the real tokens in the flattened [b * s] segment (None: all of them)."""
+        return None if self.real is None else self.real.reshape(-1).nonzero().squeeze(1)
 
 
 def forward(w: Weights, segments: list[Segment]) -> tuple[list[torch.Tensor], list[list[tuple[torch.Tensor, torch.Tensor]]]]:
@@ -174,24 +181,27 @@ def forward(w: Weights, segments: list[Segment]) -> tuple[list[torch.Tensor], li
     """
     h, kvh, hd = w.heads, w.kv_heads, w.head_dim
     g = h // kvh
-    sizes = [seg.ids.numel() for seg in segments]
-    angles = _flat([seg.positions for seg in segments]).unsqueeze(-1).float() * w.inv_freq  # [n, hd/2]
+    picks = [seg.rows() for seg in segments]
+    sizes = [seg.ids.numel() if pick is None else pick.numel() for seg, pick in zip(segments, picks)]
+    positions = _flat([_pick(seg.positions.reshape(-1), pick) for seg, pick in zip(segments, picks)])  # [n]
+    angles = positions.unsqueeze(-1).float() * w.inv_freq  # [n, hd/2]
     rot = torch.polar(torch.full_like(angles, w.rope_scale), angles).unsqueeze(1)  # [n, 1, hd/2] complex
     biases = []
     for seg in segments:  # queries of one kv head side by side, [b, 1, g*s, K]
         b, s = seg.ids.shape
         biases.append(seg.bias if g == 1 else seg.bias.unsqueeze(2).expand(b, 1, g, s, seg.bias.shape[-1]).reshape(b, 1, g * s, -1))
-    x = F.embedding(_flat([seg.ids for seg in segments]), w.embed)  # [n, D]
+    x = F.embedding(_flat([_pick(seg.ids.reshape(-1), pick) for seg, pick in zip(segments, picks)]), w.embed)  # [n, D]
     new_kv: list[list[tuple[torch.Tensor, torch.Tensor]]] = [[] for _ in segments]
     for i, (norm1, qkv_w, o_w, norm2, gate_up_w, down_w) in enumerate(w.layers):
         qkv = F.linear(F.rms_norm(x, (x.shape[-1],), norm1, w.eps), qkv_w).view(-1, h + 2 * kvh, hd)  # [n, H + 2 KV, hd]
         qk = torch.view_as_real(torch.view_as_complex(qkv[:, :h + kvh].float().unflatten(-1, (hd // 2, 2))) * rot).flatten(-2).to(x.dtype)
         outs = []
-        for j, (seg, bias, q_rows, v_rows) in enumerate(zip(segments, biases, qk.split(sizes), qkv.split(sizes))):
+        for j, (seg, pick, bias, qk_rows, v_rows) in enumerate(zip(segments, picks, biases, qk.split(sizes), qkv[:, h + kvh:].split(sizes))):
             b, s = seg.ids.shape
-            q = q_rows[:, :h].view(b, s, h, hd).transpose(1, 2)  # [b, H, s, hd]
-            k = q_rows[:, h:].view(b, s, kvh, hd).transpose(1, 2)  # [b, KV, s, hd]
-            v = v_rows[:, h + kvh:].view(b, s, kvh, hd).transpose(1, 2)
+            qk_rows, v_rows = _unpick(qk_rows, pick, b * s), _unpick(v_rows, pick, b * s)  # [b*s, ...]
+            q = qk_rows[:, :h].view(b, s, h, hd).transpose(1, 2)  # [b, H, s, hd]
+            k = qk_rows[:, h:].view(b, s, kvh, hd).transpose(1, 2)  # [b, KV, s, hd]
+            v = v_rows.view(b, s, kvh, hd).transpose(1, 2)
             new_kv[j].append((k, v))
             if isinstance(seg.kv, int):
                 pk, pv = new_kv[j - 1][i]
@@ -200,20 +210,36 @@ def forward(w: Weights, segments: list[Segment]) -> tuple[list[torch.Tensor], li
                 k, v = seg.kv.extend(i, k, v)  # [b, KV, K, hd]
             scores = torch.matmul(q.reshape(b, kvh, g * s, hd), k.transpose(-1, -2)) + bias  # [b, KV, g*s, K]
             out = torch.matmul(torch.softmax(scores, dim=-1, dtype=torch.float32).to(v.dtype), v)  # [b, KV, g*s, hd]
-            outs.append(out.view(b, h, s, hd).transpose(1, 2).reshape(b * s, h * hd))
-        x = x + F.linear(outs[0] if len(outs) == 1 else torch.cat(outs), o_w)
+            outs.append(_pick(out.view(b, h, s, hd).transpose(1, 2).reshape(b * s, h * hd), pick))
+        x = x + F.linear(_flat(outs), o_w)
         gate, up = F.linear(F.rms_norm(x, (x.shape[-1],), norm2, w.eps), gate_up_w).chunk(2, dim=-1)
         x = x + F.linear(F.silu(gate) * up, down_w)
-    kept = [rows.view(*seg.ids.shape, -1)[:, seg.keep] if seg.keep is not None else rows.view(*seg.ids.shape, -1)
-            for seg, rows in zip(segments, x.split(sizes))]
-    logits = F.linear(F.rms_norm(_flat(kept), (x.shape[-1],), w.norm, w.eps), w.head)
+    kept = []
+    for seg, pick, rows in zip(segments, picks, x.split(sizes)):
+        rows = _unpick(rows, pick, seg.ids.numel()).view(*seg.ids.shape, -1)  # [b, s, D]
+        kept.append(rows if seg.keep is None else rows[:, seg.keep])
+    logits = F.linear(F.rms_norm(_flat([r.reshape(-1, r.shape[-1]) for r in kept]), (x.shape[-1],), w.norm, w.eps), w.head)
     return [part.view(*r.shape[:2], -1) for part, r in zip(logits.split([r.shape[0] * r.shape[1] for r in kept]), kept)], new_kv
 
 
+def _pick(flat: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
+    """Rows ``rows`` of a flattened segment [b * s, ...] (all of them if None)."""
+    return flat if rows is None else flat[rows]
+
+
+def _unpick(picked: torch.Tensor, rows: torch.Tensor | None, n: int) -> torch.Tensor:
+    """The inverse of :func:`_pick`: [len(rows), ...] back to [n, ...], zeros elsewhere."""
+    return picked if rows is None else picked.new_zeros(n, *picked.shape[1:]).index_copy(0, rows, picked)
+
+
+def _padded(mask: torch.Tensor) -> torch.Tensor | None:
+    """A segment's ``real`` for this [b, s] mask: None when every token is real (nothing to skip)."""
+    return None if bool(mask.all()) else mask.bool()
+
+
 def _flat(parts: list[torch.Tensor]) -> torch.Tensor:
-    """The parts' [b, s, ...] entries as one [sum b s, ...] tensor (no copy for a single part)."""
-    flat = [t.reshape(-1, *t.shape[2:]) for t in parts]
-    return flat[0] if len(flat) == 1 else torch.cat(flat)
+    """The segments' [n_j, ...] tensors as one [sum n_j, ...] (no copy for a single segment)."""
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
 
 
 def shared_prompt_logits(
@@ -236,11 +262,14 @@ def shared_prompt_logits(
     key_mask = torch.cat([prompt_mask, completion_mask], dim=1)  # [B, P+T]
     dtype = w.embed.dtype
     if group_size == 1:
-        whole = Segment(torch.cat([prompt_ids, completion_ids], dim=1), positions, attention_bias(key_mask, p + t, dtype), keep=slice(p - 1, -1))
+        whole = Segment(torch.cat([prompt_ids, completion_ids], dim=1), positions, attention_bias(key_mask, p + t, dtype), keep=slice(p - 1, -1),
+                        real=_padded(key_mask))
         return forward(w, [whole])[0][0]
     first = slice(None, None, group_size)
-    prompts = Segment(prompt_ids[first], positions[first, :p], attention_bias(prompt_mask[first], p, dtype), keep=slice(-1, None))
-    completions = Segment(completion_ids, positions[:, p:], attention_bias(key_mask, t, dtype), kv=group_size, keep=slice(None, -1))
+    prompts = Segment(prompt_ids[first], positions[first, :p], attention_bias(prompt_mask[first], p, dtype), keep=slice(-1, None),
+                      real=_padded(prompt_mask[first]))
+    completions = Segment(completion_ids, positions[:, p:], attention_bias(key_mask, t, dtype), kv=group_size, keep=slice(None, -1),
+                          real=_padded(completion_mask))
     (head, tail), _ = forward(w, [prompts, completions])
     return torch.cat([head.repeat_interleave(group_size, dim=0), tail], dim=1)
 
@@ -277,14 +306,15 @@ def decode(
     if group_size > 1:
         first = slice(None, None, group_size)
         (logits,), (prompt_kv,) = forward(w, [Segment(prompt_ids[first], positions[first], attention_bias(prompt_mask[first], p, dtype),
-                                                      keep=slice(-1, None))])
+                                                      keep=slice(-1, None), real=_padded(prompt_mask[first]))])
         for (ck, cv), (k, v) in zip(cache.layers, prompt_kv):
             ck[:, :, :p] = k.repeat_interleave(group_size, dim=0)
             cv[:, :, :p] = v.repeat_interleave(group_size, dim=0)
         cache.length = p
         logits = logits[:, -1].repeat_interleave(group_size, dim=0)  # [B, V]
     else:
-        logits = forward(w, [Segment(prompt_ids, positions, attention_bias(prompt_mask, p, dtype), kv=cache, keep=slice(-1, None))])[0][0][:, -1]
+        logits = forward(w, [Segment(prompt_ids, positions, attention_bias(prompt_mask, p, dtype), kv=cache, keep=slice(-1, None),
+                                     real=_padded(prompt_mask))])[0][0][:, -1]
     warpers = LogitsProcessorList()
     if not greedy:
         if temperature != 1.0:
@@ -311,5 +341,7 @@ def decode(
         if step == max_new_tokens - 1 or not bool(running.any()):
             break
         position = position + 1
-        logits = forward(w, [Segment(new.unsqueeze(1), position, key_bias[..., :cache.length + 1], kv=cache)])[0][0][:, -1]
+        # Finished rows skip the per-token operators: their logits are ignored, as generate ignores them.
+        logits = forward(w, [Segment(new.unsqueeze(1), position, key_bias[..., :cache.length + 1], kv=cache,
+                                     real=_padded(running.unsqueeze(1)))])[0][0][:, -1]
     return torch.stack(tokens, dim=1)
