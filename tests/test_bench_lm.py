@@ -80,7 +80,8 @@ def test_bench_lm_script_runs(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("loss_type", ["grpo", "dapo", "dr_grpo"])
-def test_one_update_has_trls_loss_and_gradient(tmp_path, tiny_model_dir, loss_type):
+@pytest.mark.parametrize("fast", [False, True])  # True: the trainer's default path for a Llama, fast_llama
+def test_one_update_has_trls_loss_and_gradient(tmp_path, tiny_model_dir, loss_type, fast):
     """The benchmark compares like with like: on one batch of sampled completions (left-padded prompts of different
     lengths, completions ending at EOS or clipped), our loss and every parameter's gradient equal TRL's."""
     trl = pytest.importorskip("trl")
@@ -102,7 +103,7 @@ def test_one_update_has_trls_loss_and_gradient(tmp_path, tiny_model_dir, loss_ty
 
     ours.train()
     logp, _ = token_logprobs(ours, rollout.prompt_ids, rollout.prompt_mask, rollout.completion_ids, rollout.completion_mask,
-                             temperature=1.0, group_size=g)
+                             temperature=1.0, group_size=g, fast=fast)
     loss = policy_loss(logp, logp.detach(), advantages, rollout.completion_mask, loss_type=loss_type, epsilon=0.2,
                        max_completion_length=6).loss
     loss.backward()
@@ -127,8 +128,8 @@ def test_one_update_has_trls_loss_and_gradient(tmp_path, tiny_model_dir, loss_ty
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("group_size", [1, 4])  # 4: our trainer's path, each distinct prompt prefilled once
-def test_trls_generation_draws_our_samples_under_one_seed(tmp_path, tiny_model_dir, group_size):
+@pytest.mark.parametrize("group_size, fast", [(1, False), (4, False), (4, True)])  # (4, True): our trainer's path
+def test_trls_generation_draws_our_samples_under_one_seed(tmp_path, tiny_model_dir, group_size, fast):
     """The benchmark's sampling settings give TRL's generation path and ours one distribution: seeded alike, the same tokens."""
     trl = pytest.importorskip("trl")
     import torch
@@ -146,7 +147,7 @@ def test_trls_generation_draws_our_samples_under_one_seed(tmp_path, tiny_model_d
     prompts = [r["prompt"] for r in rows for _ in range(4)]
     for seed in range(3):
         torch.manual_seed(seed)
-        ours = sample(model, tokenizer, prompts, max_completion_length=6, group_size=group_size)
+        ours = sample(model, tokenizer, prompts, max_completion_length=6, group_size=group_size, fast=fast)
         torch.manual_seed(seed)
         prompt_ids, _, fields = trainer._tokenize_prompts(prompts)
         theirs, _ = trainer._generate_single_turn(prompt_ids, None, fields, 4)

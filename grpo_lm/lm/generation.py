@@ -129,17 +129,16 @@ def sample(
         enc = {key: distinct[key].repeat_interleave(g, dim=0).to(device) for key in ("input_ids", "attention_mask")}
     else:
         enc = tokenizer(prompts, return_tensors="pt", padding=True, add_special_tokens=False).to(device)
-    was_training = model.training
-    model.eval()
     # top_k=0 switches top-k off; None would fall back to generation_config's default of 50.
     sampling = {} if greedy else {"temperature": temperature, "top_p": top_p, "top_k": top_k}
     grouped = group_size > 1 and prompts_in_groups(enc["input_ids"], enc["attention_mask"], group_size)
-    if fast:
+    if fast:  # no dropout in fast_llama, so no switch to eval mode (transformers' train() and eval() cost 2 ms each here)
         out = fast_llama.decode(model, enc["input_ids"], enc["attention_mask"], max_new_tokens=max_completion_length,
                                 eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id, greedy=greedy,
                                 temperature=temperature, top_p=top_p, top_k=top_k, group_size=group_size if grouped else 1)
-        model.train(was_training)
         return _rollout(tokenizer, enc, out)
+    was_training = model.training
+    model.eval()
     cache: dict[str, DynamicCache] = {}
     # Every prompt needs a real token before the last column, or its prefill row would be all padding.
     if grouped and enc["input_ids"].shape[1] > 1 and bool(enc["attention_mask"][:, -2].all()):

@@ -446,7 +446,8 @@ class GRPOTrainer:
         totals: dict[str, float] = {"loss": 0.0, "approx_kl": 0.0, "clip_ratio/low_mean": 0.0, "clip_ratio/high_mean": 0.0,
                                     "clip_ratio/region_mean": 0.0, "kl": 0.0, "entropy": 0.0, "grad_norm": 0.0,
                                     "nonfinite_skipped": 0.0}
-        self.model.train()
+        if not self.model.training:  # transformers' train() walks every module and its kernel hooks: 2 ms a call on the tiny model
+            self.model.train()
         for it in range(cfg.num_iterations):
             finite_loss = True
             for sl in slices:
