@@ -508,7 +508,7 @@ def run_profile(spec: dict[str, Any]) -> dict[str, Any]:
     raw = time_generation(model, raw_generate, args.generate_repeats)
     ours_sample = time_generation(
         model, lambda: int(sample(model, tokenizer, prompts, max_completion_length=args.max_completion_length,
-                                  group_size=trainer.prompt_group_size).completion_mask.sum()),
+                                  group_size=trainer.prompt_group_size, fast=trainer.fast).completion_mask.sum()),
         args.generate_repeats)
 
     # 5. The roofline: FLOPs per generated token at the mean attended context of the rollouts.
@@ -615,9 +615,13 @@ def settings(args: BenchArgs) -> dict[str, Any]:
 DIFFERENCES = [
     "Optimizer: the same kernel on both sides, torch's fused AdamW (TRL: transformers' default optim, adamw_torch_fused; "
     "ours: torch.optim.AdamW(fused=True) off the sharded engines).",
-    "Prompt prefill in generation: ours runs each group's prompt once and repeats its KV cache for the G completions before "
-    "model.generate (share_prompt_forward, our default); TRL prefills all prompts * G rows. Seeded alike the two draw the same "
-    "tokens (a slow test checks it); the difference is work, not samples.",
+    "Model code: TRL runs transformers' LlamaForCausalLM (model.generate, then model(...) for the log-probs); ours runs the same "
+    "parameters through fast_llama (our default for a plain Llama): its own forward and decode loop with fused q/k/v and gate/up "
+    "matmuls, a complex-multiply rotary embedding, a preallocated KV cache, and padding and finished rows left out of the per-token "
+    "operators. Seeded alike the two draw the same tokens, and one batch gives the same loss and gradients (slow tests check both "
+    "against TRL's own calls); the difference is work, not maths.",
+    "Prompts in generation and scoring: ours runs each group's prompt once and repeats its keys and values for the G completions "
+    "(share_prompt_forward, our default), and tokenizes it once; TRL runs all prompts * G rows.",
     "Step timing source: ours is the trainer's own step_time (it also covers the step's metrics row); TRL's is on_step_begin -> on_step_end, "
     "which covers generation, scoring, forward, backward, clipping, optimizer and scheduler but not the log call after it.",
     "Prompt order: ours draws its seeded per-epoch shuffle; TRL gets exactly those rows in that order with shuffle_dataset=False, "
@@ -659,19 +663,18 @@ def why(results: dict[str, Any]) -> str:
                  if s["num_iterations"] == 1 and s["beta"] == 0 else
                  f"With mu = {s['num_iterations']} and beta = {s['beta']}, the old/reference log-probs cost {recompute_ms:.1f} ms per step.")
     return (
-        f"Both trainers drive the same Hugging Face model eagerly through the same kinds of call (model.generate, then a forward "
-        f"and a backward over prompt + completion), so both are bounded by what that model costs per call; sampling is "
-        f"{100 * ours['generate_share']:.0f}% of our training time and {100 * trl['generate_share']:.0f}% of TRL's, and the gap "
-        f"between the two trainers is the work one of them skips. "
-        f"Our rollout runs at {100 * roof['ours_rollout_fraction_of_raw_generate']:.0f}% of raw model.generate on the same batch "
-        f"(above 100% only by the prompt prefill shared per group, which runs outside generate), "
-        f"and {100 * roof['raw_generate']['fraction_in_model_forward']:.0f}% of generate is "
-        f"model.forward itself; yet that forward computes at only {effective:.1f} GFLOP/s against {roof['matmul_gflops_best']:.0f} for a "
+        f"Both trainers run the same eager PyTorch model, one operator at a time: TRL through transformers' modules "
+        f"(model.generate, then a forward and a backward over prompt + completion), ours through fast_llama, which computes the same "
+        f"function with fewer operators, prompts shared per group and padding left out. Sampling is "
+        f"{100 * ours['generate_share']:.0f}% of our training time and {100 * trl['generate_share']:.0f}% of TRL's. "
+        f"Our rollout runs at {100 * roof['ours_rollout_fraction_of_raw_generate']:.0f}% of raw model.generate's speed on the same "
+        f"batch, where {100 * roof['raw_generate']['fraction_in_model_forward']:.0f}% of generate is model.forward; yet it computes at "
+        f"only {effective:.1f} GFLOP/s against {roof['matmul_gflops_best']:.0f} for a "
         f"matmul: at d_model {roof['d_model']} every operator of a decode step is too small to keep the matmul units busy, so "
-        f"per-operator overhead, not FLOPs, sets the pace. Forward + backward are {fwd_bwd:.0f}% of our step; they run over "
-        f"{width:.1f} positions per sequence (padded "
-        f"prompt + completion) for {prof['mean_prompt_tokens'] + prof['mean_completion_tokens']:.1f} real tokens. "
-        + recompute
+        f"per-operator overhead, not FLOPs, sets the pace. Forward + backward are {fwd_bwd:.0f}% of our step. A sequence is "
+        f"{width:.1f} padded positions (prompt + completion) for {prof['mean_prompt_tokens'] + prof['mean_completion_tokens']:.1f} "
+        f"real tokens; TRL computes every position of every row, ours each group's prompt once and, under fast_llama, only the real "
+        f"tokens. " + recompute
     )
 
 
