@@ -200,7 +200,8 @@ def token_logprobs(
     if chunk_size > 0:
         return chunked_token_logprobs(model, input_ids, attention_mask, completion_ids, temperature=temperature,
                                       with_entropy=with_entropy, chunk_size=chunk_size)
-    shareable = group_size > 1 and not _checkpointing(model) and prompts_in_groups(prompt_ids, prompt_mask, group_size)
+    # fast_llama takes no checkpointing; the check walks every module, so it is left out there.
+    shareable = group_size > 1 and (fast or not _checkpointing(model)) and prompts_in_groups(prompt_ids, prompt_mask, group_size)
     if fast:
         logits = fast_llama.shared_prompt_logits(model, prompt_ids, prompt_mask, completion_ids, completion_mask,
                                                  group_size if shareable else 1, position_ids_from_mask(attention_mask))
