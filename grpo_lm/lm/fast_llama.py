@@ -1,28 +1,35 @@
 """A lean forward pass and decode loop for Llama models, run on the model's own parameters.
 
 For a small model on a CPU, ``transformers``' ``LlamaForCausalLM`` spends most of its time between the
-matmuls. A decode step of the built-in tiny model (width 128, 4 layers) is 2 MFLOP per token, and
-around 45 operators per layer. This module computes the same function as ``modeling_llama``:
-RMSNorm, rotary position embeddings, grouped-query attention, a SwiGLU MLP, and a tied or untied
-head. It does so with fewer operators:
+matmuls: a decode step of the built-in tiny model (width 128, 4 layers) is 2 MFLOP per token, spread
+over dozens of operators per layer. This module computes the same function as ``modeling_llama``
+(RMSNorm, rotary position embeddings, grouped-query attention, a SwiGLU MLP, a tied or untied head)
+with fewer operators:
 
-* **q, k and v take one matmul**, from weights concatenated on each call. In training the concatenation is inside
-  autograd, so the gradients land on the model's own ``q_proj``/``k_proj``/``v_proj``. The same
-  goes for ``gate_proj`` and ``up_proj``.
+* **q, k and v take one matmul**, from weights concatenated on each call. In training the
+  concatenation is inside autograd, so the gradients land on the model's own ``q_proj``,
+  ``k_proj`` and ``v_proj``. The same goes for ``gate_proj`` and ``up_proj``.
 * **The rotary embedding is one complex multiply.** The q and k rows of each head are permuted from
   transformers' half-split layout (dims i and i + d/2 rotate together) into adjacent pairs. One
   permutation is applied to both q and k, so every q.k dot product, and hence the attention, is
   unchanged. v and the output projection are left alone.
 * **The 1/sqrt(d) scale sits in the q weights**, and attention is written out: two matmuls and a
-  float32 softmax. At a few dozen keys this beats the fused CPU kernel.
+  float32 softmax. At a few dozen keys, torch's fused CPU kernel took 300-580 us a call.
+* **Several segments share one pass** (:class:`Segment`): a group's prompt, run once, and its G
+  completions, which attend to the prompt's keys and values repeated G times. The per-token
+  operators run once on all their tokens.
+* **Padding skips the per-token operators** (``Segment.real``), and so do the rows that have
+  finished decoding.
 * **Decoding writes into a preallocated KV cache** (:class:`StaticKV`) instead of concatenating,
   builds its mask once, and samples the way ``generate`` does (:func:`decode`).
 
-The maths is the same. Results match ``transformers`` to float rounding: tests compare logits,
-gradients and sampled tokens. :func:`unsupported_reason` lists what is covered: a plain
+Departures from ``modeling_llama``: none in the maths, which matches to float rounding (tests
+compare log-probs, gradients and sampled tokens). There is no dropout, so a model with
+``attention_dropout`` > 0 is refused. :func:`unsupported_reason` lists what is covered: a plain
 ``LlamaForCausalLM`` with ``nn.Linear`` projections, no biases, silu, and a rotary table that does
 not depend on the sequence length. Everything else runs through the model's own forward: peft
-adapters, other architectures, and (the trainer decides) gradient checkpointing and sharded engines.
+adapters, other architectures, and (the trainer decides) gradient checkpointing, chunked scoring
+and the sharded engines.
 """
 
 from __future__ import annotations
@@ -86,9 +93,13 @@ class Weights:
     rope_scale: float
     """The rotary embedding's attention scaling (1 except for yarn and longrope)."""
     heads: int
+    """H, query heads."""
     kv_heads: int
+    """KV, key/value heads (H / KV queries share each)."""
     head_dim: int
+    """hd, the width of one head."""
     eps: float
+    """The RMSNorm epsilon."""
 
 
 def weights(model: LlamaForCausalLM) -> Weights:
@@ -176,8 +187,9 @@ class Segment:
 def forward(w: Weights, segments: list[Segment]) -> tuple[list[torch.Tensor], list[list[tuple[torch.Tensor, torch.Tensor]]]]:
     """Logits [b, s', V] per segment, and per segment each layer's own keys and values, [b, KV, s, hd].
 
-    The residual stream is one [n, D] matrix over all the segments' n tokens, so a projection is a
-    single matmul however many segments there are (a group's prompt and its completions, say).
+    The residual stream is one [n, D] matrix over the segments' n real tokens, so a projection is
+    a single matmul however many segments there are (a group's prompt and its completions, say).
+    Only attention sees each segment's [b, s] layout.
     """
     h, kvh, hd = w.heads, w.kv_heads, w.head_dim
     g = h // kvh
@@ -294,8 +306,9 @@ def decode(
     Per step, as in ``generate``: the last logits in float32, EOS forbidden before the first new
     token (``min_new_tokens`` = 1), then temperature, top-k and top-p (transformers' own warpers,
     in generate's order), then softmax and one ``torch.multinomial`` draw per row (or argmax).
-    Finished rows get ``pad_token_id``, and the loop stops once every row has its EOS. So under one seed the tokens are
-    generate's, up to float rounding in the logits. With ``group_size`` G > 1 the prompts must come
+    Finished rows get ``pad_token_id`` and skip the per-token operators, and the loop stops once
+    every row has its EOS. So under one seed the tokens are generate's, up to float rounding in the
+    logits. With ``group_size`` G > 1 the prompts must come
     in runs of G equal rows; each distinct prompt is prefilled once and its cache written G times.
     """
     w = weights(model)
