@@ -1,6 +1,6 @@
 """What several test files share: a silent logger, output-dir snapshots, waiting on a child run,
-a reward that crashes a run once (and the crash-then-resume it is for), and a policy loss that
-turns NaN on cue."""
+a reward that crashes a run once (and the crash-then-resume it is for), a policy loss that
+turns NaN on cue, and scoring a rollout with its gradients to compare two ways of computing them."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from grpo_lm.errors import RewardFunctionError
+from grpo_lm.lm.generation import Rollout, token_logprobs
 from reward_fns.registry import REWARD_FUNCS, register
 
 CRASHED: list[bool] = []  # clear it before a run that should crash at step 3
@@ -87,3 +88,21 @@ def broken_policy_loss(real: Callable[..., Any], kind: str, from_call: int = 1) 
         return nan_loss(out) if kind == "loss" else nan_gradient(out, logp)
 
     return policy_loss
+
+
+def scores_and_grads(model: Any, r: Rollout, **kwargs: Any) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+    """A rollout's log-probs and entropies at temperature 0.7, and every parameter's gradient of the masked log-prob sum."""
+    model.zero_grad()
+    logp, entropy = token_logprobs(model, r.prompt_ids, r.prompt_mask, r.completion_ids, r.completion_mask, temperature=0.7,
+                                   with_entropy=True, **kwargs)
+    (logp * r.completion_mask).sum().backward()
+    return logp.detach(), entropy, {n: p.grad.clone() for n, p in model.named_parameters()}
+
+
+def assert_same_scores(a: tuple, b: tuple, mask: torch.Tensor) -> None:
+    """Two :func:`scores_and_grads` results agree on the real tokens (atol 1e-5) and in every gradient (rtol 1e-4)."""
+    (logp_a, entropy_a, grads_a), (logp_b, entropy_b, grads_b) = a, b
+    m = mask.bool()
+    assert torch.allclose(logp_a[m], logp_b[m], atol=1e-5) and torch.allclose(entropy_a[m], entropy_b[m], atol=1e-5)
+    for name, grad in grads_a.items():
+        assert torch.allclose(grad, grads_b[name], atol=1e-5, rtol=1e-4), name

@@ -5,11 +5,12 @@ import json
 import pytest
 import torch
 from peft import LoraConfig, get_peft_model
+from support import assert_same_scores, scores_and_grads
 from transformers import AutoModelForCausalLM, AutoTokenizer, GPT2Config, GPT2LMHeadModel, LlamaConfig, LlamaForCausalLM
 
 from grpo_lm.config import GRPOConfig
 from grpo_lm.lm import fast_llama
-from grpo_lm.lm.generation import sample, token_logprobs
+from grpo_lm.lm.generation import sample
 from grpo_lm.lm.tiny_model import build_tokenizer
 from grpo_lm.lm.trainer import GRPOTrainer
 
@@ -42,18 +43,9 @@ def test_log_probs_entropies_and_gradients_are_transformers(model_and_tokenizer,
     model, tok = model_and_tokenizer
     torch.manual_seed(0)
     r = sample(model, tok, PROMPTS, max_completion_length=6)
-    args = (r.prompt_ids, r.prompt_mask, r.completion_ids, r.completion_mask)
-    results = []
-    for fast in (False, True):
-        model.zero_grad()
-        logp, entropy = token_logprobs(model, *args, temperature=0.7, with_entropy=True, group_size=group_size, fast=fast)
-        (logp * r.completion_mask).sum().backward()
-        results.append((logp.detach(), entropy, {n: p.grad.clone() for n, p in model.named_parameters()}))
-    (ref, ref_h, ref_grads), (ours, ours_h, ours_grads) = results
-    m = r.completion_mask.bool()
-    assert torch.allclose(ref[m], ours[m], atol=1e-5) and torch.allclose(ref_h[m], ours_h[m], atol=1e-5)
-    for name, grad in ref_grads.items():
-        assert torch.allclose(grad, ours_grads[name], atol=1e-5, rtol=1e-4), name
+    ref = scores_and_grads(model, r, group_size=group_size)
+    assert_same_scores(ref, scores_and_grads(model, r, group_size=group_size, fast=True), r.completion_mask)
+    ref_grads = ref[2]
     assert all(float(g.abs().max()) > 0 for g in ref_grads.values())  # every parameter is reached, q/k/v and gate/up included
 
 
@@ -94,6 +86,11 @@ def test_a_lora_adapter_is_refused_at_layer_level_too():
     assert "not a plain nn.Linear" in fast_llama.unsupported_reason(peft.get_base_model())
 
 
+def kept_in(lines: list[str]):
+    """A trainer log function that keeps each line in ``lines``."""
+    return lambda *args, **_: lines.append(" ".join(map(str, args)))
+
+
 def test_the_trainer_takes_the_fast_path_and_learns_the_same(tiny_model_dir, sevens_jsonl, tmp_path):
     """Seeded alike, the fast and the transformers paths sample the same tokens and take the same updates (to float rounding)."""
     runs = []
@@ -102,7 +99,7 @@ def test_the_trainer_takes_the_fast_path_and_learns_the_same(tiny_model_dir, sev
         cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / str(fast)),
                          reward_funcs=["char_credit"], num_generations=4, prompts_per_step=4, max_completion_length=4, max_steps=3,
                          num_eval_prompts=4, eval_steps=0, save_steps=0, learning_rate=3e-3, warmup_steps=0, seed=0, fast_llama=fast)
-        GRPOTrainer(cfg, log=lambda *a, **k: lines.append(" ".join(map(str, a)))).train()
+        GRPOTrainer(cfg, log=kept_in(lines)).train()
         runs.append([json.loads(row) for row in (tmp_path / str(fast) / "metrics.jsonl").read_text().splitlines()])
         assert ("forward: grpo_lm fast_llama" if fast else "forward: the model's own (fast_llama is off)") in lines
     fast_rows, plain_rows = runs
@@ -118,5 +115,5 @@ def test_the_trainer_falls_back_under_lora(tiny_model_dir, sevens_jsonl, tmp_pat
     cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / "run"),
                      reward_funcs=["char_credit"], num_generations=2, prompts_per_step=2, max_completion_length=3, max_steps=1,
                      num_eval_prompts=2, eval_steps=0, save_steps=0, use_peft=True, lora_r=2, seed=0)
-    GRPOTrainer(cfg, log=lambda *a, **k: lines.append(" ".join(map(str, a)))).train()
+    GRPOTrainer(cfg, log=kept_in(lines)).train()
     assert any(line.startswith("forward: the model's own (PeftModel") for line in lines)

@@ -1,6 +1,7 @@
 """Sampling, masking after EOS, and log-probs that agree with what generate sampled from."""
 
 import torch
+from support import assert_same_scores, scores_and_grads
 from transformers import AutoModelForCausalLM, AutoTokenizer
 
 from grpo_lm.lm.generation import (
@@ -84,18 +85,9 @@ def test_shared_prompt_forward_gives_the_plain_log_probs_and_gradients(tiny_mode
     torch.manual_seed(0)
     prompts = [p for p in ["1+1=", "12+34=", "7+5="] for _ in range(4)]  # 3 groups of G = 4, left-padded to different widths
     r = sample(model, tok, prompts, max_completion_length=6, temperature=1.0)
-    args = (r.prompt_ids, r.prompt_mask, r.completion_ids, r.completion_mask)
-    results = []
-    for g in (1, 4):
-        model.zero_grad()
-        logp, entropy = token_logprobs(model, *args, temperature=0.7, with_entropy=True, group_size=g)
-        (logp * r.completion_mask).sum().backward()
-        results.append((logp.detach(), entropy, {n: p.grad.clone() for n, p in model.named_parameters()}))
-    (plain, plain_h, plain_grads), (shared, shared_h, shared_grads) = results
-    m = r.completion_mask.bool()
-    assert torch.allclose(plain[m], shared[m], atol=1e-5) and torch.allclose(plain_h[m], shared_h[m], atol=1e-5)
-    for name, grad in plain_grads.items():
-        assert torch.allclose(grad, shared_grads[name], atol=1e-5, rtol=1e-4), name
+    plain = scores_and_grads(model, r, group_size=1)
+    assert_same_scores(plain, scores_and_grads(model, r, group_size=4), r.completion_mask)
+    plain_grads = plain[2]
     assert any(float(g.abs().max()) > 0 for g in plain_grads.values())
 
 
