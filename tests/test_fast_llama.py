@@ -10,7 +10,7 @@ from transformers import AutoModelForCausalLM, AutoTokenizer, GPT2Config, GPT2LM
 
 from grpo_lm.config import GRPOConfig
 from grpo_lm.lm import fast_llama
-from grpo_lm.lm.generation import sample
+from grpo_lm.lm.generation import sample, token_logprobs
 from grpo_lm.lm.tiny_model import build_tokenizer
 from grpo_lm.lm.trainer import GRPOTrainer
 
@@ -61,6 +61,19 @@ def test_decode_draws_generates_tokens_under_one_seed(model_and_tokenizer, sampl
         assert ours.completion_id_lists() == ref.completion_id_lists() and ours.texts == ref.texts
         # The same width too: both stop once every row has its EOS, and pad the finished rows.
         assert torch.equal(ours.completion_ids, ref.completion_ids) and torch.equal(ours.clipped, ref.clipped)
+
+
+def test_bfloat16_runs_and_agrees_to_bfloat16_rounding(tiny_model_dir):
+    """The dtype casts around the complex rotary and the float32 softmax: a bf16 model samples the same texts and scores within bf16 error."""
+    tok = AutoTokenizer.from_pretrained(tiny_model_dir)
+    model = AutoModelForCausalLM.from_pretrained(tiny_model_dir, dtype=torch.bfloat16).eval()
+    torch.manual_seed(0)
+    ref = sample(model, tok, PROMPTS, max_completion_length=6, group_size=4)
+    torch.manual_seed(0)
+    assert sample(model, tok, PROMPTS, max_completion_length=6, group_size=4, fast=True).texts == ref.texts
+    args = (ref.prompt_ids, ref.prompt_mask, ref.completion_ids, ref.completion_mask)
+    theirs, ours = (token_logprobs(model, *args, group_size=4, fast=fast)[0] for fast in (False, True))
+    assert ours.dtype == torch.float32 and torch.allclose(ours[ref.completion_mask.bool()], theirs[ref.completion_mask.bool()], atol=0.1)
 
 
 @pytest.mark.parametrize("make, reason", [
