@@ -291,6 +291,7 @@ def decode(
     model: LlamaForCausalLM,
     prompt_ids: torch.Tensor,
     prompt_mask: torch.Tensor,
+    positions: torch.Tensor,
     *,
     max_new_tokens: int,
     eos_token_id: int,
@@ -308,13 +309,13 @@ def decode(
     in generate's order), then softmax and one ``torch.multinomial`` draw per row (or argmax).
     Finished rows get ``pad_token_id`` and skip the per-token operators, and the loop stops once
     every row has its EOS. So under one seed the tokens are generate's, up to float rounding in the
-    logits. With ``group_size`` G > 1 the prompts must come
-    in runs of G equal rows; each distinct prompt is prefilled once and its cache written G times.
+    logits. ``positions`` [B, P] are the prompts' position ids. With ``group_size`` G > 1 the
+    prompts must come in runs of G equal rows; each distinct prompt is prefilled once and its cache
+    written G times.
     """
     w = weights(model)
     b, p = prompt_ids.shape
     dtype = w.embed.dtype
-    positions = (prompt_mask.long().cumsum(dim=1) - 1).clamp(min=0)  # [B, P]
     cache = StaticKV(w, b, p + max_new_tokens, w.embed)
     if group_size > 1:
         first = slice(None, None, group_size)

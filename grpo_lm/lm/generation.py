@@ -122,19 +122,20 @@ def sample(
     """
     device = next(model.parameters()).device
     tokenizer.padding_side = "left"
-    g = group_size
-    if g > 1 and len(prompts) % g == 0 and all(p == prompts[i - i % g] for i, p in enumerate(prompts)):
+    grouped = (group_size > 1 and len(prompts) % group_size == 0
+               and all(p == prompts[i - i % group_size] for i, p in enumerate(prompts)))
+    if grouped:
         # Runs of G equal prompts: tokenize each once (1.0 against 2.2 ms for a 16 x 8 round of addition prompts).
-        distinct = tokenizer(prompts[::g], return_tensors="pt", padding=True, add_special_tokens=False)
-        enc = {key: distinct[key].repeat_interleave(g, dim=0).to(device) for key in ("input_ids", "attention_mask")}
+        distinct = tokenizer(prompts[::group_size], return_tensors="pt", padding=True, add_special_tokens=False)
+        enc = {key: distinct[key].repeat_interleave(group_size, dim=0).to(device) for key in ("input_ids", "attention_mask")}
     else:
         enc = tokenizer(prompts, return_tensors="pt", padding=True, add_special_tokens=False).to(device)
     # top_k=0 switches top-k off; None would fall back to generation_config's default of 50.
     sampling = {} if greedy else {"temperature": temperature, "top_p": top_p, "top_k": top_k}
-    grouped = group_size > 1 and prompts_in_groups(enc["input_ids"], enc["attention_mask"], group_size)
     if fast:  # no dropout in fast_llama, so no switch to eval mode (transformers' train() and eval() cost 2 ms each here)
-        out = fast_llama.decode(model, enc["input_ids"], enc["attention_mask"], max_new_tokens=max_completion_length,
-                                eos_token_id=tokenizer.eos_token_id, pad_token_id=tokenizer.pad_token_id, greedy=greedy,
+        out = fast_llama.decode(model, enc["input_ids"], enc["attention_mask"], position_ids_from_mask(enc["attention_mask"]),
+                                max_new_tokens=max_completion_length, eos_token_id=tokenizer.eos_token_id,
+                                pad_token_id=tokenizer.pad_token_id, greedy=greedy,
                                 temperature=temperature, top_p=top_p, top_k=top_k, group_size=group_size if grouped else 1)
         return _rollout(tokenizer, enc, out)
     was_training = model.training
