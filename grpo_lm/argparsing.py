@@ -28,6 +28,7 @@ from typing import Any, TypeVar
 import yaml
 
 from grpo_lm.errors import ConfigError
+from grpo_lm.trl_options import UNIMPLEMENTED, is_trl_default
 
 T = TypeVar("T")
 
@@ -152,7 +153,11 @@ def coerce(name: str, value: Any, tp: Any) -> Any:
     return value
 
 
-def _unknown_key(key: str, valid: list[str], where: str) -> ConfigError:
+def unknown_option(key: str, valid: list[str], where: str) -> ConfigError:
+    """The one-line error for a name that is not an option: a TRL option grpo-lm does not implement, or a likely typo."""
+    if key in UNIMPLEMENTED:
+        return ConfigError(f"{key}: a TRL GRPOConfig option that grpo-lm does not implement; remove it "
+                           f"(it is accepted only at TRL's default, {UNIMPLEMENTED[key]!r})")
     close = difflib.get_close_matches(key, valid, n=1, cutoff=0.6)
     hint = f"; did you mean '{close[0]}'?" if close else "; run with --help to list the options"
     return ConfigError(f"{where}: unknown option {key!r}{hint}")  # repr: a key with a newline stays on one line
@@ -207,8 +212,10 @@ def resolve(cls: type[T], yaml_values: dict[str, Any], flag_values: dict[str, An
     names = [f.name for f in dataclasses.fields(cls) if f.init]
     values: dict[str, Any] = {}
     for key, value in yaml_values.items():
+        if key not in hints and is_trl_default(str(key), value):
+            continue  # a TRL option at TRL's default: leaving it out changes nothing
         if key not in hints:
-            raise _unknown_key(str(key), names, yaml_name)
+            raise unknown_option(str(key), names, yaml_name)
         values[key] = coerce(key, value, hints[key])
     for key, value in flag_values.items():
         values[key] = coerce(key, value, hints[key])
@@ -238,7 +245,7 @@ def parse_args(cls: type[T], argv: list[str] | None, prog: str, description: str
     parsed, extras = parser.parse_known_args(_glue_negative_numbers(list(argv or [])))
     if extras:
         if extras[0].startswith("--"):
-            raise _unknown_key(extras[0][2:].split("=")[0], names, "command line")
+            raise unknown_option(extras[0][2:].split("=")[0], names, "command line")
         raise ConfigError(f"command line: unexpected argument {extras[0]!r}; options are written --name value (see --help)")
     ns = vars(parsed)
     config_path = ns.pop("config")

@@ -28,7 +28,7 @@ def train(argv: list[str]) -> int:
     cfg = parse_args(GRPOConfig, argv, "grpo-lm train", "Fine-tune a causal LM with GRPO.")
     from grpo_lm.lm.trainer import GRPOTrainer
 
-    GRPOTrainer(cfg).train()
+    GRPOTrainer(args=cfg).train()  # the Python API's trainer, given the config alone
     return 0
 
 
@@ -37,7 +37,7 @@ def _model_and_data(cfg: Any) -> tuple[Any, Any, Any]:
 
     data, key = load_data(cfg)
     model, tokenizer, _ = prepare_model(cfg, data, key, log=lambda m: print(m, file=sys.stderr))
-    check_prompt_lengths(model, tokenizer, data, cfg.max_prompt_length, cfg.max_completion_length)
+    check_prompt_lengths(model, tokenizer, data, cfg.max_prompt_length, cfg.max_completion_length, cfg.chat_template_kwargs)
     return model, tokenizer, data
 
 
@@ -50,7 +50,8 @@ def evaluate(argv: list[str]) -> int:
     model, tokenizer, data = _model_and_data(cfg)
     rows = data["test"].select(range(min(cfg.num_eval_prompts, len(data["test"])))).to_list()
     result = run_eval(model, tokenizer, rows, max_completion_length=cfg.max_completion_length,
-                      rewards=RewardSet.from_specs(reward_names(cfg), cfg.reward_weights, cfg.reward_kwargs))
+                      rewards=RewardSet.from_specs(reward_names(cfg), cfg.reward_weights, cfg.reward_kwargs),
+                      chat_template_kwargs=cfg.chat_template_kwargs)
     result = {"model": cfg.model_name_or_path, "task": cfg.dataset_name or cfg.task, "num_prompts": len(rows), **result}
     print(json.dumps(result))
     if cfg.output_json:
@@ -62,15 +63,18 @@ def evaluate(argv: list[str]) -> int:
 
 def generate(argv: list[str]) -> int:
     cfg = parse_args(GenerateConfig, argv, "grpo-lm generate", "Print completions of a model for some prompts.")
+    from grpo_lm.lm.chat import render_prompts
     from grpo_lm.lm.generation import sample
 
     model, tokenizer, data = _model_and_data(cfg)
     prompts = cfg.prompts or list(data["test"]["prompt"])[: cfg.num_prompts]
     greedy = cfg.greedy and cfg.num_samples == 1
     rollout = sample(model, tokenizer, [p for p in prompts for _ in range(cfg.num_samples)], greedy=greedy,
-                     max_completion_length=cfg.max_completion_length, temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k)
+                     max_completion_length=cfg.max_completion_length, temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k,
+                     chat_template_kwargs=cfg.chat_template_kwargs)
+    shown = render_prompts(tokenizer, prompts, cfg.chat_template_kwargs)  # as the model saw them
     for i, text in enumerate(rollout.texts):
-        print(f"{prompts[i // cfg.num_samples]}{text}")
+        print(f"{shown[i // cfg.num_samples]}{text}")
     return 0
 
 

@@ -3,8 +3,16 @@
 The options shared by the commands live in small base dataclasses (model, task, sampling), so a
 name means the same thing everywhere and is documented once; each command's config combines them.
 
-The names follow TRL's ``GRPOConfig`` wherever the concept is the same, so a TRL user can carry a
-config over. The defaults are the project's offline preset: the built-in tiny model on two-digit
+The names follow TRL's ``GRPOConfig`` (and its ``TrainingArguments``) wherever the concept is the
+same, with TRL's meaning, so a TRL script's config carries over: ``per_device_train_batch_size``,
+``num_train_epochs``, ``warmup_ratio``, ``logging_steps``, ``use_cpu``, ``bf16`` and the rest are
+fields here beside the project's own names (``prompts_per_step``, ``dtype``, ``device``). A TRL
+option that grpo-lm does not implement is refused with one line naming it, unless it is given at
+TRL's default (see :mod:`grpo_lm.trl_options`); an unknown name is refused with a suggestion.
+Configs built in Python are checked like YAML and flags: every value is coerced to its field's
+type or refused with a :class:`ConfigError`.
+
+The defaults are the project's offline preset, not TRL's: the built-in tiny model on two-digit
 addition, which finishes in a few minutes on two CPU cores. The algorithmic defaults are the
 overview's GRPO (group-std scaling, per-sequence token mean, symmetric clip 0.2, no KL); the
 variants are opt-in.
@@ -12,15 +20,58 @@ variants are opt-in.
 
 from __future__ import annotations
 
+import functools
+import math
+import os
+import typing
 from dataclasses import MISSING, dataclass, field, fields
-from typing import Literal
+from typing import Any, Literal
 
 from grpo_lm.advantages import BASELINES, SCALES
+from grpo_lm.argparsing import coerce, unknown_option
 from grpo_lm.errors import ConfigError
 from grpo_lm.losses import LOSS_TYPES
+from grpo_lm.trl_options import UNIMPLEMENTED_VALUES, is_trl_default
 
 LORA_FIELDS = ("lora_r", "lora_alpha", "lora_dropout", "lora_target_modules", "merge_adapter_on_save")
 """GRPOConfig options that only mean something with use_peft; setting one without it is refused rather than ignored."""
+DEFAULT_PROMPTS_PER_STEP = 16
+DEFAULT_MAX_STEPS = 800
+DEFAULT_WARMUP_STEPS = 10
+TRL_DEFAULT_EPOCHS = 3.0  # TRL's num_train_epochs, taken when max_steps is -1 and no epochs are given
+
+
+def checked_options(cls: type) -> type:
+    """Wrap a config dataclass's ``__init__``: options by keyword only; a TRL-only option at TRL's default is dropped, and
+    any other unknown name (or a TRL-only option set to something else) raises :func:`unknown_option`'s ConfigError."""
+    init = cls.__init__
+    names = [f.name for f in fields(cls) if f.init]
+
+    @functools.wraps(init)
+    def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+        if args:
+            raise ConfigError(f"{cls.__name__}: give options by name, e.g. {cls.__name__}(output_dir='runs/x')")
+        for key in [k for k in kwargs if k not in names]:
+            if is_trl_default(key, kwargs[key]):
+                del kwargs[key]
+            else:
+                raise unknown_option(key, names, cls.__name__)
+        init(self, **kwargs)
+
+    cls.__init__ = __init__  # type: ignore[method-assign]
+    return cls
+
+
+def check_field_types(cfg: Any) -> None:
+    """Coerce every field to its annotated type, as YAML and flags are, so a config built in Python gets the same one-line errors."""
+    hints = typing.get_type_hints(type(cfg))
+    for f in fields(cfg):
+        value = getattr(cfg, f.name)
+        options = UNIMPLEMENTED_VALUES.get(f.name, ())
+        if isinstance(value, str) and value in options:
+            raise ConfigError(f"{f.name}: '{value}' is a TRL variant that grpo-lm does not implement; choose "
+                              f"{', '.join(map(str, typing.get_args(hints[f.name])))}")
+        setattr(cfg, f.name, coerce(f.name, value, hints[f.name]))
 
 
 @dataclass
@@ -35,6 +86,8 @@ class ModelConfig:
     """Weights dtype. bfloat16 halves memory on recent GPUs and CPUs; float32 is exact and the CPU default."""
     device: Literal["auto", "cpu", "cuda"] = "auto"
     """Where to run: `auto` takes a GPU when one is visible, else the CPU."""
+    use_cpu: bool = False
+    """TRL's name for device: cpu."""
 
     seed: int = 0
     """Seed for data order, sampling and initialisation; the same seed gives the same run on CPU."""
@@ -45,6 +98,10 @@ class ModelConfig:
     """Upper bound on supervised warm-start steps for the built-in model."""
 
     def __post_init__(self) -> None:
+        if self.use_cpu:
+            if self.device == "cuda":
+                raise ConfigError("use_cpu: contradicts device: cuda; set one of them")
+            self.device = "cpu"
         if not 0 <= self.seed < 2**32:
             raise ConfigError(f"seed: must be in [0, 2**32 - 1] (NumPy's seed range), got {self.seed}")
         if self.warmstart_max_steps < 1:
@@ -68,9 +125,11 @@ class TaskConfig:
     eval_fraction: float = 0.1
     """Fraction of a dataset without a test split held out for evaluation."""
     prompt_column: str = "prompt"
-    """Column of the dataset holding the prompt text."""
+    """Column of the dataset holding the prompt: text, or a conversation (a list of {"role", "content"} messages, rendered with the tokenizer's chat template)."""
     answer_column: str = "answer"
-    """Column holding the reference answer that the correctness check compares against."""
+    """Column holding the reference answer that the correctness check (accuracy) compares against; a dataset without it trains on its rewards alone, with no accuracy."""
+    chat_template_kwargs: dict = field(default_factory=dict)
+    """Extra keywords for the chat template when conversational prompts are rendered, e.g. {"enable_thinking": false} (JSON on the command line)."""
     num_eval_prompts: int = 500
     """Held-out prompts scored, greedily, at each evaluation (the first N of the held-out split)."""
 
@@ -84,7 +143,7 @@ class TaskConfig:
     max_completion_length: int = 8
     """Most new tokens sampled per completion; a completion that hits it without EOS counts as clipped."""
     max_prompt_length: int = 64
-    """Prompts longer than this many tokens are refused before training starts."""
+    """Prompts longer than this many tokens (after the chat template) are refused before training starts."""
 
     def __post_init__(self) -> None:
         for name in ("max_completion_length", "max_prompt_length", "num_eval_prompts"):
@@ -118,17 +177,20 @@ class SamplingConfig:
             raise ConfigError(f"top_k: must be >= 0, got {self.top_k}")
 
 
+@checked_options
 @dataclass
 class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """Options of ``grpo-lm train``."""
 
     num_generations: int = 8
     """G: completions sampled per prompt, the group whose rewards are normalised together."""
-    prompts_per_step: int = 16
+    prompts_per_step: int = DEFAULT_PROMPTS_PER_STEP
     """Distinct prompts per generation step; the step's batch is prompts_per_step * num_generations completions."""
+    per_device_train_batch_size: int | None = None
+    """TRL's batch size: completions per process per accumulation step. When set, each step samples per_device_train_batch_size x processes x gradient_accumulation_steps / num_generations prompts (it sets prompts_per_step)."""
     corpo_threshold: float | None = None
     """CoRPO (arXiv 2511.04439): baseline max(group mean, threshold), so an answer rewarded below the threshold never gets a positive advantage. Needs scale_rewards: none."""
-    scale_rewards: Literal["group", "batch", "none"] = "group"
+    scale_rewards: Literal["group", "batch", "none"] = "group"  # TRL's true and false mean group and none
     """Divide centred rewards by the std of each group (GRPO), of the whole batch, or not at all (Dr. GRPO)."""
     unbiased_std: bool = False
     """Use the sample std (1/(G-1), as TRL) instead of the population std (1/G, as the overview)."""
@@ -160,6 +222,8 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """Shards of the step's prompts each process samples and backpropagates in turn, one optimizer update over all of them. Each process takes prompts_per_step / (processes x this) prompts per shard; the update is that of the whole step, so 1 process with 2 equals 2 processes with 1."""
     gradient_checkpointing: bool = False
     """Recompute each decoder layer's activations in the backward pass instead of storing them (non-reentrant, works with use_peft): less activation memory for one extra forward pass per backward."""
+    activation_checkpointing: bool | None = None
+    """TRL 1.20's (transformers 5's) name for gradient_checkpointing; when set, it decides."""
     logprob_chunk_size: int = 0
     """Score completion tokens this many positions at a time, recomputing each chunk's logits in the backward pass, so no [batch, completion, vocab] float32 tensor is held; 0 = all at once."""
     share_prompt_forward: bool = True
@@ -184,16 +248,26 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """AdamW peak learning rate."""
     lr_scheduler_type: Literal["constant", "constant_with_warmup", "linear", "cosine"] = "constant_with_warmup"
     """Learning-rate schedule over max_steps * num_iterations optimizer updates."""
-    warmup_steps: int = 10
-    """Optimizer updates of linear warm-up from 0 to learning_rate."""
+    warmup_steps: float = DEFAULT_WARMUP_STEPS
+    """Optimizer updates of linear warm-up from 0 to learning_rate; a value in (0, 1) is a fraction of all updates, as in transformers 5."""
+    warmup_ratio: float | None = None
+    """Warm-up as a fraction of all optimizer updates (TRL's older name); replaces warmup_steps."""
     weight_decay: float = 0.0
     """AdamW decoupled weight decay."""
+    adam_beta1: float = 0.9
+    """AdamW's first-moment decay."""
+    adam_beta2: float = 0.999
+    """AdamW's second-moment decay."""
+    adam_epsilon: float = 1e-8
+    """AdamW's denominator epsilon."""
     max_grad_norm: float = 1.0
     """Clip the global gradient norm to this value; 0 turns clipping off."""
     max_nonfinite_steps: int = 3
     """Optimizer updates in a row with a NaN or inf loss or gradient before the run stops (its last checkpoint intact). Each such update is skipped, leaving the parameters unchanged, and counted in the nonfinite_skipped metric."""
-    max_steps: int = 800
-    """Generation steps to train for."""
+    max_steps: int = DEFAULT_MAX_STEPS
+    """Generation steps to train for (with num_iterations 1, also TRL's optimizer steps); -1 trains for num_train_epochs (TRL's default 3)."""
+    num_train_epochs: float | None = None
+    """Passes over the train prompts: max_steps becomes ceil(epochs x train prompts / prompts_per_step). Applies when max_steps is -1 or left at its default; a max_steps you set overrides it, as in TRL."""
     max_completions: int = 0
     """Also stop after the step in which this many completions have been sampled, dropped ones included; 0 = no limit. With dynamic_sampling it puts arms on the same budget of completions."""
     output_dir: str | None = None
@@ -204,28 +278,51 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """Save a checkpoint every N steps; 0 saves only the final model."""
     save_total_limit: int = 2
     """Checkpoints kept; older ones are deleted."""
+    logging_steps: int = 1
+    """Write a row to metrics.jsonl (and the tracker) every N steps, with each metric's mean over those steps; evaluation, checkpoint and last steps always write one."""
     log_completions_steps: int = 100
     """Every N steps, append a sample of prompts, completions, rewards and advantages to completions.jsonl."""
     num_completions_to_log: int = 8
     """Completions written to completions.jsonl each time."""
+    log_completions: bool = False
+    """TRL's console table: at each logging step also print num_completions_to_print completions with their rewards and advantages."""
+    num_completions_to_print: int | None = None
+    """Completions printed by log_completions; default all of the main process's batch."""
     report_to: Literal["none", "tensorboard", "wandb", "trackio"] = "none"
-    """Also send metrics to this tracker through accelerate (metrics.jsonl is always written)."""
+    """Also send metrics to this tracker through accelerate (metrics.jsonl is always written); a list of one tracker is taken too."""
+    bf16: bool = False
+    """TRL's mixed precision: forwards run under bfloat16 autocast while the weights and optimizer stay in dtype (float32)."""
     resume: bool = False
     """Continue the run in output_dir from its last checkpoint."""
     overwrite: bool = False
     """Replace a finished or partial run already in output_dir."""
 
     def __post_init__(self) -> None:
+        self._normalise_trl_values()
+        check_field_types(self)
         ModelConfig.__post_init__(self)
         TaskConfig.__post_init__(self)
         SamplingConfig.__post_init__(self)
-        for name in ("num_generations", "prompts_per_step", "num_iterations", "max_steps", "max_nonfinite_steps", "gradient_accumulation_steps"):
+        self._resolve_trl_names()
+        for name in ("num_generations", "prompts_per_step", "num_iterations", "max_nonfinite_steps", "gradient_accumulation_steps",
+                     "logging_steps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
         for name in ("max_completions", "eval_steps", "save_steps", "log_completions_steps", "warmup_steps", "micro_batch_size",
                      "save_total_limit", "num_completions_to_log"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if self.max_steps < 1 and self.max_steps != -1:
+            raise ConfigError(f"max_steps: must be >= 1, or -1 to train for num_train_epochs; got {self.max_steps}")
+        if self.warmup_steps >= 1 and not float(self.warmup_steps).is_integer():
+            raise ConfigError(f"warmup_steps: a count of updates (>= 1) must be whole, or a fraction in (0, 1); got {self.warmup_steps}")
+        for name in ("adam_beta1", "adam_beta2"):
+            if not 0 <= getattr(self, name) < 1:
+                raise ConfigError(f"{name}: must be in [0, 1), got {getattr(self, name)}")
+        if self.adam_epsilon <= 0:
+            raise ConfigError(f"adam_epsilon: must be > 0, got {self.adam_epsilon}")
+        if self.num_completions_to_print is not None and self.num_completions_to_print < 1:
+            raise ConfigError(f"num_completions_to_print: must be >= 1 or null (all), got {self.num_completions_to_print}")
         if self.num_generations < 2:
             raise ConfigError(f"num_generations: a group needs at least 2 completions, got {self.num_generations}")
         if self.learning_rate <= 0:
@@ -273,12 +370,67 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
             raise ConfigError("resume and overwrite: choose one")
         assert self.scale_rewards in SCALES and self.loss_type in LOSS_TYPES and self.baseline in BASELINES
 
+    def _normalise_trl_values(self) -> None:
+        """TRL's spellings of values that mean ours: scale_rewards true/false, report_to as a list or "none"."""
+        if isinstance(self.scale_rewards, bool):
+            self.scale_rewards = "group" if self.scale_rewards else "none"
+        if isinstance(self.report_to, (list, tuple)):
+            trackers = [t for t in self.report_to if t != "none"]
+            if len(trackers) > 1:
+                raise ConfigError(f"report_to: one tracker at a time, got {', '.join(trackers)}")
+            self.report_to = trackers[0] if trackers else "none"
+        if self.report_to == "all":
+            raise ConfigError("report_to: 'all' is not taken here; name one tracker: tensorboard, wandb or trackio")
+
+    def _resolve_trl_names(self) -> None:
+        """Turn TRL's names into ours where they overlap: batch size, warm-up ratio, checkpointing; refuse the two given at odds."""
+        if self.activation_checkpointing is not None:
+            self.gradient_checkpointing = self.activation_checkpointing
+        if self.warmup_ratio is not None:
+            if not 0 <= self.warmup_ratio < 1:
+                raise ConfigError(f"warmup_ratio: must be in [0, 1), got {self.warmup_ratio}")
+            if self.warmup_steps not in (DEFAULT_WARMUP_STEPS, self.warmup_ratio):
+                raise ConfigError("warmup_ratio: set warmup_ratio or warmup_steps, not both")
+            self.warmup_steps = self.warmup_ratio
+        if self.num_train_epochs is not None and self.num_train_epochs <= 0:
+            raise ConfigError(f"num_train_epochs: must be > 0, got {self.num_train_epochs}")
+        if self.per_device_train_batch_size is not None:
+            # prompts per step = completions per process and accumulation step x processes x steps / G, as TRL's generation batch
+            completions = self.per_device_train_batch_size * self.world_size * self.gradient_accumulation_steps
+            if self.per_device_train_batch_size < 1 or completions % self.num_generations:
+                raise ConfigError(f"per_device_train_batch_size: {self.per_device_train_batch_size} completions x {self.world_size} process(es) "
+                                  f"x {self.gradient_accumulation_steps} accumulation step(s) is not a multiple of num_generations "
+                                  f"({self.num_generations}); make it one")
+            prompts = completions // self.num_generations
+            if self.prompts_per_step not in (DEFAULT_PROMPTS_PER_STEP, prompts):
+                raise ConfigError(f"per_device_train_batch_size: it makes {prompts} prompts per step, but prompts_per_step is "
+                                  f"{self.prompts_per_step}; set one of them")
+            self.prompts_per_step = prompts
+
+    @property
+    def world_size(self) -> int:
+        """Processes of the launch (torchrun's and accelerate's WORLD_SIZE), which TRL's per-device batch size multiplies."""
+        return int(os.environ.get("WORLD_SIZE", "1"))
+
+    def resolve_max_steps(self, num_train_prompts: int) -> None:
+        """max_steps from num_train_epochs, once the train split's size is known (TRL's rule: a max_steps you set wins)."""
+        if self.max_steps == -1 or (self.num_train_epochs is not None and self.max_steps == DEFAULT_MAX_STEPS):
+            epochs = self.num_train_epochs if self.num_train_epochs is not None else TRL_DEFAULT_EPOCHS
+            self.max_steps = max(1, math.ceil(epochs * num_train_prompts / self.prompts_per_step))
+
+    def num_warmup_updates(self) -> int:
+        """Warm-up in optimizer updates: warmup_steps, or its fraction of all max_steps * num_iterations updates."""
+        if 0 < self.warmup_steps < 1:
+            return math.ceil(self.warmup_steps * self.max_steps * self.num_iterations)
+        return int(self.warmup_steps)
+
     @property
     def batch_size(self) -> int:
         """Completions per generation step, N * G."""
         return self.prompts_per_step * self.num_generations
 
 
+@checked_options
 @dataclass
 class EvalConfig(TaskConfig, ModelConfig):
     """Options of ``grpo-lm eval``: greedy accuracy of a model on a task's held-out split."""
@@ -287,10 +439,12 @@ class EvalConfig(TaskConfig, ModelConfig):
     """Also write the results to this JSON file."""
 
     def __post_init__(self) -> None:
+        check_field_types(self)
         ModelConfig.__post_init__(self)
         TaskConfig.__post_init__(self)
 
 
+@checked_options
 @dataclass
 class GenerateConfig(SamplingConfig, TaskConfig, ModelConfig):
     """Options of ``grpo-lm generate``: print completions for some prompts."""
@@ -305,6 +459,7 @@ class GenerateConfig(SamplingConfig, TaskConfig, ModelConfig):
     """Greedy decoding; false samples with temperature, top_p and top_k."""
 
     def __post_init__(self) -> None:
+        check_field_types(self)
         ModelConfig.__post_init__(self)
         TaskConfig.__post_init__(self)
         SamplingConfig.__post_init__(self)

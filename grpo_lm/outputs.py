@@ -114,7 +114,7 @@ def plot_training_curves(
     ax_r.set_xlabel("step")
     ax_r.set_title("training batch")
     ax_r.legend(loc="lower right", fontsize=8)
-    evals = [(0, initial_eval["accuracy"])] if initial_eval else []
+    evals = [(0, initial_eval["accuracy"])] if initial_eval and "accuracy" in initial_eval else []
     evals += [(r["step"], r["eval/accuracy"]) for r in rows if r.get("eval/accuracy") is not None]
     if evals:
         ax_a.plot(*zip(*evals), marker="o", color="tab:green")

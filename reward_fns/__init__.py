@@ -12,9 +12,14 @@ means "this function abstains for this sample". A function that takes only what 
 ``**kwargs`` is fine (``def reward_len(completions, **kwargs)``). ``async def`` functions are
 awaited concurrently. Parametrised rewards are factories (``exact_match(lowercase=True)``) that
 return such a function.
+
+With conversational data, ``prompts`` are the message lists and ``completions`` are
+``[{"role": "assistant", "content": text}]`` per sample, as in TRL; the built-ins accept both
+forms, and :func:`completion_text` gives a completion's text in either.
 """
 
 from reward_fns import correctness, partial_credit, shaping  # noqa: F401  (importing registers the built-ins)
+from reward_fns.conversation import completion_text
 from reward_fns.registry import REWARD_FUNCS, RewardFunc, RewardSpecError, load_reward_func, register
 
-__all__ = ["REWARD_FUNCS", "RewardFunc", "RewardSpecError", "load_reward_func", "register"]
+__all__ = ["REWARD_FUNCS", "RewardFunc", "RewardSpecError", "completion_text", "load_reward_func", "register"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 from typing import Any
 
+from reward_fns.conversation import Completion, completion_text
 from reward_fns.registry import RewardFunc, register
 
 _NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
@@ -32,9 +33,9 @@ def exact_match(*, strip: bool = True, lowercase: bool = False, collapse_whitesp
     [1.0]
     """
 
-    def exact_match_reward(completions: list[str], answer: list[Any], **kwargs: Any) -> list[float | None]:
+    def exact_match_reward(completions: list[Completion], answer: list[Any], **kwargs: Any) -> list[float | None]:
         opts = {"strip": strip, "lowercase": lowercase, "collapse_whitespace": collapse_whitespace}
-        return [1.0 if normalize(c, **opts) == normalize(str(a), **opts) else 0.0 for c, a in zip(completions, answer)]
+        return [1.0 if normalize(completion_text(c), **opts) == normalize(str(a), **opts) else 0.0 for c, a in zip(completions, answer)]
 
     return exact_match_reward
 
@@ -64,14 +65,14 @@ def numeric_match(*, tolerance: float = 0.0, relative: bool = False) -> RewardFu
     [None]
     """
 
-    def numeric_match_reward(completions: list[str], answer: list[Any], **kwargs: Any) -> list[float | None]:
+    def numeric_match_reward(completions: list[Completion], answer: list[Any], **kwargs: Any) -> list[float | None]:
         out: list[float | None] = []
         for c, a in zip(completions, answer):
             target = first_number(str(a))
             if target is None:
                 out.append(None)
                 continue
-            got = first_number(c)
+            got = first_number(completion_text(c))
             limit = tolerance * abs(target) if relative else tolerance
             out.append(1.0 if got is not None and abs(got - target) <= limit + 1e-12 else 0.0)
         return out

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 from typing import Any
 
+from reward_fns.conversation import Completion, completion_text
 from reward_fns.correctness import first_number, normalize
 from reward_fns.registry import RewardFunc, register
 
 
 @register("char_credit")
-def char_credit(completions: list[str], answer: list[Any], **kwargs: Any) -> list[float | None]:
+def char_credit(completions: list[Completion], answer: list[Any], **kwargs: Any) -> list[float | None]:
     """Fraction of the answer's characters that the completion has in the same position.
 
     The denominator is the longer of the two strings, so extra characters cost credit too; an
@@ -25,7 +26,7 @@ def char_credit(completions: list[str], answer: list[Any], **kwargs: Any) -> lis
     """
     scores: list[float | None] = []
     for c, a in zip(completions, answer):
-        c, a = normalize(c), normalize(str(a))
+        c, a = normalize(completion_text(c)), normalize(str(a))
         denom = max(len(c), len(a))
         scores.append(sum(x == y for x, y in zip(c, a)) / denom if denom else 1.0)
     return scores
@@ -48,10 +49,10 @@ def grading_table(*, table: dict[str, float] | None = None, default: float = 0.0
     """
     bounds = sorted((float(k), float(v)) for k, v in (table or {"0": 1.0, "1": 0.5, "10": 0.25}).items())
 
-    def grading_table_reward(completions: list[str], answer: list[Any], **kwargs: Any) -> list[float | None]:
+    def grading_table_reward(completions: list[Completion], answer: list[Any], **kwargs: Any) -> list[float | None]:
         out: list[float | None] = []
         for c, a in zip(completions, answer):
-            target, got = first_number(str(a)), first_number(c)
+            target, got = first_number(str(a)), first_number(completion_text(c))
             if target is None:
                 out.append(None)
                 continue

@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 from typing import Any
 
+from reward_fns.conversation import Completion, completion_text
 from reward_fns.registry import RewardFunc, register
 
 
@@ -20,16 +21,16 @@ def format_regex(*, pattern: str = r"<answer>.*?</answer>", full_match: bool = F
     """
     compiled = re.compile(pattern, re.DOTALL)
 
-    def format_regex_reward(completions: list[str], **kwargs: Any) -> list[float | None]:
+    def format_regex_reward(completions: list[Completion], **kwargs: Any) -> list[float | None]:
         match = compiled.fullmatch if full_match else compiled.search
-        return [reward if match(c) else 0.0 for c in completions]
+        return [reward if match(completion_text(c)) else 0.0 for c in completions]
 
     return format_regex_reward
 
 
-def _lengths(completions: list[str], completion_ids: list[list[int]] | None) -> list[int]:
+def _lengths(completions: list[Completion], completion_ids: list[list[int]] | None) -> list[int]:
     # Token counts when the trainer passes ids (what max_completion_length limits), else characters.
-    return [len(ids) for ids in completion_ids] if completion_ids is not None else [len(c) for c in completions]
+    return [len(ids) for ids in completion_ids] if completion_ids is not None else [len(completion_text(c)) for c in completions]
 
 
 @register("overlong_penalty", factory=True)
@@ -47,7 +48,7 @@ def overlong_penalty(*, max_length: int = 8, cache_length: int = 2) -> RewardFun
         raise ValueError(f"overlong_penalty needs 0 < cache_length <= max_length, got {cache_length} and {max_length}")
     soft_start = max_length - cache_length
 
-    def overlong_penalty_reward(completions: list[str], completion_ids: list[list[int]] | None = None, **kwargs: Any) -> list[float | None]:
+    def overlong_penalty_reward(completions: list[Completion], completion_ids: list[list[int]] | None = None, **kwargs: Any) -> list[float | None]:
         out: list[float | None] = []
         for n in _lengths(completions, completion_ids):
             out.append(0.0 if n <= soft_start else max(-1.0, (soft_start - n) / cache_length))
@@ -64,7 +65,7 @@ def length_penalty(*, target: int = 4, scale: float = 4.0) -> RewardFunc:
     [-1.0, 0.0, -2.0]
     """
 
-    def length_penalty_reward(completions: list[str], completion_ids: list[list[int]] | None = None, **kwargs: Any) -> list[float | None]:
+    def length_penalty_reward(completions: list[Completion], completion_ids: list[list[int]] | None = None, **kwargs: Any) -> list[float | None]:
         return [-abs(n - target) / scale for n in _lengths(completions, completion_ids)]
 
     return length_penalty_reward
@@ -80,9 +81,9 @@ def repetition_penalty(*, ngram: int = 3, penalty: float = 1.0) -> RewardFunc:
     [0.0, -0.3333333333333333, -0.6666666666666666, 0.0]
     """
 
-    def repetition_penalty_reward(completions: list[str], **kwargs: Any) -> list[float | None]:
+    def repetition_penalty_reward(completions: list[Completion], **kwargs: Any) -> list[float | None]:
         out: list[float | None] = []
-        for c in completions:
+        for c in map(completion_text, completions):
             grams = [c[i:i + ngram] for i in range(len(c) - ngram + 1)]
             repeated = len(grams) - len(set(grams))
             out.append(-penalty * repeated / len(grams) if repeated else 0.0)

@@ -62,9 +62,9 @@ def crash_at_step_3_then_resume(cfg: Any) -> None:
 
     CRASHED.clear()
     with pytest.raises(RewardFunctionError, match="simulated crash"):
-        GRPOTrainer(cfg, log=quiet).train()
+        GRPOTrainer(args=cfg, log=quiet).train()
     cfg.resume = True
-    GRPOTrainer(cfg, log=quiet).train()
+    GRPOTrainer(args=cfg, log=quiet).train()
 
 
 def nan_loss(out: Any) -> Any:

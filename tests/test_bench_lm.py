@@ -150,5 +150,152 @@ def test_trls_generation_draws_our_samples_under_one_seed(tmp_path, tiny_model_d
         ours = sample(model, tokenizer, prompts, max_completion_length=6, group_size=group_size, fast=fast)
         torch.manual_seed(seed)
         prompt_ids, _, fields = trainer._tokenize_prompts(prompts)
-        theirs, _ = trainer._generate_single_turn(prompt_ids, None, fields, 4)
+        theirs = trainer._generate_single_turn(prompt_ids, None, fields, 4)[0]  # (completion ids, logprobs, sampling mask) in TRL 1.20
         assert ours.completion_id_lists() == theirs, seed
+
+
+CHATS = [
+    [{"role": "user", "content": "What is 7+5?"}],
+    [{"role": "system", "content": "You add numbers."}, {"role": "user", "content": "What is 12+34?"}],
+    [{"role": "user", "content": "3+80"}],
+    [{"role": "system", "content": "Answer with a number only, please."}, {"role": "user", "content": "What is 99+99? Think it over."}],
+]
+"""Conversational prompts of four different rendered lengths (with and without a system message) for the Qwen2 chat model."""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("chat_template_kwargs", [None, {"enable_thinking": False}])  # the ChatML template ignores enable_thinking
+def test_conversational_prompts_have_trls_prompt_ids(tmp_path, tiny_chat_model_dir, chat_template_kwargs):
+    """Both sides put the same tokens before a conversational completion: for conversations with and without a system
+    message, multi-turn, non-ASCII and of different lengths, ``render_prompts`` then the tokenizer without special tokens gives
+    exactly the ids of TRL's ``_tokenize_prompts`` (its ``apply_chat_template(tokenize=True)``), for the messages as given and
+    as read back from the training dataset, and ``sample``'s Rollout holds those ids, left-padded, row for row (one per
+    prompt and in groups of 4)."""
+    trl = pytest.importorskip("trl")
+    import torch
+    from datasets import Dataset
+
+    from grpo_lm.lm.chat import render_prompts
+    from grpo_lm.lm.generation import sample
+    from grpo_lm.lm.models import load_model_and_tokenizer
+
+    model, tokenizer = load_model_and_tokenizer(str(tiny_chat_model_dir))
+    chats = [*CHATS, [{"role": "user", "content": "What is 1+1?"}, {"role": "assistant", "content": "2"}, {"role": "user", "content": "And 2+2?"}],
+             [{"role": "user", "content": "Wie viel ist 3+4? Grüße"}]]
+    texts = render_prompts(tokenizer, chats, chat_template_kwargs)
+    assert texts == render_prompts(tokenizer, chats) and all(t.endswith("<|im_end|>\n<|im_start|>assistant\n") for t in texts)
+    ours = [tokenizer(t, add_special_tokens=False)["input_ids"] for t in texts]
+    assert len({len(ids) for ids in ours}) == len(chats)  # every length differs: left padding is exercised
+
+    config = trl.GRPOConfig(output_dir=str(tmp_path / "trl"), use_cpu=True, bf16=False, model_init_kwargs={"dtype": torch.float32},
+                            per_device_train_batch_size=4, num_generations=4, max_completion_length=2, chat_template_kwargs=chat_template_kwargs,
+                            report_to="none", activation_checkpointing=False)
+    trainer = trl.GRPOTrainer(model=str(tiny_chat_model_dir), reward_funcs=lambda completions, **_: [0.0] * len(completions), args=config,
+                              train_dataset=Dataset.from_list([{"prompt": c} for c in chats]), processing_class=tokenizer)
+    theirs, images, fields = trainer._tokenize_prompts(chats)
+    assert [list(ids) for ids in theirs] == ours and images is None and fields == {}
+    from_rows, _, _ = trainer._tokenize_prompts([row["prompt"] for row in trainer.train_dataset])  # after the Arrow round trip
+    assert [list(ids) for ids in from_rows] == ours
+
+    for g in (1, 4):
+        rollout = sample(model, tokenizer, [c for c in chats for _ in range(g)], max_completion_length=2,
+                         chat_template_kwargs=chat_template_kwargs, group_size=g, fast=False)
+        mask = rollout.prompt_mask.bool()
+        assert [ids[m].tolist() for ids, m in zip(rollout.prompt_ids, mask)] == [ids for ids in ours for _ in range(g)], g
+        assert torch.equal(mask, mask.cummax(dim=1).values), g  # left-padded: each row's ones are a suffix
+        assert bool((rollout.prompt_ids[~mask] == tokenizer.pad_token_id).all()), g
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("loss_type", ["grpo", "dapo"])
+@pytest.mark.parametrize("stale", [False, True])  # True: old log-probs off the current ones, as in a later iteration on the batch
+def test_one_conversational_update_has_trls_loss_and_gradient(tmp_path, tiny_chat_model_dir, loss_type, stale):
+    """On conversational prompts the benchmark still compares like with like: for a batch that our ``sample`` draws from the
+    Qwen2 chat model (4 chat-templated prompts of different rendered lengths, so left-padded, in groups of 4; completions
+    ended by the template's EOS ``<|im_end|>`` or clipped), our loss, with each group's prompt run once, and every
+    parameter's gradient equal those of TRL's ``compute_loss`` (a GRPOTrainer built on the conversational dataset) on the
+    same inputs; with stale old log-probs (ratios off 1, some clipped) too, so the clipped objective is compared as well."""
+    trl = pytest.importorskip("trl")
+    import torch
+    from datasets import Dataset
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    from grpo_lm.advantages import group_advantages
+    from grpo_lm.lm.generation import sample, token_logprobs
+    from grpo_lm.losses import policy_loss
+
+    tokenizer = AutoTokenizer.from_pretrained(tiny_chat_model_dir)
+    ours = AutoModelForCausalLM.from_pretrained(tiny_chat_model_dir, dtype=torch.float32)
+    torch.manual_seed(3)  # a seed under which the untrained model ends a completion with EOS (p ~ 1/300 a token)
+    g, n = 4, 6
+    rollout = sample(ours, tokenizer, [c for c in CHATS for _ in range(g)], max_completion_length=n, group_size=g, fast=False)
+    assert rollout.prompt_mask.sum(dim=1).unique().numel() == len(CHATS) and rollout.clipped.any() and not rollout.clipped.all()
+    ended = ~rollout.clipped
+    assert bool((rollout.completion_ids[ended, rollout.lengths[ended] - 1] == tokenizer.eos_token_id).all())
+    advantages = group_advantages(torch.rand(len(CHATS) * g), g, unbiased_std=True)
+
+    ours.train()
+    logp, _ = token_logprobs(ours, rollout.prompt_ids, rollout.prompt_mask, rollout.completion_ids, rollout.completion_mask,
+                             temperature=1.0, group_size=g, fast=False)
+    old_logp = logp.detach()
+    if stale:
+        old_logp = old_logp + 0.3 * torch.randn(old_logp.shape, generator=torch.Generator().manual_seed(0))
+        ratio = (logp.detach() - old_logp).exp()[rollout.completion_mask.bool()]
+        assert bool(((ratio < 0.8) | (ratio > 1.2)).any() and ((ratio > 0.8) & (ratio < 1.2)).any())  # clipped and unclipped tokens
+    loss = policy_loss(logp, old_logp, advantages, rollout.completion_mask, loss_type=loss_type, epsilon=0.2, max_completion_length=n).loss
+    loss.backward()
+
+    config = trl.GRPOConfig(output_dir=str(tmp_path / "trl"), use_cpu=True, bf16=False, model_init_kwargs={"dtype": torch.float32},
+                            per_device_train_batch_size=len(CHATS) * g, num_generations=g, max_completion_length=n,
+                            loss_type=loss_type, epsilon=0.2, beta=0.0, report_to="none", activation_checkpointing=False)
+    trainer = trl.GRPOTrainer(model=str(tiny_chat_model_dir), reward_funcs=lambda completions, **_: [0.0] * len(completions), args=config,
+                              train_dataset=Dataset.from_list([{"prompt": c} for c in CHATS]), processing_class=tokenizer)
+    assert trainer.eos_token_ids == [tokenizer.eos_token_id]  # the template's end of turn is the tokenizer's EOS: one stop token
+    trainer.model.train()
+    trainer.current_gradient_accumulation_steps = 1  # what TRL's training loop sets before each step (nothing accumulated)
+    inputs = {"prompt_ids": rollout.prompt_ids, "prompt_mask": rollout.prompt_mask, "completion_ids": rollout.completion_ids,
+              "completion_mask": rollout.completion_mask, "advantages": advantages,
+              "num_items_in_batch": rollout.completion_mask.sum()}  # dapo's normaliser: the generation batch's tokens
+    if stale:
+        inputs["old_per_token_logps"] = old_logp  # without it TRL takes its own log-probs, detached (num_iterations 1)
+    trl_loss = trainer.compute_loss(trainer.model, inputs)
+    trl_loss.backward()
+
+    assert float(loss.detach()) == pytest.approx(float(trl_loss.detach()), rel=1e-5, abs=1e-7)
+    theirs = dict(trainer.model.named_parameters())
+    assert set(theirs) == {name for name, _ in ours.named_parameters()}
+    for name, p in ours.named_parameters():
+        assert torch.allclose(p.grad, theirs[name].grad, rtol=1e-4, atol=1e-7), name
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("group_size", [1, 4])
+def test_trls_generation_draws_our_conversational_samples_under_one_seed(tmp_path, tiny_chat_model_dir, group_size):
+    """On conversational prompts the benchmark's sampling settings give TRL's generation path and ours one distribution:
+    seeded alike, our ``sample`` (chat template rendered by us, ``model.generate``, each group's prompt prefilled once when
+    G = 4) and TRL's ``_tokenize_prompts`` + ``_generate_single_turn`` draw the same tokens from the Qwen2 chat model,
+    stopping at the same EOS."""
+    trl = pytest.importorskip("trl")
+    import torch
+    from datasets import Dataset
+
+    from grpo_lm.lm.generation import sample
+    from grpo_lm.lm.models import load_model_and_tokenizer
+
+    model, tokenizer = load_model_and_tokenizer(str(tiny_chat_model_dir))
+    args = bench_lm.BenchArgs(num_generations=4, max_completion_length=12)
+    rows = [{"prompt": c} for c in CHATS[:3]]
+    trainer = trl.GRPOTrainer(model=str(tiny_chat_model_dir), reward_funcs=lambda completions, **_: [0.0] * len(completions),
+                              args=bench_lm.trl_config(args, 0, tmp_path / "trl"), train_dataset=Dataset.from_list(rows),
+                              processing_class=tokenizer)
+    prompts = [r["prompt"] for r in rows for _ in range(4)]
+    ended = 0
+    for seed in range(3):
+        torch.manual_seed(seed)
+        ours = sample(model, tokenizer, prompts, max_completion_length=12, group_size=group_size, fast=False)
+        torch.manual_seed(seed)
+        prompt_ids, _, fields = trainer._tokenize_prompts(prompts)
+        theirs = trainer._generate_single_turn(prompt_ids, None, fields, 4)[0]  # TRL 1.20: (completion_ids, logprobs, sampling_mask)
+        assert ours.completion_id_lists() == theirs, seed
+        ended += int((~ours.clipped).sum())
+    assert ended > 0  # some completion stopped at EOS, on both sides alike

@@ -163,7 +163,7 @@ def fault_config(model_dir: Path, data: Path, out: Path, **overrides: object) ->
 
 @pytest.mark.parametrize("kind", ["loss", "gradient"])
 def test_nonfinite_update_is_skipped_and_counted(kind, tiny_model_dir, sevens_jsonl, tmp_path, monkeypatch):
-    trainer = GRPOTrainer(fault_config(tiny_model_dir, sevens_jsonl, tmp_path / "run"), log=quiet)
+    trainer = GRPOTrainer(args=fault_config(tiny_model_dir, sevens_jsonl, tmp_path / "run"), log=quiet)
     rollout, batch = trainer.generate_and_score()
     assert batch["advantages"].abs().sum() > 0
     before = {k: v.clone() for k, v in trainer.model.state_dict().items()}

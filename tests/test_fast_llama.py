@@ -112,7 +112,7 @@ def test_the_trainer_takes_the_fast_path_and_learns_the_same(tiny_model_dir, sev
         cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / str(fast)),
                          reward_funcs=["char_credit"], num_generations=4, prompts_per_step=4, max_completion_length=4, max_steps=3,
                          num_eval_prompts=4, eval_steps=0, save_steps=0, learning_rate=3e-3, warmup_steps=0, seed=0, fast_llama=fast)
-        GRPOTrainer(cfg, log=kept_in(lines)).train()
+        GRPOTrainer(args=cfg, log=kept_in(lines)).train()
         runs.append([json.loads(row) for row in (tmp_path / str(fast) / "metrics.jsonl").read_text().splitlines()])
         assert ("forward: grpo_lm fast_llama" if fast else "forward: the model's own (fast_llama is off)") in lines
     fast_rows, plain_rows = runs
@@ -128,5 +128,5 @@ def test_the_trainer_falls_back_under_lora(tiny_model_dir, sevens_jsonl, tmp_pat
     cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / "run"),
                      reward_funcs=["char_credit"], num_generations=2, prompts_per_step=2, max_completion_length=3, max_steps=1,
                      num_eval_prompts=2, eval_steps=0, save_steps=0, use_peft=True, lora_r=2, seed=0)
-    GRPOTrainer(cfg, log=kept_in(lines)).train()
+    GRPOTrainer(args=cfg, log=kept_in(lines)).train()
     assert any(line.startswith("forward: the model's own (PeftModel") for line in lines)

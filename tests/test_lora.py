@@ -30,7 +30,7 @@ def lora_config(model_dir, data, out, **overrides):
 def adapter_run(tiny_model_dir, sevens_jsonl, tmp_path_factory):
     """Four LoRA steps with a KL term, final/ left as the adapter alone; the trainer is kept for inspection."""
     out = tmp_path_factory.mktemp("lora") / "adapter"
-    trainer = GRPOTrainer(lora_config(tiny_model_dir, sevens_jsonl, out, merge_adapter_on_save=False), log=quiet)
+    trainer = GRPOTrainer(args=lora_config(tiny_model_dir, sevens_jsonl, out, merge_adapter_on_save=False), log=quiet)
     trainer.train()
     return trainer, out
 
@@ -81,7 +81,7 @@ def test_checkpoints_hold_only_the_adapter(adapter_run):
 def test_merged_final_loads_plainly_and_matches_the_adapter(adapter_run, tiny_model_dir, sevens_jsonl, tmp_path):
     trainer, adapter_out = adapter_run
     # The same seeded run again, with the merge on: the same adapter, folded into the weights.
-    GRPOTrainer(lora_config(tiny_model_dir, sevens_jsonl, tmp_path / "merged"), log=quiet).train()
+    GRPOTrainer(args=lora_config(tiny_model_dir, sevens_jsonl, tmp_path / "merged"), log=quiet).train()
     assert not (tmp_path / "merged" / "final" / "adapter_config.json").exists()
     merged = AutoModelForCausalLM.from_pretrained(tmp_path / "merged" / "final")
     adapter = PeftModel.from_pretrained(AutoModelForCausalLM.from_pretrained(tiny_model_dir), adapter_out / "final").eval()
@@ -93,7 +93,7 @@ def test_merged_final_loads_plainly_and_matches_the_adapter(adapter_run, tiny_mo
 
 def test_killed_lora_run_resumes_to_the_same_result(tiny_model_dir, sevens_jsonl, tmp_path):
     kw = dict(max_steps=6, lora_dropout=0.1, beta=0.0, num_iterations=2)  # dropout and mu = 2: the RNG and optimizer state matter
-    GRPOTrainer(lora_config(tiny_model_dir, sevens_jsonl, tmp_path / "ref", **kw), log=quiet).train()
+    GRPOTrainer(args=lora_config(tiny_model_dir, sevens_jsonl, tmp_path / "ref", **kw), log=quiet).train()
     out = tmp_path / "resumed"
     crash_at_step_3_then_resume(lora_config(tiny_model_dir, sevens_jsonl, out, reward_funcs=["length_penalty", "test_crash_at_step_3"],
                                             reward_weights=[1.0, 0.0], **kw))
@@ -113,7 +113,7 @@ def test_builtin_tiny_trains_with_lora(tmp_path, monkeypatch):
     monkeypatch.setenv("GRPO_LM_CACHE", str(tmp_path / "cache"))
     cfg = GRPOConfig(task="addition", warmstart_max_steps=10, output_dir=str(tmp_path / "run"), use_peft=True, max_steps=2,
                      prompts_per_step=4, num_generations=4, num_eval_prompts=8, eval_steps=0, save_steps=0, log_completions_steps=0)
-    trainer = GRPOTrainer(cfg, log=quiet)
+    trainer = GRPOTrainer(args=cfg, log=quiet)
     assert lora_targets(trainer.model) == LLAMA_LINEAR
     trainer.train()
     AutoModelForCausalLM.from_pretrained(tmp_path / "run" / "final")
@@ -135,4 +135,4 @@ def test_lora_and_memory_options_are_validated(overrides, message):
 
 def test_unknown_target_module_is_one_line(tiny_model_dir, sevens_jsonl, tmp_path):
     with pytest.raises(ConfigError, match="lora_target_modules: .*; name linear layers of the model"):
-        GRPOTrainer(lora_config(tiny_model_dir, sevens_jsonl, tmp_path / "run", lora_target_modules=["no_such_proj"]), log=quiet)
+        GRPOTrainer(args=lora_config(tiny_model_dir, sevens_jsonl, tmp_path / "run", lora_target_modules=["no_such_proj"]), log=quiet)

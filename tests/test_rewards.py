@@ -146,7 +146,7 @@ def test_all_abstaining_sample_gets_zero_advantage(tiny_model_dir, sevens_jsonl,
 
     cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / "r"),
                      reward_funcs=["test_abstain_odd"], num_generations=4, prompts_per_step=2, max_steps=1, num_eval_prompts=4)
-    trainer = GRPOTrainer(cfg, log=lambda *_: None)
+    trainer = GRPOTrainer(args=cfg, log=lambda *_: None)
     _, batch = trainer.generate_and_score()
     assert (batch["advantages"][1::2] == 0).all()
 
@@ -253,3 +253,30 @@ def test_frac_pos_adv_incorrect():
     correct = torch.tensor([1.0, 0.0, 0.0, 0.0])
     assert frac_pos_adv_incorrect(adv, correct) == pytest.approx(1 / 3)
     assert frac_pos_adv_incorrect(adv, torch.ones(4)) is None
+
+
+BUILTINS = sorted(name for name in REWARD_FUNCS if not name.startswith("test_"))
+TEXTS = ["<answer>42</answer>", "42", "x = 41.5", "", "abab abab abab", "forty-two 42 42"]
+
+
+@pytest.mark.parametrize("with_ids", [False, True])
+@pytest.mark.parametrize("name", BUILTINS)
+def test_builtins_score_conversational_completions_like_plain_text(name, with_ids):
+    entry = REWARD_FUNCS[name]
+    fn = entry.fn() if entry.factory else entry.fn
+    n = len(TEXTS)
+    common = {"completion_ids": [[0] * (2 * i) for i in range(n)] if with_ids else None, "trainer_state": STATE, "answer": ["42"] * n}
+    plain = fn(prompts=["6 x 7 ="] * n, completions=TEXTS, **common)
+    chat = fn(prompts=[[{"role": "user", "content": "6 x 7 ="}]] * n, completions=[[{"role": "assistant", "content": t}] for t in TEXTS],
+              **common)
+    assert len(plain) == n and chat == plain
+
+
+def test_completion_text_reads_both_formats_and_names_what_it_expected():
+    from reward_fns import completion_text
+
+    assert completion_text("a") == "a"
+    assert completion_text([{"role": "user", "content": "q"}, {"role": "assistant", "content": "a"}]) == "a"
+    for bad in (None, [], ["a"], {"role": "assistant", "content": "a"}, [{"role": "assistant", "content": None}]):
+        with pytest.raises(TypeError, match=r'expected a str or a non-empty list of \{"role": \.\.\., "content": str\} messages'):
+            completion_text(bad)

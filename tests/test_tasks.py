@@ -13,7 +13,8 @@ def test_builtin_tasks_have_disjoint_held_out_splits(name):
     data = builtin_task_data(name)
     assert set(data["train"].column_names) >= {"prompt", "answer"}
     assert len(data["test"]) >= 200
-    assert not set(data["train"]["prompt"]) & set(data["test"]["prompt"])
+    key = json.dumps  # a conversational prompt is a list of messages
+    assert not {key(p) for p in data["train"]["prompt"]} & {key(p) for p in data["test"]["prompt"]}
     assert builtin_task_data(name)["test"][:5] == data["test"][:5]  # deterministic
 
 
@@ -23,8 +24,13 @@ def test_addition_answers_are_sums():
     assert int(row["answer"]) == int(a) + int(b)
 
 
+def test_addition_chat_asks_the_addition_pairs_as_a_user_message():
+    plain, chat = builtin_task_data("addition")["test"][0], builtin_task_data("addition_chat")["test"][0]
+    assert chat["prompt"] == [{"role": "user", "content": f"What is {plain['prompt'][:-1]}?"}] and chat["answer"] == plain["answer"]
+
+
 def test_unknown_task_lists_the_valid_ones():
-    with pytest.raises(ConfigError, match="addition, reversal, sorting"):
+    with pytest.raises(ConfigError, match="addition, addition_chat, reversal, sorting"):
         get_task("multiplication")
 
 

@@ -36,7 +36,7 @@ def small_config(model_dir, data, out, **overrides):
 def test_reward_rises_so_the_loss_has_the_right_sign(tiny_model_dir, sevens_jsonl, tmp_path):
     cfg = small_config(tiny_model_dir, sevens_jsonl, tmp_path / "run", max_steps=40, prompts_per_step=8, eval_steps=0,
                        save_steps=0, lr_scheduler_type="constant")
-    GRPOTrainer(cfg, log=quiet).train()
+    GRPOTrainer(args=cfg, log=quiet).train()
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     first, last = sum(r["reward"] for r in rows[:5]) / 5, sum(r["reward"] for r in rows[-5:]) / 5
     assert first < 0.1  # a random model rarely writes a 7 (1 token in ~98)
@@ -45,7 +45,7 @@ def test_reward_rises_so_the_loss_has_the_right_sign(tiny_model_dir, sevens_json
 
 def test_outputs_contract(tiny_model_dir, sevens_jsonl, tmp_path):
     out = tmp_path / "run"
-    summary = GRPOTrainer(small_config(tiny_model_dir, sevens_jsonl, out), log=quiet).train()
+    summary = GRPOTrainer(args=small_config(tiny_model_dir, sevens_jsonl, out), log=quiet).train()
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2, 3, 4]
     for key in ("reward", "reward_std", "rewards/test_sevens/mean", "rewards/test_sevens/std", "frac_reward_zero_std",
@@ -68,7 +68,7 @@ def test_outputs_contract(tiny_model_dir, sevens_jsonl, tmp_path):
 
 def test_existing_run_is_refused_unless_resume_or_overwrite(tiny_model_dir, sevens_jsonl, tmp_path, capsys):
     out = tmp_path / "run"
-    GRPOTrainer(small_config(tiny_model_dir, sevens_jsonl, out, max_steps=1), log=quiet).train()
+    GRPOTrainer(args=small_config(tiny_model_dir, sevens_jsonl, out, max_steps=1), log=quiet).train()
     before = (out / "metrics.jsonl").read_text()
     args = ["train", "--model_name_or_path", str(tiny_model_dir), "--dataset_name", str(sevens_jsonl), "--output_dir", str(out)]
     assert main(args) == 2
@@ -79,7 +79,7 @@ def test_existing_run_is_refused_unless_resume_or_overwrite(tiny_model_dir, seve
 def test_killed_run_resumes_to_the_same_result(tiny_model_dir, sevens_jsonl, tmp_path):
     # Reference: six uninterrupted steps.
     ref = small_config(tiny_model_dir, sevens_jsonl, tmp_path / "ref", max_steps=6, reward_funcs=["test_sevens"])
-    GRPOTrainer(ref, log=quiet).train()
+    GRPOTrainer(args=ref, log=quiet).train()
     # Same run, but it dies at step 3 (after checkpoint-2), then is resumed.
     out = tmp_path / "resumed"
     crash_at_step_3_then_resume(small_config(tiny_model_dir, sevens_jsonl, out, max_steps=6,
@@ -99,7 +99,7 @@ def test_same_seed_same_run_and_kl_and_off_policy_paths(tiny_model_dir, sevens_j
     kw = dict(max_steps=2, beta=0.04, num_iterations=2, micro_batch_size=3, loss_type="dapo", epsilon_high=0.28, save_steps=0)
     runs = []
     for name in ("a", "b"):
-        GRPOTrainer(small_config(tiny_model_dir, sevens_jsonl, tmp_path / name, **kw), log=quiet).train()
+        GRPOTrainer(args=small_config(tiny_model_dir, sevens_jsonl, tmp_path / name, **kw), log=quiet).train()
         runs.append([json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()])
     def measured(rows: list[dict]) -> list[dict]:  # what the machine measures (time, memory) may differ run to run
         return [{k: v for k, v in r.items() if k != "step_time" and not k.startswith("memory/")} for r in rows]

@@ -122,7 +122,7 @@ def run(tiny_model_dir, sevens_jsonl, out, **overrides):
                    num_generations=4, prompts_per_step=4, max_completion_length=4, max_steps=3, num_eval_prompts=4,
                    eval_steps=0, save_steps=0, learning_rate=1e-3, reward_funcs=["test_half_constant"])
     cfg = GRPOConfig(**{**options, **overrides})
-    trainer = GRPOTrainer(cfg, log=lambda *_: None)
+    trainer = GRPOTrainer(args=cfg, log=lambda *_: None)
     trainer.train()
     return trainer, [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
 

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
+from grpo_lm.lm.chat import reward_completions
 from grpo_lm.lm.generation import sample
 from grpo_lm.lm.scoring import RewardSet
 from grpo_lm.lm.tasks import is_correct
@@ -21,23 +23,28 @@ def evaluate(
     max_completion_length: int,
     rewards: RewardSet | None = None,
     batch_size: int = 256,
+    chat_template_kwargs: Mapping[str, Any] | None = None,
 ) -> dict[str, float]:
-    """Greedy-decode every row's prompt; return ``accuracy`` and, given rewards, ``reward_mean``.
+    """Greedy-decode every row's prompt; return ``accuracy`` (where the rows have an ``answer``) and, given rewards, ``reward_mean``.
 
-    ``rows`` are dataset rows with at least ``prompt`` and ``answer``; other columns reach the
-    reward functions as keywords, as in training.
+    ``rows`` are dataset rows with at least ``prompt``; other columns reach the reward functions
+    as keywords, as in training, and conversational prompts are rendered as in training.
     """
     correct = 0
     reward_sum = 0.0
+    answered = bool(rows) and "answer" in rows[0]
     for start in range(0, len(rows), batch_size):
         chunk = list(rows[start:start + batch_size])
-        rollout = sample(model, tokenizer, [r["prompt"] for r in chunk], max_completion_length=max_completion_length, greedy=True)
-        correct += sum(is_correct(c, r["answer"]) for c, r in zip(rollout.texts, chunk))
+        prompts = [r["prompt"] for r in chunk]
+        rollout = sample(model, tokenizer, prompts, max_completion_length=max_completion_length, greedy=True,
+                         chat_template_kwargs=dict(chat_template_kwargs or {}))
+        if answered:
+            correct += sum(is_correct(c, r["answer"]) for c, r in zip(rollout.texts, chunk))
         if rewards is not None:
-            columns = {k: [r[k] for r in chunk] for k in chunk[0]}
-            total, _ = rewards.score(columns.pop("prompt"), rollout.texts, rollout.completion_id_lists(), columns, {"step": -1})
-            reward_sum += float(total.sum())
-    out = {"accuracy": correct / len(rows)}
+            columns = {k: [r[k] for r in chunk] for k in chunk[0] if k != "prompt"}
+            total, _ = rewards.score(prompts, reward_completions(prompts, rollout.texts), rollout.completion_id_lists(), columns, {"step": -1})
+            reward_sum += float(total.nansum())
+    out = {"accuracy": correct / len(rows)} if answered else {}
     if rewards is not None:
         out["reward_mean"] = reward_sum / len(rows)
     return out

@@ -24,6 +24,7 @@ from transformers import DynamicCache, PreTrainedModel, PreTrainedTokenizerBase
 
 from grpo_lm.errors import ConfigError
 from grpo_lm.lm import fast_llama
+from grpo_lm.lm.chat import Prompt, render_prompts
 
 
 @dataclass
@@ -103,9 +104,10 @@ def position_ids_from_mask(attention_mask: torch.Tensor) -> torch.Tensor:
 def sample(
     model: PreTrainedModel,
     tokenizer: PreTrainedTokenizerBase,
-    prompts: list[str],
+    prompts: list[Prompt],
     *,
     max_completion_length: int,
+    chat_template_kwargs: dict[str, Any] | None = None,
     greedy: bool = False,
     temperature: float = 1.0,
     top_p: float = 1.0,
@@ -115,6 +117,8 @@ def sample(
 ) -> Rollout:
     """Sample (or greedily decode) one completion per prompt; repeat prompts for a group.
 
+    A conversational prompt (a list of messages) is rendered with the tokenizer's chat template
+    (:func:`grpo_lm.lm.chat.render_prompts`, with ``chat_template_kwargs``); text is used as it is.
     With ``group_size`` G > 1 and the prompts in runs of G equal ones, each distinct prompt is
     prefilled once (see :func:`shared_prompt_cache`); the samples are drawn as without it. With
     ``fast`` (the caller checks ``fast_llama.unsupported_reason``) the tokens come from
@@ -122,6 +126,7 @@ def sample(
     """
     device = next(model.parameters()).device
     tokenizer.padding_side = "left"
+    prompts = render_prompts(tokenizer, prompts, chat_template_kwargs)
     grouped = (group_size > 1 and len(prompts) % group_size == 0
                and all(p == prompts[i - i % group_size] for i, p in enumerate(prompts)))
     if grouped:

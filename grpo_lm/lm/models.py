@@ -70,9 +70,9 @@ def resolve_model_path(
 
 
 def load_model_and_tokenizer(
-    path: str, *, dtype: str = "float32", trust_remote_code: bool = False
+    path: str, *, dtype: str = "float32", trust_remote_code: bool = False, tokenizer: PreTrainedTokenizerBase | None = None
 ) -> tuple[PreTrainedModel, PreTrainedTokenizerBase]:
-    """Load with ``from_pretrained``; a tokenizer without a pad token pads with its EOS token.
+    """Load with ``from_pretrained`` (the tokenizer too, unless one is given); see :func:`ready_tokenizer`.
 
     Weights load only from safetensors files: a ``pytorch_model.bin`` is a pickle, which can run
     code when it is loaded, so a model that ships only that is refused with a one-line error.
@@ -84,7 +84,8 @@ def load_model_and_tokenizer(
     # A hub id with no hub in reach can still be in the local hub cache; look only there.
     offline = not local.is_dir() and not hub_reachable()
     try:
-        tokenizer = AutoTokenizer.from_pretrained(path, trust_remote_code=trust_remote_code, local_files_only=offline)
+        if tokenizer is None:
+            tokenizer = AutoTokenizer.from_pretrained(path, trust_remote_code=trust_remote_code, local_files_only=offline)
         model = AutoModelForCausalLM.from_pretrained(path, dtype=DTYPES[dtype], trust_remote_code=trust_remote_code,
                                                      use_safetensors=True, local_files_only=offline)
     except (OSError, ValueError) as exc:
@@ -95,13 +96,31 @@ def load_model_and_tokenizer(
         raise ConfigError(
             f"model_name_or_path: could not load '{path}' as a local directory or from the hub ({first_line[:200]})"
         ) from None
+    return model, ready_tokenizer(tokenizer, path)
+
+
+def load_tokenizer(path: str, *, trust_remote_code: bool = False) -> PreTrainedTokenizerBase:
+    """The tokenizer saved with a model (for a model passed in memory), ready for GRPO; errors name the path."""
+    offline = not Path(path).is_dir() and not hub_reachable()
+    try:
+        tokenizer = AutoTokenizer.from_pretrained(path, trust_remote_code=trust_remote_code, local_files_only=offline)
+    except (OSError, ValueError, TypeError):
+        raise ConfigError(f"processing_class: no tokenizer could be loaded from '{path}' (the model's name_or_path); "
+                          "pass the tokenizer as processing_class") from None
+    return ready_tokenizer(tokenizer, path)
+
+
+def ready_tokenizer(tokenizer: PreTrainedTokenizerBase, name: str) -> PreTrainedTokenizerBase:
+    """Check the tokenizer can end a completion (an EOS token), pad with EOS where it has no pad token, and pad on the left."""
+    if not isinstance(tokenizer, PreTrainedTokenizerBase):
+        raise ConfigError(f"processing_class: expected a transformers tokenizer, got {type(tokenizer).__name__}")
     if tokenizer.eos_token_id is None:
-        raise ConfigError(f"model_name_or_path: the tokenizer of '{path}' has no EOS token, so completions could never end")
+        raise ConfigError(f"model_name_or_path: the tokenizer of '{name}' has no EOS token, so completions could never end")
     if tokenizer.pad_token_id is None:
         # Padding positions are masked everywhere, so any id will do; EOS is the usual choice.
         tokenizer.pad_token = tokenizer.eos_token
     tokenizer.padding_side = "left"
-    return model, tokenizer
+    return tokenizer
 
 
 def enable_gradient_checkpointing(model: PreTrainedModel) -> None:
@@ -120,13 +139,16 @@ def enable_gradient_checkpointing(model: PreTrainedModel) -> None:
         model.gradient_checkpointing_enable(gradient_checkpointing_kwargs=kwargs)
 
 
-def add_lora_adapter(model: PreTrainedModel, *, r: int, alpha: int, dropout: float, target_modules: list[str]) -> PeftModel:
+def add_lora_adapter(model: PreTrainedModel, *, r: int, alpha: int, dropout: float, target_modules: list[str],
+                     config: LoraConfig | None = None) -> PeftModel:
     """Freeze ``model`` and wrap it in a trainable LoRA adapter (peft); no target modules means peft's ``all-linear``.
 
     ``all-linear`` puts an adapter on every linear layer except the output head, which is what the
     LoRA papers found to work best at a given parameter budget, and needs no per-architecture list.
+    A ``config`` (the API's ``peft_config``) is used as it is instead of the other arguments.
     """
-    config = LoraConfig(r=r, lora_alpha=alpha, lora_dropout=dropout, target_modules=target_modules or "all-linear", task_type="CAUSAL_LM")
+    if config is None:
+        config = LoraConfig(r=r, lora_alpha=alpha, lora_dropout=dropout, target_modules=target_modules or "all-linear", task_type="CAUSAL_LM")
     try:
         return get_peft_model(model, config)
     except ValueError as exc:

@@ -37,18 +37,23 @@ class RewardSet:
 
     @classmethod
     def from_specs(
-        cls, specs: Sequence[str], weights: Sequence[float] | None = None, params: Mapping[str, dict[str, Any]] | None = None
+        cls, specs: Sequence[str | RewardFunc], weights: Sequence[float] | None = None, params: Mapping[str, dict[str, Any]] | None = None
     ) -> RewardSet:
-        """Resolve ``reward_funcs`` entries (names, ``module:fn``, ``file.py:fn``) with their factory params."""
+        """Resolve ``reward_funcs`` entries with their factory params: names, ``module:fn`` and ``file.py:fn`` specs, or
+        (from the Python API) callables, each named by its ``__name__``, as TRL logs them."""
         params = dict(params or {})
         for spec, p in params.items():
             if not isinstance(p, dict):
                 raise ConfigError(f"reward_kwargs: parameters of '{spec}' must be a mapping of name to value, got {p!r}")
-        unknown = set(params) - set(specs)
+        unknown = set(params) - {s for s in specs if isinstance(s, str)}
         if unknown:
             raise ConfigError(f"reward_kwargs: parameters given for {', '.join(sorted(unknown))}, which is not in reward_funcs")
         names, funcs = [], []
-        for spec in specs:
+        for i, spec in enumerate(specs):
+            if not isinstance(spec, str):
+                names.append(_callable_name(spec, i))
+                funcs.append(spec)
+                continue
             try:
                 name, fn = load_reward_func(spec, params.get(spec))
             except RewardSpecError as exc:
@@ -133,6 +138,19 @@ class RewardSet:
                 clean.append(float(v))
             per_func[name] = clean
         return torch.tensor([t if c else math.nan for t, c in zip(total, counted)], dtype=torch.float64).float(), per_func
+
+
+def _callable_name(fn: Any, i: int) -> str:
+    """The metrics name of reward_funcs entry ``i``, a callable; anything else is refused with what it is."""
+    from transformers import PreTrainedModel
+
+    if isinstance(fn, PreTrainedModel):
+        raise ConfigError(f"reward_funcs: entry {i} is a {type(fn).__name__}; reward models are not supported, "
+                          "wrap it in a function that scores the completions")
+    if not callable(fn):
+        raise ConfigError(f"reward_funcs: entry {i} is a {type(fn).__name__} ({fn!r:.40}), neither a callable nor a reward name "
+                          "or spec (see `grpo-lm rewards`)")
+    return getattr(fn, "__name__", type(fn).__name__)
 
 
 async def _await(awaitable: Any) -> Any:

@@ -4,9 +4,12 @@ A built-in task is a deterministic generator of (prompt, answer) rows plus the t
 check and default rewards. Its held-out split is disjoint from the train split (for addition, no
 (a, b) pair appears in both), so held-out accuracy measures generalisation, not recall.
 
-Any other dataset works through ``dataset_name``: a local JSONL/JSON/CSV/Parquet file, a directory
-written by ``Dataset.save_to_disk``, or a hub id. Its prompt and answer columns are renamed to
-``prompt`` and ``answer``; every other column is kept and reaches the reward functions as a keyword.
+Any other dataset works through ``dataset_name`` (a local JSONL/JSON/CSV/Parquet file, a directory
+written by ``Dataset.save_to_disk``, or a hub id) or, from Python, as ``datasets.Dataset`` objects
+(:func:`prepare_splits`). Its prompt and answer columns are renamed to ``prompt`` and ``answer``;
+every other column is kept and reaches the reward functions as a keyword. A prompt is text or, as
+in TRL, a conversation: a list of ``{"role", "content"}`` messages (:mod:`grpo_lm.lm.chat`). The
+answer column is optional: without it a run trains on its rewards alone and reports no accuracy.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from pathlib import Path
 from datasets import Dataset, DatasetDict
 
 from grpo_lm.errors import ConfigError
+from grpo_lm.lm.chat import check_prompt, is_conversational
 from reward_fns.correctness import normalize
 
 
@@ -34,6 +38,11 @@ class Task:
     default_rewards: tuple[str, ...]
 
 
+def has_answers(data: DatasetDict) -> bool:
+    """Whether the data has reference answers, so that correctness (accuracy) can be measured."""
+    return "answer" in data["train"].column_names
+
+
 def is_correct(completion: str, answer: str) -> bool:
     """The correctness check of every built-in task and of user datasets: exact match, stripped."""
     return normalize(completion) == normalize(str(answer))
@@ -45,6 +54,16 @@ def _addition_rows(rng: random.Random) -> tuple[list[dict[str, str]], list[dict[
     rng.shuffle(pairs)
     rows = [{"prompt": f"{a}+{b}=", "answer": str(a + b)} for a, b in pairs]
     return rows[1000:], rows[:1000]
+
+
+def _addition_chat_rows(rng: random.Random) -> tuple[list[dict], list[dict]]:
+    # The addition task's pairs and split, asked as a user's chat message.
+    train, test = _addition_rows(rng)
+
+    def chat(row: dict[str, str]) -> dict:
+        return {"prompt": [{"role": "user", "content": f"What is {row['prompt'][:-1]}?"}], "answer": row["answer"]}
+
+    return [chat(r) for r in train], [chat(r) for r in test]
 
 
 def _unique_strings(rng: random.Random, alphabet: str, lengths: tuple[int, int], count: int) -> list[str]:
@@ -72,6 +91,8 @@ TASKS: dict[str, Task] = {
     t.name: t
     for t in (
         Task("addition", "a+b= for 0 <= a, b <= 99, answered in decimal; 1,000 held-out pairs", _addition_rows, ("exact_match",)),
+        Task("addition_chat", "addition as a conversation: the user asks 'What is a+b?', rendered with the chat template",
+             _addition_chat_rows, ("exact_match",)),
         Task("reversal", "rev:w= for lowercase words of 3-6 letters, answered reversed", _reversal_rows, ("exact_match",)),
         Task("sorting", "sort:d= for 4-6 digits, answered sorted; graded per-character credit", _sorting_rows, ("char_credit",)),
     )
@@ -130,21 +151,56 @@ def load_user_data(
             raise ConfigError(f"dataset_name: could not load '{dataset_name}' as a file, directory or hub id ({type(exc).__name__})") from None
     if train_split not in loaded:
         raise ConfigError(f"dataset_train_split: '{dataset_name}' has no split '{train_split}'; it has {', '.join(loaded)}")
-    train = loaded[train_split]
-    _check_columns(train, dataset_name, train_split, prompt_column, answer_column)
-    if test_split in loaded:
-        test = loaded[test_split]
-        _check_columns(test, dataset_name, test_split, prompt_column, answer_column)
+    return prepare_splits(loaded[train_split], loaded[test_split] if test_split in loaded else None, name=f"'{dataset_name}'",
+                          prompt_column=prompt_column, answer_column=answer_column, eval_fraction=eval_fraction, seed=seed,
+                          split_names=(train_split, test_split))
+
+
+def prepare_splits(
+    train: Dataset,
+    test: Dataset | None,
+    *,
+    name: str,
+    prompt_column: str = "prompt",
+    answer_column: str = "answer",
+    eval_fraction: float = 0.1,
+    seed: int = 0,
+    split_names: tuple[str, str] = ("train", "test"),
+) -> DatasetDict:
+    """Checked train/test splits with ``prompt`` (and, where the data has it, ``answer``) columns.
+
+    Without ``test``, ``eval_fraction`` of ``train`` is held out. Every prompt is checked to be text
+    or well-formed messages, the same kind in both splits; errors name the data (``name``), split and row.
+    """
+    import datasets
+
+    for ds, option in ((train, "train_dataset"), (test, "eval_dataset")):
+        if ds is not None and not isinstance(ds, Dataset):
+            raise ConfigError(f"{option}: expected a datasets.Dataset, got {type(ds).__name__}")
+    _check_columns(train, name, split_names[0], prompt_column, answer_column)
+    if test is not None:
+        _check_columns(test, name, split_names[1], prompt_column, answer_column)
     else:
         if len(train) < 2:
-            raise ConfigError(f"dataset_name: '{dataset_name}' has {len(train)} row(s); at least 2 are needed to hold one out for evaluation")
+            raise ConfigError(f"dataset_name: {name} has {len(train)} row(s); at least 2 are needed to hold one out for evaluation")
         split = train.train_test_split(test_size=eval_fraction, seed=seed)
         train, test = split["train"], split["test"]
     out = {}
     for split_name, ds in (("train", train), ("test", test)):
-        renames = {c: n for c, n in ((prompt_column, "prompt"), (answer_column, "answer")) if c != n}
+        renames = {c: n for c, n in ((prompt_column, "prompt"), (answer_column, "answer")) if c != n and c in ds.column_names}
         ds = ds.rename_columns(renames) if renames else ds
-        out[split_name] = ds.cast_column("answer", datasets.Value("string")) if ds.features["answer"].dtype != "string" else ds
+        if "answer" in ds.column_names and ds.features["answer"].dtype != "string":
+            ds = ds.cast_column("answer", datasets.Value("string"))
+        out[split_name] = ds
+    kinds = set()
+    for split_name, ds in out.items():
+        for i, prompt in enumerate(ds["prompt"]):
+            check_prompt(prompt, f"{name} {split_name} row {i}")
+            kinds.add(is_conversational(prompt))
+    if len(kinds) > 1:
+        raise ConfigError(f"prompt: {name} mixes text prompts and conversations; give every prompt in one form")
+    if ("answer" in out["train"].column_names) != ("answer" in out["test"].column_names):
+        raise ConfigError(f"answer_column: {name} has '{answer_column}' in one split only; give it in both or in neither")
     return DatasetDict(out)
 
 
@@ -166,9 +222,10 @@ def _has_no_rows(path: Path) -> bool:
         return len(list(itertools.islice((line for line in f if line.strip()), needed))) < needed
 
 
-def _check_columns(ds: Dataset, dataset_name: str, split: str, prompt_column: str, answer_column: str) -> None:
-    for col, option in ((prompt_column, "prompt_column"), (answer_column, "answer_column")):
+def _check_columns(ds: Dataset, name: str, split: str, prompt_column: str, answer_column: str) -> None:
+    # The answer column may be absent (no accuracy then), unless it was named on purpose.
+    for col, option in ((prompt_column, "prompt_column"), *(((answer_column, "answer_column"),) if answer_column != "answer" else ())):
         if col not in ds.column_names:
-            raise ConfigError(f"{option}: '{dataset_name}' has no column '{col}'; its columns are {', '.join(ds.column_names)}")
+            raise ConfigError(f"{option}: {name} has no column '{col}'; its columns are {', '.join(ds.column_names)}")
     if len(ds) == 0:
-        raise ConfigError(f"dataset_name: the {split} split of '{dataset_name}' is empty")
+        raise ConfigError(f"dataset_name: the {split} split of {name} is empty")

@@ -4,7 +4,8 @@ There is no model hub on an offline machine, so ``model_name_or_path: builtin:ti
 starting point: a ``LlamaForCausalLM`` from a config (4 layers, width 128) and a ``tokenizers``
 word-level model over the 95 printable ASCII characters plus ``<pad>``, ``<eos>`` and ``<unk>``.
 Both are saved with ``save_pretrained`` and load back through ``AutoModelForCausalLM`` and
-``AutoTokenizer``, exactly like a hub checkpoint.
+``AutoTokenizer``, exactly like a hub checkpoint. The tokenizer has a chat template written in its own
+characters (``<|user|>What is 2+2?<|assistant|>``), so conversational data runs on it as on a chat model.
 
 A randomly initialised model never samples a correct answer, so GRPO would have no signal. The
 model is therefore warm-started by supervised fine-tuning on the task's train split (loss on the
@@ -30,11 +31,16 @@ from datasets import Dataset
 from tokenizers import Regex, Tokenizer, decoders, models, pre_tokenizers
 from transformers import LlamaConfig, LlamaForCausalLM, PreTrainedTokenizerFast
 
+from grpo_lm.lm.chat import render_prompts
 from grpo_lm.lm.evaluation import evaluate
 
 BUILTIN_TINY = "builtin:tiny"
-ARCH_VERSION = 1  # bump when the architecture or the warm-start recipe changes: it keys the cache
+ARCH_VERSION = 2  # bump when the architecture, the tokenizer or the warm-start recipe changes: it keys the cache (2: the chat template)
 SPECIAL_TOKENS = ("<pad>", "<eos>", "<unk>")
+CHAT_TEMPLATE = ("{% for message in messages %}<|{{ message['role'] }}|>{{ message['content'] }}"
+                 "{% if message['role'] == 'assistant' %}{{ eos_token }}{% endif %}{% endfor %}"
+                 "{% if add_generation_prompt %}<|assistant|>{% endif %}")
+"""Each turn as <|role|>content (an assistant turn ends with EOS), then <|assistant|>: every character is in the vocabulary."""
 WARMSTART = {"batch_size": 64, "learning_rate": 1e-3, "eval_every": 10, "validation_rows": 200, "seed": 0}
 
 
@@ -49,9 +55,11 @@ def build_tokenizer() -> PreTrainedTokenizerFast:
     tok = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
     tok.pre_tokenizer = pre_tokenizers.Split(Regex("."), behavior="isolated")  # every character its own piece
     tok.decoder = decoders.Fuse()  # join characters back with no separator
-    return PreTrainedTokenizerFast(
+    tokenizer = PreTrainedTokenizerFast(
         tokenizer_object=tok, pad_token="<pad>", eos_token="<eos>", unk_token="<unk>", padding_side="left", model_max_length=128,
     )
+    tokenizer.chat_template = CHAT_TEMPLATE
+    return tokenizer
 
 
 def build_model(tokenizer: PreTrainedTokenizerFast, seed: int = 0) -> LlamaForCausalLM:
@@ -74,10 +82,10 @@ def build_model(tokenizer: PreTrainedTokenizerFast, seed: int = 0) -> LlamaForCa
 
 
 def _sft_batch(tokenizer: PreTrainedTokenizerFast, rows: list[dict]) -> dict[str, torch.Tensor]:
-    """Right-padded prompt+answer+EOS with labels only on answer and EOS ([B, L] each)."""
+    """Right-padded prompt+answer+EOS with labels only on answer and EOS ([B, L] each); conversations through the chat template."""
     seqs, labels = [], []
-    for r in rows:
-        p = tokenizer(r["prompt"], add_special_tokens=False)["input_ids"]
+    for r, prompt in zip(rows, render_prompts(tokenizer, [r["prompt"] for r in rows])):
+        p = tokenizer(prompt, add_special_tokens=False)["input_ids"]
         a = tokenizer(str(r["answer"]), add_special_tokens=False)["input_ids"] + [tokenizer.eos_token_id]
         seqs.append(p + a)
         labels.append([-100] * len(p) + a)

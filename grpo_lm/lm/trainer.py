@@ -1,5 +1,11 @@
 """The LM-mode GRPO loop: sample G completions per prompt, score, normalise in the group, update.
 
+:class:`GRPOTrainer` has TRL's signature, ``GRPOTrainer(model, reward_funcs, args=GRPOConfig(...),
+train_dataset=..., eval_dataset=..., processing_class=..., peft_config=...)``, and the CLI's
+``grpo-lm train`` is this same class given a config alone: there is one trainer. A conversational
+dataset (prompts as message lists) is rendered with the tokenizer's chat template, and rewards
+then get TRL's conversational ``prompts`` and ``completions`` (:mod:`grpo_lm.lm.chat`).
+
 One *step* is one generation round over ``prompts_per_step`` prompts (N*G completions), followed
 by ``num_iterations`` optimizer updates on that batch. The maths lives elsewhere and is shared:
 advantages in :mod:`grpo_lm.advantages`, the loss in :mod:`grpo_lm.losses`; this module only moves
@@ -27,9 +33,12 @@ at the end of the step in progress, then stop.
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import dataclasses
 import math
 import time
+from collections.abc import Callable, Iterator, Mapping
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -37,9 +46,10 @@ from typing import Any
 import torch
 from accelerate import Accelerator, PartialState
 from accelerate.utils import DistributedType, set_seed
-from datasets import DatasetDict
+from datasets import Dataset, DatasetDict
+from peft import LoraConfig
 from tqdm.auto import tqdm
-from transformers import get_scheduler
+from transformers import PreTrainedModel, PreTrainedTokenizerBase, get_scheduler
 
 from grpo_lm.advantages import EMABaseline, group_advantages, group_stats, informative_groups
 from grpo_lm.checkpoints import (
@@ -56,19 +66,40 @@ from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError, NonFiniteLossError, RewardFunctionError, TrainingInterrupted
 from grpo_lm.lm import distributed as dist
 from grpo_lm.lm import fast_llama
+from grpo_lm.lm.chat import check_chat_template, is_conversational, render_prompts, reward_completions
 from grpo_lm.lm.evaluation import evaluate
 from grpo_lm.lm.generation import Rollout, sample, select_rollouts, token_logprobs
-from grpo_lm.lm.models import add_lora_adapter, enable_gradient_checkpointing, load_adapter_weights, load_model_and_tokenizer, resolve_model_path
+from grpo_lm.lm.models import (
+    add_lora_adapter,
+    enable_gradient_checkpointing,
+    load_adapter_weights,
+    load_model_and_tokenizer,
+    load_tokenizer,
+    ready_tokenizer,
+    resolve_model_path,
+)
 from grpo_lm.lm.scoring import RewardSet
-from grpo_lm.lm.tasks import builtin_task_data, get_task, is_correct, load_user_data
+from grpo_lm.lm.tasks import builtin_task_data, get_task, has_answers, is_correct, load_user_data, prepare_splits
+from grpo_lm.lm.tiny_model import BUILTIN_TINY
 from grpo_lm.losses import policy_loss
 from grpo_lm.outputs import JsonlWriter, peak_memory_mb, plot_training_curves, read_jsonl, write_json
 
 RUN_MARKERS = ("metrics.jsonl", "summary.json", "final")
+RewardFuncs = str | Callable[..., Any] | list[str | Callable[..., Any]]
+"""What ``reward_funcs`` takes: a registered name or spec, a callable, or a list of them."""
 
 
-def load_data(cfg: Any) -> tuple[DatasetDict, str]:
-    """Train/test splits for the config's task or dataset, and a key naming that data."""
+def load_data(cfg: Any, train_dataset: Dataset | None = None, eval_dataset: Dataset | None = None) -> tuple[DatasetDict, str]:
+    """Train/test splits (the API's datasets, else the config's dataset or task), and a key naming that data."""
+    if train_dataset is not None:
+        if cfg.dataset_name:
+            raise ConfigError("train_dataset: also given dataset_name; give the data once")
+        data = prepare_splits(train_dataset, eval_dataset, name="train_dataset", prompt_column=cfg.prompt_column,
+                              answer_column=cfg.answer_column, eval_fraction=cfg.eval_fraction, seed=cfg.seed)
+        key = f"datasets:{getattr(train_dataset, '_fingerprint', '')}:{getattr(eval_dataset, '_fingerprint', '')}"
+        return data, key
+    if eval_dataset is not None:
+        raise ConfigError("eval_dataset: given without train_dataset; pass train_dataset too")
     if cfg.dataset_name:
         data = load_user_data(cfg.dataset_name, prompt_column=cfg.prompt_column, answer_column=cfg.answer_column,
                               train_split=cfg.dataset_train_split, test_split=cfg.dataset_test_split,
@@ -84,29 +115,44 @@ def reward_names(cfg: Any) -> list[str]:
     return list(get_task(cfg.task).default_rewards) if not cfg.dataset_name else ["exact_match"]
 
 
-def prepare_model(cfg: Any, data: DatasetDict, data_key: str, log: Any = print) -> tuple[Any, Any, str]:
-    """Resolve, build if needed, and load the policy model and tokenizer."""
+def prepare_model(cfg: Any, data: DatasetDict, data_key: str, log: Any = print, model: PreTrainedModel | None = None,
+                  tokenizer: PreTrainedTokenizerBase | None = None) -> tuple[Any, Any, str]:
+    """Resolve, build if needed, and load the policy model and tokenizer (either may be given, loaded, as in the API).
+
+    Conversational data needs a chat template; its absence is refused here, naming the model.
+    """
     def progress(step: int, acc: float) -> None:
         log(f"  warm start step {step}: validation accuracy {acc:.3f} (target {cfg.warmstart_target_accuracy})")
 
-    if cfg.model_name_or_path == "builtin:tiny":
-        log("Preparing the built-in tiny model (warm-started once on the task's train split, then cached) ...")
-    path = resolve_model_path(cfg.model_name_or_path, train=data["train"], data_key=data_key,
-                              warmstart_target_accuracy=cfg.warmstart_target_accuracy,
-                              warmstart_max_steps=cfg.warmstart_max_steps,
-                              max_completion_length=cfg.max_completion_length, progress=progress)
-    model, tokenizer = load_model_and_tokenizer(path, dtype=cfg.dtype, trust_remote_code=cfg.trust_remote_code)
+    if model is not None:
+        path = cfg.model_name_or_path
+        tokenizer = ready_tokenizer(tokenizer, path) if tokenizer is not None else load_tokenizer(path, trust_remote_code=cfg.trust_remote_code)
+    else:
+        if cfg.model_name_or_path == BUILTIN_TINY:
+            if not has_answers(data):
+                raise ConfigError(f"model_name_or_path: {BUILTIN_TINY} is warm-started on the data's answers, and it has no "
+                                  f"'{cfg.answer_column}' column; give answer_column or a model of your own")
+            log("Preparing the built-in tiny model (warm-started once on the task's train split, then cached) ...")
+        path = resolve_model_path(cfg.model_name_or_path, train=data["train"], data_key=data_key,
+                                  warmstart_target_accuracy=cfg.warmstart_target_accuracy,
+                                  warmstart_max_steps=cfg.warmstart_max_steps,
+                                  max_completion_length=cfg.max_completion_length, progress=progress)
+        model, tokenizer = load_model_and_tokenizer(path, dtype=cfg.dtype, trust_remote_code=cfg.trust_remote_code, tokenizer=tokenizer)
+    if is_conversational(data["train"][0]["prompt"]):
+        check_chat_template(tokenizer, path)
     return model, tokenizer, path
 
 
-def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prompt_length: int, max_completion_length: int) -> None:
-    """Refuse, before any training, a prompt longer than max_prompt_length tokens, or one whose
-    completion would run past the model's context (positions it was never trained on, or an
+def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prompt_length: int, max_completion_length: int,
+                         chat_template_kwargs: Mapping[str, Any] | None = None) -> None:
+    """Refuse, before any training, a prompt longer than max_prompt_length tokens (after the chat template),
+    or one whose completion would run past the model's context (positions it was never trained on, or an
     index error in a model with learned position embeddings)."""
     context = getattr(model.config, "max_position_embeddings", None)
     for split in ("train", "test"):
+        prompts = render_prompts(tokenizer, list(data[split]["prompt"]), chat_template_kwargs)
         # verbose=False: the tokenizer's own warning about long inputs would be a second, vaguer message.
-        lengths = [len(ids) for ids in tokenizer(list(data[split]["prompt"]), add_special_tokens=False, verbose=False)["input_ids"]]
+        lengths = [len(ids) for ids in tokenizer(prompts, add_special_tokens=False, verbose=False)["input_ids"]]
         longest = max(lengths)
         i = lengths.index(longest)
         if longest > max_prompt_length:
@@ -129,10 +175,33 @@ def frac_pos_adv_incorrect(advantages: torch.Tensor, correct: torch.Tensor) -> f
 
 
 class GRPOTrainer:
-    """Trains ``cfg.model_name_or_path`` with GRPO on ``cfg.task`` (or ``cfg.dataset_name``)."""
+    """GRPO on a causal LM, with TRL's signature; ``.train()`` runs it and returns the summary.
 
-    def __init__(self, cfg: GRPOConfig, log: Any = print):
+    Every argument may be left out, so that a config alone describes a run, as ``grpo-lm train``
+    gives it: ``model`` is then ``args.model_name_or_path``, ``reward_funcs`` is ``args.reward_funcs``
+    (or the task's default), and the data is ``args.dataset_name`` (or ``args.task``).
+
+    Args:
+        model: a local path or hub id, or a loaded ``PreTrainedModel``.
+        reward_funcs: a callable, a registered name or spec (``grpo-lm rewards``), or a list of them.
+        args: a :class:`grpo_lm.GRPOConfig`; TRL's option names are fields of it.
+        train_dataset: a ``datasets.Dataset`` with a ``prompt`` column (text or messages) and, for accuracy, ``answer``.
+        eval_dataset: the held-out ``Dataset``; without it ``eval_fraction`` of ``train_dataset`` is held out.
+        processing_class: the tokenizer; default the model's own.
+        peft_config: a ``peft.LoraConfig``: train that adapter instead of every weight (``use_peft``).
+        log: where progress lines go.
+    """
+
+    def __init__(self, model: str | PreTrainedModel | None = None, reward_funcs: RewardFuncs | None = None, args: GRPOConfig | None = None,
+                 train_dataset: Dataset | None = None, eval_dataset: Dataset | None = None,
+                 processing_class: PreTrainedTokenizerBase | None = None, peft_config: LoraConfig | None = None, log: Any = print):
+        cfg = args if args is not None else GRPOConfig()
+        if not isinstance(cfg, GRPOConfig):
+            raise ConfigError(f"args: expected a grpo_lm.GRPOConfig, got {type(cfg).__module__}.{type(cfg).__name__}; "
+                              "build grpo_lm.GRPOConfig, which takes TRL's option names")
         self.cfg = cfg
+        given_model = self._model_argument(model)
+        self.peft_config = self._peft_argument(peft_config)
         # The process group comes first: the processes agree on the output directory, and only the main one talks.
         state = PartialState(cpu=cfg.device == "cpu")
         self.is_main = state.is_main_process
@@ -145,12 +214,15 @@ class GRPOTrainer:
             raise ConfigError("dynamic_sampling: refills the whole batch in rounds on one process; run it with a single process")
         # Everything that can be checked is checked before the output directory is touched: an error
         # never leaves a half-made run, nor deletes the run that --overwrite would have replaced.
-        self.rewards = RewardSet.from_specs(reward_names(cfg), cfg.reward_weights, cfg.reward_kwargs)
-        self.data, data_key = load_data(cfg)
+        self.rewards = RewardSet.from_specs(self._reward_entries(reward_funcs), cfg.reward_weights, cfg.reward_kwargs)
+        self.data, data_key = load_data(cfg, train_dataset, eval_dataset)
+        self.has_answers = has_answers(self.data)
+        cfg.resolve_max_steps(len(self.data["train"]))
         self.output_dir = self._check_output_dir()
         with state.main_process_first():  # the main process builds and caches the built-in model; the others then load it
-            model, self.tokenizer, self.model_path = prepare_model(cfg, self.data, data_key, self.log)
-        check_prompt_lengths(model, self.tokenizer, self.data, cfg.max_prompt_length, cfg.max_completion_length)
+            model, self.tokenizer, self.model_path = prepare_model(cfg, self.data, data_key, self.log, model=given_model,
+                                                                   tokenizer=processing_class)
+        check_prompt_lengths(model, self.tokenizer, self.data, cfg.max_prompt_length, cfg.max_completion_length, cfg.chat_template_kwargs)
         state.wait_for_everyone()  # every process has checked the directory before the main one writes to it
         if self.is_main:
             self._prepare_output_dir()
@@ -172,7 +244,7 @@ class GRPOTrainer:
             enable_gradient_checkpointing(model)
         if cfg.use_peft:
             model = add_lora_adapter(model, r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout,
-                                     target_modules=cfg.lora_target_modules)
+                                     target_modules=cfg.lora_target_modules, config=self.peft_config)
         if self.resume_from is not None and cfg.use_peft:
             load_adapter_weights(model, self.resume_from / "model")
         elif self.resume_from is not None:
@@ -185,9 +257,10 @@ class GRPOTrainer:
         # for the built-in model's 38 on this 2-core CPU. The engines keep the for-each kernel,
         # whose path through them is the tested one.
         fused = not self.sharded and self.accelerator.device.type in ("cpu", "cuda")
-        optimizer = torch.optim.AdamW(self.trainable, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, fused=fused or None)
+        optimizer = torch.optim.AdamW(self.trainable, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, betas=(cfg.adam_beta1, cfg.adam_beta2),
+                                      eps=cfg.adam_epsilon, fused=fused or None)
         # The scheduler stays ours, not accelerate's: its wrapper steps once per process per update.
-        self.scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.warmup_steps,
+        self.scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.num_warmup_updates(),
                                        num_training_steps=cfg.max_steps * cfg.num_iterations)
         if self.sharded:
             self._configure_deepspeed()
@@ -207,8 +280,50 @@ class GRPOTrainer:
         self.nonfinite_streak = 0  # optimizer updates skipped in a row for a NaN or inf loss or gradient
         self.initial_eval: dict[str, float] | None = None
         self._perm_cache: dict[int, list[int]] = {}
+        self._unlogged: list[dict[str, Any]] = []  # metrics rows of the steps since the last written one (logging_steps)
 
     # ----------------------------------------------------------------------------- set-up ----
+    def _model_argument(self, model: str | PreTrainedModel | None) -> PreTrainedModel | None:
+        """A path or hub id becomes ``model_name_or_path``; a loaded model is returned to be trained as it is."""
+        if model is None:
+            return None
+        if isinstance(model, (str, Path)):
+            self.cfg.model_name_or_path = str(model)
+            return None
+        if not isinstance(model, PreTrainedModel):
+            raise ConfigError(f"model: expected a path, a hub id or a transformers PreTrainedModel, got {type(model).__name__}")
+        self.cfg.model_name_or_path = str(getattr(model, "name_or_path", "") or type(model).__name__)
+        return model
+
+    def _peft_argument(self, peft_config: LoraConfig | None) -> LoraConfig | None:
+        """A ``peft_config`` turns on ``use_peft`` and is the adapter's config; its numbers are written into the config's LoRA fields."""
+        if peft_config is None:
+            return None
+        if not isinstance(peft_config, LoraConfig):
+            raise ConfigError(f"peft_config: expected a peft.LoraConfig, got {type(peft_config).__name__}")
+        cfg, defaults = self.cfg, GRPOConfig()
+        lora_fields = ("lora_r", "lora_alpha", "lora_dropout", "lora_target_modules")
+        if cfg.use_peft and any(getattr(cfg, name) != getattr(defaults, name) for name in lora_fields):
+            raise ConfigError("peft_config: the config's lora_* options are set too; give the adapter in one place")
+        targets = peft_config.target_modules
+        cfg.use_peft, cfg.lora_r, cfg.lora_alpha, cfg.lora_dropout = True, peft_config.r, peft_config.lora_alpha, peft_config.lora_dropout
+        cfg.lora_target_modules = sorted(targets) if isinstance(targets, (list, set, tuple)) else []
+        return peft_config
+
+    def _reward_entries(self, reward_funcs: RewardFuncs | None) -> list[Any]:
+        """The reward functions to load: the API's, else the config's names, else the task's default."""
+        if reward_funcs is None:
+            return reward_names(self.cfg)
+        if self.cfg.reward_funcs:
+            raise ConfigError("reward_funcs: given both to the trainer and in the config; give them in one place")
+        return list(reward_funcs) if isinstance(reward_funcs, (list, tuple)) else [reward_funcs]
+
+    @contextlib.contextmanager
+    def _autocast(self) -> Iterator[None]:
+        """bf16 (TRL's mixed precision): the forwards under bfloat16 autocast, the weights and the optimizer left in their dtype."""
+        with torch.autocast(self.accelerator.device.type, dtype=torch.bfloat16, enabled=self.cfg.bf16):
+            yield
+
     def _fast_forward(self, model: Any) -> bool:
         """Whether sampling and scoring run through fast_llama (``fast_llama`` and a model it covers); logs the choice."""
         cfg = self.cfg
@@ -274,6 +389,7 @@ class GRPOTrainer:
         self.log(f"Resumed from {self.resume_from} at step {self.step}.")
 
     def _checkpoint(self) -> Path:
+        self.write_metrics()  # a resumed run starts after this step, so no row of it may wait unwritten
         state = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(), "step": self.step,
                  "prompts_consumed": self.prompts_consumed, "ema": self.ema.state_dict() if self.ema is not None else None,
                  "completions_sampled": self.completions_sampled, "num_tokens": self.num_tokens,
@@ -305,15 +421,18 @@ class GRPOTrainer:
         cfg, g = self.cfg, self.cfg.num_generations
         prompts = [r["prompt"] for r in rows for _ in range(g)]  # groups are contiguous: [p0]*G + [p1]*G ...
         columns = {k: [r[k] for r in rows for _ in range(g)] for k in rows[0] if k != "prompt"}
-        with dist.generation_view(self.accelerator, self.model) as policy, dist.seeded_sampling(seed, self.accelerator.device):
+        with (dist.generation_view(self.accelerator, self.model) as policy, dist.seeded_sampling(seed, self.accelerator.device),
+              self._autocast()):
             rollout = sample(policy, self.tokenizer, prompts, max_completion_length=cfg.max_completion_length,
                              temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k, group_size=self.prompt_group_size,
-                             fast=self.fast)
+                             fast=self.fast, chat_template_kwargs=cfg.chat_template_kwargs)
         # Every sampled completion counts, also those dynamic sampling drops; the processes sample equal shares.
         self.completions_sampled += len(prompts) * self.accelerator.num_processes
         state = {"step": self.step, "epoch": self.prompts_consumed / len(self.train_rows)}
-        total, per_func = self.rewards.score(prompts, rollout.texts, rollout.completion_id_lists(), columns, state)
-        correct = torch.tensor([is_correct(c, a) for c, a in zip(rollout.texts, columns["answer"])], dtype=torch.float32)
+        total, per_func = self.rewards.score(prompts, reward_completions(prompts, rollout.texts), rollout.completion_id_lists(), columns, state)
+        # Without answers there is no correctness; zeros keep the batch's shape and no accuracy is reported.
+        correct = (torch.tensor([is_correct(c, a) for c, a in zip(rollout.texts, columns["answer"])], dtype=torch.float32)
+                   if self.has_answers else torch.zeros(len(prompts)))
         return rollout, {"prompts": prompts, "columns": columns, "total": total, "per_func": per_func, "correct": correct}
 
     def dynamic_sample(self, rollout: Rollout, batch: dict[str, Any]) -> tuple[Rollout, dict[str, Any], dict[str, float]]:
@@ -501,7 +620,8 @@ class GRPOTrainer:
 
     def logprobs(self, model: Any, rollout: Rollout, sl: slice, with_entropy: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Per-token log-probs [b, T] (and entropies) of rows ``sl`` of the rollout under ``model``."""
-        return token_logprobs(model, rollout.prompt_ids[sl], rollout.prompt_mask[sl], rollout.completion_ids[sl],
+        with self._autocast():
+            return token_logprobs(model, rollout.prompt_ids[sl], rollout.prompt_mask[sl], rollout.completion_ids[sl],
                               rollout.completion_mask[sl], temperature=self.cfg.temperature, with_entropy=with_entropy,
                               chunk_size=self.cfg.logprob_chunk_size, group_size=self.prompt_group_size, fast=self.fast)
 
@@ -527,9 +647,10 @@ class GRPOTrainer:
         zero_std = (group_std.view(-1, g)[:, 0] == 0).float()
         lengths = batch["lengths"]  # before mask_truncated_completions, so they describe what was sampled
         row: dict[str, Any] = {"step": self.step, "completions_sampled": self.completions_sampled, "num_tokens": self.num_tokens,
-                               "reward": float(rewards.mean()), "reward_std": float(group_std.view(-1, g)[:, 0].mean()),
-                               "accuracy": float(batch["correct"].mean()),
-                               "frac_pos_adv_incorrect": frac_pos_adv_incorrect(batch["advantages"], batch["correct"])}
+                               "reward": float(rewards.mean()), "reward_std": float(group_std.view(-1, g)[:, 0].mean())}
+        if self.has_answers:
+            row.update(accuracy=float(batch["correct"].mean()),
+                       frac_pos_adv_incorrect=frac_pos_adv_incorrect(batch["advantages"], batch["correct"]))
         for name, values in batch["per_func"].items():
             v = torch.tensor([x for x in values if x is not None], dtype=torch.float32)
             row[f"rewards/{name}/mean"] = float(v.mean()) if len(v) else None
@@ -548,20 +669,40 @@ class GRPOTrainer:
         })
         return row
 
+    def completion_rows(self, batch: dict[str, Any], rollout: Rollout, n: int) -> list[dict[str, Any]]:
+        """The first ``n`` completions of this process's batch with their prompt, answer, rewards and advantage."""
+        rows = []
+        for i in range(min(n, len(rollout.texts))):
+            row = {"step": self.step, "prompt": batch["prompts"][i], "completion": rollout.texts[i]}
+            if self.has_answers:
+                row["answer"] = batch["columns"]["answer"][i]
+            row.update({f"rewards/{k}": v[i] for k, v in batch["per_func"].items()})
+            row.update(reward=float(batch["rewards"][i]), advantage=float(batch["advantages"][i]))
+            if self.has_answers:
+                row["correct"] = bool(batch["correct"][i])
+            rows.append(row)
+        return rows
+
     def log_completions(self, batch: dict[str, Any], rollout: Rollout) -> None:
-        for i in range(min(self.cfg.num_completions_to_log, len(rollout.texts))):
-            self.completions_log.write({
-                "step": self.step, "prompt": batch["prompts"][i], "completion": rollout.texts[i],
-                "answer": batch["columns"]["answer"][i], "reward": float(batch["rewards"][i]),
-                "advantage": float(batch["advantages"][i]), "correct": bool(batch["correct"][i]),
-            })
+        for row in self.completion_rows(batch, rollout, self.cfg.num_completions_to_log):
+            self.completions_log.write(row)
+
+    def print_completions(self, batch: dict[str, Any], rollout: Rollout) -> None:
+        """log_completions (TRL's console table): one line per completion, its prompt as the model saw it."""
+        rows = self.completion_rows(batch, rollout, self.cfg.num_completions_to_print or len(rollout.texts))
+        self.log(f"completions at step {self.step}:")
+        for row in rows:
+            prompt = render_prompts(self.tokenizer, [row["prompt"]], self.cfg.chat_template_kwargs)[0]
+            rewards = " ".join(f"{k[len('rewards/'):]}={v:.3g}" for k, v in row.items() if k.startswith("rewards/") and v is not None)
+            self.log(f"  {prompt!r} -> {row['completion']!r}  {rewards}  advantage={row['advantage']:+.3f}")
 
     def evaluate(self) -> dict[str, float]:
         """Held-out greedy scores. On the main process only (the others get {}), unless an engine shards the model."""
         if not (self.is_main or self.sharded):
             return {}
-        with dist.generation_view(self.accelerator, self.model) as policy:
-            scores = evaluate(policy, self.tokenizer, self.eval_rows, max_completion_length=self.cfg.max_completion_length, rewards=self.rewards)
+        with dist.generation_view(self.accelerator, self.model) as policy, self._autocast():
+            scores = evaluate(policy, self.tokenizer, self.eval_rows, max_completion_length=self.cfg.max_completion_length, rewards=self.rewards,
+                              chat_template_kwargs=self.cfg.chat_template_kwargs)
         return scores if self.is_main else {}
 
     # ------------------------------------------------------------------------------- loop ----
@@ -573,11 +714,12 @@ class GRPOTrainer:
         if self.initial_eval is None:
             self.initial_eval = self.evaluate()
         if self.is_main:
-            self.log(f"Initial held-out accuracy {self.initial_eval['accuracy']:.3f} on {len(self.eval_rows)} prompts; "
+            self.log(f"Initial held-out {self.headline(self.initial_eval)} on {len(self.eval_rows)} prompts; "
                      f"training {cfg.max_steps} steps of {cfg.prompts_per_step} prompts x {cfg.num_generations} completions "
                      f"on {self.accelerator.num_processes} process(es) -> {self.output_dir}")
         if cfg.report_to != "none":
-            self.accelerator.init_trackers("grpo-lm", config={k: v for k, v in vars(cfg).items() if isinstance(v, (int, float, str, bool))})
+            self.accelerator.init_trackers("grpo-lm", config={k: v for k, v in dataclasses.asdict(cfg).items()
+                                                              if isinstance(v, (int, float, str, bool))})
         last_eval = dict(self.initial_eval)
         bar = tqdm(total=cfg.max_steps, initial=self.step, desc="grpo", unit="step", dynamic_ncols=True, disable=not self.is_main)
         try:
@@ -612,15 +754,17 @@ class GRPOTrainer:
         self.step += 1
         self.num_tokens += int(batch["num_tokens"])
         row = self.step_metrics(rollout, batch, losses, time.time() - t0)
-        if (cfg.eval_steps and self.step % cfg.eval_steps == 0) or self.finished:
+        evaluated = bool(cfg.eval_steps and self.step % cfg.eval_steps == 0) or self.finished
+        if evaluated:
             last_eval = self.evaluate()
             row.update({f"eval/{k}": v for k, v in last_eval.items()})
-        if self.is_main:
-            self.metrics.write(row)
-            if cfg.report_to != "none":
-                self.accelerator.log({k: v for k, v in row.items() if isinstance(v, (int, float))}, step=self.step)
-            if cfg.log_completions_steps and (self.step % cfg.log_completions_steps == 0 or self.step == 1):
-                self.log_completions(batch, rollout)  # the main process's rows: the step's first shard
+        self._unlogged.append(row)
+        if self.step % cfg.logging_steps == 0 or evaluated or (cfg.save_steps and self.step % cfg.save_steps == 0):
+            self.write_metrics()
+            if cfg.log_completions and self.is_main:
+                self.print_completions(batch, rollout)
+        if self.is_main and cfg.log_completions_steps and (self.step % cfg.log_completions_steps == 0 or self.step == 1):
+            self.log_completions(batch, rollout)  # the main process's rows: the step's first shard
         if self.nonfinite_streak >= cfg.max_nonfinite_steps:
             # No checkpoint of this state: the last one written is the one to go back to.
             where = last_checkpoint_note(self.output_dir)
@@ -629,8 +773,31 @@ class GRPOTrainer:
                 f"loss or gradient and were skipped, so the run stopped; {where}. Lower learning_rate, use dtype float32, "
                 "or raise max_nonfinite_steps")
         bar.update(1)
-        bar.set_postfix(reward=f"{row['reward']:.3f}", acc=f"{row['accuracy']:.2f}", eval_acc=f"{last_eval.get('accuracy', 0.0):.2f}")
+        if self.has_answers:
+            bar.set_postfix(reward=f"{row['reward']:.3f}", acc=f"{row['accuracy']:.2f}", eval_acc=f"{last_eval.get('accuracy', 0.0):.2f}")
+        else:
+            bar.set_postfix(reward=f"{row['reward']:.3f}", eval_reward=f"{last_eval.get('reward_mean', 0.0):.3f}")
         return last_eval
+
+    def write_metrics(self) -> None:
+        """Write the steps since the last row as one row of metrics.jsonl (and the tracker): each metric's mean over them,
+        the counters and held-out scores as they stand at the last one, and memory's peak."""
+        rows, self._unlogged = self._unlogged, []
+        if not rows or not self.is_main:
+            return
+        row = dict(rows[-1])
+        for key in row:
+            values = [r[key] for r in rows if isinstance(r.get(key), (int, float))]
+            if key in ("step", "completions_sampled", "num_tokens") or key.startswith("eval/") or len(values) < 2:
+                continue
+            row[key] = max(values) if key == "memory/peak_mb" else sum(values) / len(values)
+        self.metrics.write(row)
+        if self.cfg.report_to != "none":
+            self.accelerator.log({k: v for k, v in row.items() if isinstance(v, (int, float))}, step=self.step)
+
+    def headline(self, scores: Mapping[str, float]) -> str:
+        """The held-out score the logs lead with: accuracy where the data has answers, else the mean reward."""
+        return f"accuracy {scores['accuracy']:.3f}" if "accuracy" in scores else f"reward {scores.get('reward_mean', float('nan')):.3f}"
 
     def _finish(self, wall_seconds: float) -> dict[str, Any]:
         """Save final/, summary.json and the plot (main process; the others return {})."""
@@ -647,7 +814,7 @@ class GRPOTrainer:
         cfg = self.cfg
         rows = read_jsonl(self.output_dir / "metrics.jsonl")
         final_eval = next((
-            {k[len("eval/"):]: v for k, v in r.items() if k.startswith("eval/")} for r in reversed(rows) if "eval/accuracy" in r
+            {k[len("eval/"):]: v for k, v in r.items() if k.startswith("eval/")} for r in reversed(rows) if any(k.startswith("eval/") for k in r)
         ), None) or self.evaluate()
         policy = self.accelerator.unwrap_model(self.model)
         if cfg.use_peft and cfg.merge_adapter_on_save:
@@ -660,14 +827,16 @@ class GRPOTrainer:
             "initial_eval": self.initial_eval, "final_eval": final_eval, "steps": self.step,
             "completions_sampled": self.completions_sampled, "num_tokens": self.num_tokens,
             "wall_seconds": round(wall_seconds, 2), "num_eval_prompts": len(self.eval_rows),
-            "model": self.model_path, "rewards": self.rewards.names, "config": vars(cfg),
+            "model": self.model_path, "rewards": self.rewards.names, "config": dataclasses.asdict(cfg),
         }
         write_json(self.output_dir / "summary.json", summary)
         plot_training_curves(rows, self.output_dir / "training_curves.png", initial_eval=self.initial_eval,
                              title=f"GRPO on {cfg.dataset_name or cfg.task}, seed {cfg.seed}")
         assert self.initial_eval is not None
-        gain = 100 * (final_eval["accuracy"] - self.initial_eval["accuracy"])
-        self.log(f"Held-out accuracy: initial {self.initial_eval['accuracy']:.3f} -> final {final_eval['accuracy']:.3f} "
-                 f"({gain:+.1f} pp, {len(self.eval_rows)} prompts, greedy); {self.step} steps, "
+        metric = "accuracy" if "accuracy" in final_eval else "reward_mean"
+        before, after = self.initial_eval[metric], final_eval[metric]
+        gain = f"{100 * (after - before):+.1f} pp, " if metric == "accuracy" else ""
+        self.log(f"Held-out {metric.replace('_mean', '')}: initial {before:.3f} -> final {after:.3f} "
+                 f"({gain}{len(self.eval_rows)} prompts, greedy); {self.step} steps, "
                  f"{self.completions_sampled} completions, {wall_seconds:.0f} s. Outputs in {self.output_dir}/")
         return summary

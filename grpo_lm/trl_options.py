@@ -1,0 +1,188 @@
+"""The options of TRL 1.20's ``GRPOConfig`` (its ``TrainingArguments`` included) that grpo-lm does not implement, with TRL's defaults.
+
+A TRL script passes them by habit. Given at TRL's default value, which changes nothing in TRL, such
+an option is accepted and dropped; any other value stops with a one-line :class:`ConfigError` that
+names it, so no setting is ever silently ignored. The names and defaults were read off
+``dataclasses.fields(trl.GRPOConfig)`` of trl 1.20.0; the options grpo-lm implements (see
+:mod:`grpo_lm.config`) are left out.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+TRL_VERSION = "1.20.0"
+
+UNIMPLEMENTED: dict[str, Any] = {
+    'lr_scheduler_kwargs': None,
+    'optim': 'adamw_torch_fused',
+    'optim_args': None,
+    'optim_target_modules': None,
+    'average_tokens_across_devices': True,
+    'label_smoothing_factor': 0.0,
+    'fp16': False,
+    'bf16_full_eval': False,
+    'fp16_full_eval': False,
+    'tf32': None,
+    'activation_checkpointing_kwargs': None,
+    'gradient_checkpointing_kwargs': None,
+    'torch_compile': False,
+    'torch_compile_backend': None,
+    'torch_compile_mode': None,
+    'use_liger_kernel': False,
+    'liger_kernel_config': None,
+    'use_cache': False,
+    'neftune_noise_alpha': None,
+    'torch_empty_cache_steps': None,
+    'auto_find_batch_size': False,
+    'logging_strategy': 'steps',
+    'logging_first_step': False,
+    'log_on_each_node': True,
+    'logging_nan_inf_filter': True,
+    'include_num_input_tokens_seen': 'no',
+    'log_level': 'passive',
+    'log_level_replica': 'warning',
+    'disable_tqdm': None,
+    'run_name': None,
+    'project': 'huggingface',
+    'trackio_space_id': None,
+    'trackio_bucket_id': None,
+    'trackio_static_space_id': None,
+    'eval_strategy': 'no',
+    'eval_delay': 0,
+    'per_device_eval_batch_size': 8,
+    'prediction_loss_only': False,
+    'eval_on_start': False,
+    'eval_do_concat_batches': True,
+    'eval_use_gather_object': False,
+    'eval_accumulation_steps': None,
+    'include_for_metrics': [],
+    'batch_eval_metrics': False,
+    'save_only_model': False,
+    'save_strategy': 'steps',
+    'save_on_each_node': False,
+    'enable_jit_checkpoint': False,
+    'push_to_hub': False,
+    'hub_token': None,
+    'hub_private_repo': None,
+    'hub_model_id': None,
+    'hub_strategy': 'every_save',
+    'hub_always_push': False,
+    'hub_revision': None,
+    'load_best_model_at_end': False,
+    'metric_for_best_model': None,
+    'greater_is_better': None,
+    'ignore_data_skip': False,
+    'restore_callback_states_from_checkpoint': False,
+    'full_determinism': False,
+    'data_seed': None,
+    'accelerator_config': None,
+    'parallelism_config': None,
+    'dataloader_drop_last': False,
+    'dataloader_num_workers': 0,
+    'dataloader_pin_memory': True,
+    'dataloader_persistent_workers': False,
+    'dataloader_prefetch_factor': None,
+    'dataloader_multiprocessing_context': None,
+    'dataloader_in_order': True,
+    'remove_unused_columns': False,
+    'label_names': None,
+    'train_sampling_strategy': 'random',
+    'length_column_name': 'length',
+    'ddp_find_unused_parameters': None,
+    'ddp_bucket_cap_mb': None,
+    'ddp_broadcast_buffers': None,
+    'ddp_static_graph': None,
+    'ddp_backend': None,
+    'ddp_timeout': 1800,
+    'fsdp': None,
+    'fsdp_config': None,
+    'deepspeed': None,
+    'debug': '',
+    'skip_memory_metrics': True,
+    'do_train': False,
+    'do_eval': False,
+    'do_predict': False,
+    'resume_from_checkpoint': None,
+    'local_rank': -1,
+    'model_init_kwargs': None,
+    'router_aux_loss_coef': None,
+    'disable_dropout': False,
+    'cast_lm_head_to_fp32': False,
+    'num_generations_eval': None,
+    'ds3_gather_for_generation': True,
+    'shuffle_dataset': True,
+    'pad_to_multiple_of': 'auto',
+    'generation_batch_size': None,
+    'steps_per_generation': None,
+    'min_p': None,
+    'generation_kwargs': None,
+    'repetition_penalty': 1.0,
+    'cache_implementation': None,
+    'use_vllm': False,
+    'vllm_mode': 'colocate',
+    'vllm_model_impl': 'vllm',
+    'vllm_enable_sleep_mode': False,
+    'vllm_structured_outputs_regex': None,
+    'vllm_server_base_url': None,
+    'vllm_server_host': '0.0.0.0',
+    'vllm_server_port': 8000,
+    'vllm_server_timeout': 240.0,
+    'vllm_group_port': 51216,
+    'vllm_gpu_memory_utilization': 0.3,
+    'vllm_max_model_length': None,
+    'vllm_tensor_parallel_size': 1,
+    'delta': None,
+    'sapo_temperature_neg': 1.05,
+    'sapo_temperature_pos': 1.0,
+    'vespo_k_pos': 2.0,
+    'vespo_lambda_pos': 3.0,
+    'vespo_k_neg': 3.0,
+    'vespo_lambda_neg': 2.0,
+    'multi_objective_aggregation': 'sum_then_normalize',
+    'sync_ref_model': False,
+    'ref_model_mixup_alpha': 0.6,
+    'ref_model_sync_steps': 512,
+    'top_entropy_quantile': 1.0,
+    'entropy_coef': 0.0,
+    'use_adaptive_entropy': False,
+    'entropy_coef_min': 0.0,
+    'entropy_coef_max': 1.0,
+    'entropy_coef_delta': 0.005,
+    'entropy_target': 0.2,
+    'max_tool_calling_iterations': None,
+    'vllm_importance_sampling_correction': True,
+    'vllm_importance_sampling_mode': 'sequence_mask',
+    'vllm_importance_sampling_clip_max': 3.0,
+    'vllm_importance_sampling_clip_min': None,
+    'off_policy_mask_threshold': None,
+    'use_bias_correction_kl': True,
+    'log_multimodal': True,
+    'log_unique_prompts': False,
+    'log_completions_hub_repo': None,
+    'use_transformers_continuous_batching': False,
+    'transformers_continuous_batching_config': None,
+    'use_transformers_paged': False,
+    'vllm_importance_sampling_cap': None,
+}
+"""TRL option name -> its default in TRL."""
+
+UNIMPLEMENTED_VALUES: dict[str, tuple[str, ...]] = {"loss_type": ("bnpo", "cispo", "sapo", "luspo", "vespo")}
+"""Values of options grpo-lm implements that name a TRL variant it does not."""
+
+
+def is_trl_default(name: str, value: Any) -> bool:
+    """Whether ``name`` is a TRL option grpo-lm does not implement, given at TRL's default (so leaving it out changes nothing).
+
+    >>> is_trl_default("use_vllm", False), is_trl_default("use_vllm", True), is_trl_default("no_such_option", None)
+    (True, False, False)
+    """
+    if name not in UNIMPLEMENTED:
+        return False
+    default = UNIMPLEMENTED[name]
+    if isinstance(value, bool) or isinstance(default, bool):
+        return value is default
+    try:
+        return bool(value == default)
+    except Exception:  # noqa: BLE001 - a value without a plain equality (a tensor, an object) is not TRL's default
+        return False

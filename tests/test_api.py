@@ -1,0 +1,192 @@
+"""The Python API as a TRL user writes it: GRPOConfig with TRL's names, GRPOTrainer(model, reward_funcs, args, train_dataset),
+conversational prompts through a chat template, and the one-line errors of bad input (nothing written)."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from datasets import Dataset
+
+from grpo_lm import ConfigError, GRPOConfig, GRPOTrainer
+from support import snapshot, write
+
+SEEN: dict[str, list] = {}  # what the reward functions were called with, by function
+
+
+def completion_length(completion_ids, **kwargs):
+    """A plain reward: it reads only the token ids, so it runs on any data."""
+    SEEN.setdefault("completion_length", []).append(kwargs)
+    return [len(ids) / 10 for ids in completion_ids]
+
+
+def has_digit(completions, prompts, **kwargs):
+    """A reward written for TRL's conversational format, as TRL's docs write one."""
+    SEEN.setdefault("has_digit", []).append({"completions": completions, "prompts": prompts, **kwargs})
+    return [float(any(ch.isdigit() for ch in completion[0]["content"])) for completion in completions]
+
+
+def digit_text(completions, **kwargs):
+    """The same reward for plain-text data."""
+    return [float(any(ch.isdigit() for ch in completion)) for completion in completions]
+
+
+def chat_rows(n: int) -> list[dict]:
+    return [{"prompt": [{"role": "system", "content": "Answer with a number."}, {"role": "user", "content": f"What is {i}+{i % 7}?"}],
+             "answer": str(i + i % 7)} for i in range(n)]
+
+
+def trl_config(out: Path, **overrides) -> GRPOConfig:
+    """A config as TRL's docs write one, with the CPU settings a TRL user passes on a machine without a GPU."""
+    kw = dict(output_dir=str(out), per_device_train_batch_size=8, num_generations=4, max_completion_length=6, max_steps=3,
+              logging_steps=1, report_to="none", use_cpu=True, bf16=False, learning_rate=1e-3, eval_steps=0, num_eval_prompts=4)
+    return GRPOConfig(**{**kw, **overrides})
+
+
+def test_trl_script_trains_a_chat_model_on_conversations(tmp_path, tiny_chat_model_dir):
+    """TRL's script shape on a Qwen2 chat model: the prompts are rendered with its ChatML template, the conversational
+    reward gets TRL's message lists, and the run writes the CLI's outputs."""
+    SEEN.clear()
+    out = tmp_path / "run"
+    args = trl_config(out)
+    assert args.prompts_per_step == 2  # 8 completions on 1 process / G 4, as TRL's per-device batch
+    trainer = GRPOTrainer(model=str(tiny_chat_model_dir), reward_funcs=[completion_length, has_digit], args=args,
+                          train_dataset=Dataset.from_list(chat_rows(24)))
+    summary = trainer.train()
+    assert summary["steps"] == 3 and summary["rewards"] == ["completion_length", "has_digit"]
+    assert {"metrics.jsonl", "summary.json", "completions.jsonl", "training_curves.png", "final"} <= {p.name for p in out.iterdir()}
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3] and {"rewards/has_digit/mean", "rewards/completion_length/mean", "accuracy"} <= set(rows[0])
+    call = SEEN["has_digit"][1]  # the first training step's (the 0th is the initial evaluation's)
+    assert len(call["completions"]) == 8 and all(c == [{"role": "assistant", "content": c[0]["content"]}] for c in call["completions"])
+    assert call["prompts"][0][1] == {"role": "user", "content": call["prompts"][0][1]["content"]} and "answer" in call
+    logged = json.loads((out / "completions.jsonl").read_text().splitlines()[0])
+    assert logged["prompt"][0]["role"] == "system"  # the messages, as the dataset has them
+    # The model saw the template's text: the rollout's prompt decodes to ChatML.
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    tokenizer = AutoTokenizer.from_pretrained(out / "final")
+    assert tokenizer.chat_template and AutoModelForCausalLM.from_pretrained(out / "final") is not None
+    rollout, _ = trainer.sample_groups(chat_rows(1))
+    assert tokenizer.decode(rollout.prompt_ids[0][rollout.prompt_mask[0].bool()]).endswith("<|im_start|>assistant\n")
+
+
+def test_same_script_on_plain_text(tmp_path, tiny_chat_model_dir):
+    """The same script on a plain-text dataset: no template, and rewards get strings (today's contract)."""
+    SEEN.clear()
+    data = Dataset.from_list([{"prompt": f"{i}+{i % 7}=", "answer": str(i + i % 7)} for i in range(24)])
+    summary = GRPOTrainer(model=str(tiny_chat_model_dir), reward_funcs=[completion_length, digit_text], args=trl_config(tmp_path / "run"),
+                          train_dataset=data).train()
+    assert summary["steps"] == 3 and "accuracy" in summary["final_eval"]
+
+
+def test_loaded_model_peft_config_and_eval_dataset_without_answers(tmp_path, tiny_chat_model_dir):
+    """A loaded PreTrainedModel with its tokenizer as processing_class, a peft LoraConfig, an eval_dataset, a single callable
+    reward, and data without an answer column: the run trains on the reward alone and reports no accuracy."""
+    from peft import LoraConfig
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    model = AutoModelForCausalLM.from_pretrained(tiny_chat_model_dir)
+    tokenizer = AutoTokenizer.from_pretrained(tiny_chat_model_dir)
+    prompts = [{"prompt": r["prompt"]} for r in chat_rows(20)]
+    out = tmp_path / "run"
+    summary = GRPOTrainer(model=model, reward_funcs=has_digit, args=trl_config(out, max_steps=2), train_dataset=Dataset.from_list(prompts[:16]),
+                          eval_dataset=Dataset.from_list(prompts[16:]), processing_class=tokenizer,
+                          peft_config=LoraConfig(r=4, lora_alpha=8, target_modules=["q_proj", "v_proj"], task_type="CAUSAL_LM")).train()
+    assert set(summary["final_eval"]) == {"reward_mean"} and summary["num_eval_prompts"] == 4
+    assert summary["config"]["use_peft"] and summary["config"]["lora_r"] == 4
+    assert "accuracy" not in json.loads((out / "metrics.jsonl").read_text().splitlines()[0])
+
+
+def test_trl_names_mean_what_they_mean_in_trl(monkeypatch):
+    """per_device_train_batch_size counts completions per process; num_train_epochs and warmup_ratio set the length and warm-up."""
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    cfg = GRPOConfig(per_device_train_batch_size=8, num_generations=4, gradient_accumulation_steps=2, num_train_epochs=2.0,
+                     warmup_ratio=0.1, activation_checkpointing=True, scale_rewards=False, report_to=["tensorboard"])
+    assert cfg.prompts_per_step == 8 * 2 * 2 // 4
+    assert (cfg.gradient_checkpointing, cfg.scale_rewards, cfg.report_to) == (True, "none", "tensorboard")
+    cfg.resolve_max_steps(100)
+    assert cfg.max_steps == 25 and cfg.num_warmup_updates() == 3  # ceil(2 x 100 / 8); ceil(0.1 x 25)
+    explicit = GRPOConfig(max_steps=7, num_train_epochs=2.0)
+    explicit.resolve_max_steps(100)
+    assert explicit.max_steps == 7  # a max_steps you set wins, as in TRL
+    assert GRPOConfig(use_vllm=False, logging_first_step=False).max_steps == 800  # TRL options at TRL's default change nothing
+
+
+def test_logging_steps_writes_the_mean_of_the_steps_since_the_last_row(tmp_path, tiny_chat_model_dir):
+    out = tmp_path / "run"
+    GRPOTrainer(model=str(tiny_chat_model_dir), reward_funcs=completion_length, args=trl_config(out, max_steps=5, logging_steps=2),
+                train_dataset=Dataset.from_list(chat_rows(24))).train()
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [2, 4, 5]  # every 2 steps, and the last
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda d: dict(args=trl_config(d / "run"), train_dataset=Dataset.from_list(chat_rows(8)), no_template=True),
+     "has no chat template, so conversational prompts cannot be rendered"),
+    (lambda d: dict(args=trl_config(d / "run"), train_dataset=Dataset.from_list([{"prompt": [{"role": "user"}], "answer": "1"}] * 8)),
+     "message 0 has no 'content'"),
+    (lambda d: dict(args=trl_config(d / "run"), train_dataset=Dataset.from_list([{"prompt": [{"content": "hi"}], "answer": "1"}] * 8)),
+     "message 0 has no 'role'"),
+    (lambda d: dict(args=trl_config(d / "run"), train_dataset=Dataset.from_list(chat_rows(8)), reward_funcs=[has_digit, 3]),
+     "reward_funcs: entry 1 is a int (3), neither a callable nor a reward name"),
+    (lambda d: dict(args=trl_config(d / "run"), train_dataset=Dataset.from_list(chat_rows(8)), reward_funcs="no_such_reward"),
+     "reward_funcs: unknown reward function 'no_such_reward'"),
+])
+def test_bad_input_is_one_config_error_and_writes_nothing(tmp_path, tiny_chat_model_dir, make, message):
+    kw = make(tmp_path)
+    if kw.pop("no_template", False):
+        from transformers import AutoTokenizer
+
+        tokenizer = AutoTokenizer.from_pretrained(tiny_chat_model_dir)
+        tokenizer.chat_template = None
+        kw["processing_class"] = tokenizer
+    kw.setdefault("reward_funcs", has_digit)
+    before = snapshot(tmp_path)
+    with pytest.raises(ConfigError, match=re.escape(message)) as info:
+        GRPOTrainer(model=str(tiny_chat_model_dir), **kw)
+    assert "\n" not in str(info.value)
+    assert snapshot(tmp_path) == before
+
+
+@pytest.mark.parametrize("kw, message", [
+    (dict(use_vllm=True), "use_vllm: a TRL GRPOConfig option that grpo-lm does not implement"),
+    (dict(loss_type="cispo"), "loss_type: 'cispo' is a TRL variant that grpo-lm does not implement"),
+    (dict(lerning_rate=1e-3), "unknown option 'lerning_rate'; did you mean 'learning_rate'"),
+    (dict(per_device_train_batch_size=6), "per_device_train_batch_size: 6 completions"),
+    (dict(prompts_per_step=4, per_device_train_batch_size=16), "set one of them"),
+])
+def test_trl_options_we_do_not_implement_are_refused_by_name(kw, message):
+    with pytest.raises(ConfigError, match=message):
+        GRPOConfig(**kw)
+
+
+def test_cli_refuses_conversations_for_a_model_without_a_chat_template(tmp_path, tiny_model_dir):
+    """The console script, as users launch it: exit 2, one line naming the model and the fix, no run directory."""
+    model = tmp_path / "no_template"
+    model.mkdir()
+    for f in Path(tiny_model_dir).iterdir():
+        (model / f.name).write_bytes(f.read_bytes())
+    config = json.loads((model / "tokenizer_config.json").read_text())
+    config.pop("chat_template", None)
+    (model / "tokenizer_config.json").write_text(json.dumps(config))
+    (model / "chat_template.jinja").unlink(missing_ok=True)
+    data = write(tmp_path / "chat.jsonl", "".join(json.dumps(r) + "\n" for r in chat_rows(8)))
+    cli = Path(sys.executable).with_name("grpo-lm")
+    done = subprocess.run([str(cli), "train", "--model_name_or_path", str(model), "--dataset_name", str(data), "--output_dir",
+                           str(tmp_path / "run"), "--max_steps", "1"], capture_output=True, text=True)
+    assert done.returncode == 2, done.stderr
+    last = done.stderr.strip().splitlines()[-1]
+    assert "has no chat template" in last and str(model) in last
+    assert not (tmp_path / "run").exists()
+
+
+def test_readme_shows_the_trl_style_example_as_it_is():
+    """The README's Python API example is scripts/trl_style_example.py, character for character (that file is the one run)."""
+    root = Path(__file__).resolve().parents[1]
+    example = (root / "scripts" / "trl_style_example.py").read_text()
+    assert f"```python\n{example}```" in (root / "README.md").read_text()
