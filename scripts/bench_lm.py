@@ -425,7 +425,8 @@ def run_profile(spec: dict[str, Any]) -> dict[str, Any]:
 
     # 1. The machine: best float32 matmul, and one shaped like a decode step's MLP matmul.
     by_size = {n: max(matmul_gflops(n) for _ in range(3)) for n in args.matmul_sizes}  # best of 3: the machine is shared
-    trainer = trainer_module.GRPOTrainer(args=ours_config(args, args.seed, spec["model_path"], Path(spec["run_dir"]), max_steps=args.profile_steps + 2))
+    config = ours_config(args, args.seed, spec["model_path"], Path(spec["run_dir"]), max_steps=args.profile_steps + 2)
+    trainer = trainer_module.GRPOTrainer(args=config)
     model, tokenizer = trainer.accelerator.unwrap_model(trainer.model), trainer.tokenizer
     cfg = model.config
     decode_shaped = max(matmul_gflops(args.batch_size, cfg.intermediate_size, cfg.hidden_size) for _ in range(3))

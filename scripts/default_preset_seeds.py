@@ -1,8 +1,8 @@
 """Run the default preset over several seeds and tabulate held-out accuracy before and after GRPO.
 
-    .venv/bin/python scripts/default_preset_seeds.py --seeds 0 1 2 [--out runs/default-preset-seeds]
+    .venv/bin/python scripts/default_preset_seeds.py --seeds 0 1 2 [--task addition_chat] [--out runs/default-preset-seeds]
 
-Each seed is one `grpo-lm train --seed S` run (the built-in model's warm start is seeded on its
+Each seed is one `grpo-lm train --seed S` run of the console script, as users launch it (the built-in model's warm start is seeded on its
 own and shared, so seeds vary only the RL). Writes results.json and results.md under --out and
 prints the table.
 """
@@ -20,6 +20,7 @@ from pathlib import Path
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds to run")
+    parser.add_argument("--task", default="addition", help="built-in task (the default preset's is addition)")
     parser.add_argument("--out", default="runs/default-preset-seeds", help="directory for the runs and the table")
     args = parser.parse_args()
     out = Path(args.out)
@@ -27,7 +28,8 @@ def main() -> int:
     for seed in args.seeds:
         run_dir = out / f"seed-{seed}"
         print(f"seed {seed} -> {run_dir}", flush=True)
-        cmd = [sys.executable, "-m", "grpo_lm.cli", "train", "--seed", str(seed), "--output_dir", str(run_dir), "--overwrite"]
+        cmd = [str(Path(sys.executable).with_name("grpo-lm")), "train", "--task", args.task, "--seed", str(seed), "--output_dir", str(run_dir),
+               "--overwrite"]
         subprocess.run(cmd, check=True, stderr=subprocess.DEVNULL)
         s = json.loads((run_dir / "summary.json").read_text())
         results.append({"seed": seed, "initial": s["initial_eval"]["accuracy"], "final": s["final_eval"]["accuracy"],

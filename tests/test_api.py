@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 from datasets import Dataset
+from support import snapshot, write
 
 from grpo_lm import ConfigError, GRPOConfig, GRPOTrainer
-from support import snapshot, write
 
 SEEN: dict[str, list] = {}  # what the reward functions were called with, by function
 
@@ -190,3 +190,23 @@ def test_readme_shows_the_trl_style_example_as_it_is():
     root = Path(__file__).resolve().parents[1]
     example = (root / "scripts" / "trl_style_example.py").read_text()
     assert f"```python\n{example}```" in (root / "README.md").read_text()
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_bf16_is_mixed_precision_with_float32_weights(tmp_path, tiny_model_dir, fast):
+    """TRL's bf16: the forwards run under bfloat16 autocast (log-probs move by bf16 rounding) while the weights stay float32."""
+    import torch
+
+    from grpo_lm.lm.generation import token_logprobs
+
+    rows = [{"prompt": f"{i}+1=", "answer": str(i + 1)} for i in range(40)]
+    trainer = GRPOTrainer(model=str(tiny_model_dir), reward_funcs=completion_length, args=trl_config(tmp_path / "run", bf16=True, fast_llama=fast),
+                          train_dataset=Dataset.from_list(rows), log=lambda *_: None)
+    rollout, _ = trainer.sample_groups(rows[:2])
+    with torch.no_grad():
+        mixed, _ = trainer.logprobs(trainer.model, rollout, slice(None))
+        full, _ = token_logprobs(trainer.model, rollout.prompt_ids, rollout.prompt_mask, rollout.completion_ids, rollout.completion_mask,
+                                 group_size=4, fast=fast)
+    assert all(p.dtype == torch.float32 for p in trainer.model.parameters())
+    assert not torch.equal(mixed, full) and torch.allclose(mixed, full, atol=0.1)
+    assert trainer.train()["steps"] == 3
