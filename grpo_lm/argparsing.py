@@ -28,7 +28,7 @@ from typing import Any, TypeVar
 import yaml
 
 from grpo_lm.errors import ConfigError
-from grpo_lm.trl_options import UNIMPLEMENTED, is_trl_default
+from grpo_lm.trl_options import UNIMPLEMENTED, UNIMPLEMENTED_VALUES, is_trl_default
 
 T = TypeVar("T")
 
@@ -93,6 +93,8 @@ def coerce(name: str, value: Any, tp: Any) -> Any:
         for arg in args:
             if value == arg or (isinstance(value, str) and str(arg) == value):
                 return arg
+        if value in UNIMPLEMENTED_VALUES.get(name, ()):
+            raise ConfigError(f"{name}: '{value}' is a TRL variant that grpo-lm does not implement; choose {', '.join(map(str, args))}")
         raise ConfigError(f"{name}: must be one of {', '.join(map(str, args))}; got {value!r}")
     if origin is list:
         if isinstance(value, str):
@@ -233,6 +235,29 @@ def _glue_negative_numbers(argv: list[str]) -> list[str]:
     return out
 
 
+def _drop_trl_defaults(extras: list[str]) -> list[str]:
+    """Leave out ``--name value`` pairs that give a TRL option grpo-lm does not implement at TRL's default (YAML scalar syntax)."""
+    out: list[str] = []
+    i = 0
+    while i < len(extras):
+        token = extras[i]
+        name, eq, value = token[2:].partition("=")
+        if not eq and i + 1 < len(extras) and not extras[i + 1].startswith("--"):
+            value, width = extras[i + 1], 2
+        else:
+            width = 1
+        try:
+            parsed = yaml.safe_load(value) if (eq or width == 2) else None
+        except yaml.YAMLError:
+            parsed = value
+        if token.startswith("--") and (eq or width == 2) and is_trl_default(name, parsed):
+            i += width
+            continue
+        out.append(token)
+        i += 1
+    return out
+
+
 def parse_args(cls: type[T], argv: list[str] | None, prog: str, description: str) -> T:
     """Parse ``argv`` into ``cls``; raises :class:`ConfigError` for anything a user got wrong."""
     parser = build_parser(cls, prog, description)
@@ -243,6 +268,7 @@ def parse_args(cls: type[T], argv: list[str] | None, prog: str, description: str
 
     parser.error = fail  # type: ignore[method-assign]  # e.g. a flag given without its value
     parsed, extras = parser.parse_known_args(_glue_negative_numbers(list(argv or [])))
+    extras = _drop_trl_defaults(extras)
     if extras:
         if extras[0].startswith("--"):
             raise unknown_option(extras[0][2:].split("=")[0], names, "command line")

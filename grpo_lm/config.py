@@ -31,7 +31,7 @@ from grpo_lm.advantages import BASELINES, SCALES
 from grpo_lm.argparsing import coerce, unknown_option
 from grpo_lm.errors import ConfigError
 from grpo_lm.losses import LOSS_TYPES
-from grpo_lm.trl_options import UNIMPLEMENTED_VALUES, is_trl_default
+from grpo_lm.trl_options import is_trl_default
 
 LORA_FIELDS = ("lora_r", "lora_alpha", "lora_dropout", "lora_target_modules", "merge_adapter_on_save")
 """GRPOConfig options that only mean something with use_peft; setting one without it is refused rather than ignored."""
@@ -66,12 +66,7 @@ def check_field_types(cfg: Any) -> None:
     """Coerce every field to its annotated type, as YAML and flags are, so a config built in Python gets the same one-line errors."""
     hints = typing.get_type_hints(type(cfg))
     for f in fields(cfg):
-        value = getattr(cfg, f.name)
-        options = UNIMPLEMENTED_VALUES.get(f.name, ())
-        if isinstance(value, str) and value in options:
-            raise ConfigError(f"{f.name}: '{value}' is a TRL variant that grpo-lm does not implement; choose "
-                              f"{', '.join(map(str, typing.get_args(hints[f.name])))}")
-        setattr(cfg, f.name, coerce(f.name, value, hints[f.name]))
+        setattr(cfg, f.name, coerce(f.name, getattr(cfg, f.name), hints[f.name]))
 
 
 @dataclass

@@ -165,6 +165,28 @@ def test_trl_options_we_do_not_implement_are_refused_by_name(kw, message):
         GRPOConfig(**kw)
 
 
+@pytest.mark.parametrize("files, flags, message", [
+    ({"bad.jsonl": (json.dumps({"prompt": [{"role": "user"}], "answer": "1"}) + "\n") * 4}, ["--dataset_name", "{bad}"],
+     "message 0 has no 'content'"),
+    ({}, ["--use_vllm", "true"], "use_vllm: a TRL GRPOConfig option that grpo-lm does not implement"),
+    ({"trl.yaml": "use_vllm: true\n"}, ["--config", "{trl}"], "use_vllm: a TRL GRPOConfig option that grpo-lm does not implement"),
+    ({}, ["--loss_type", "cispo"], "loss_type: 'cispo' is a TRL variant that grpo-lm does not implement"),
+    ({}, ["--reward_funcs", "no_such_reward"], "reward_funcs: unknown reward function 'no_such_reward'"),
+])
+def test_cli_refuses_bad_input_with_one_line(tmp_path, tiny_model_dir, files, flags, message):
+    """The console script, as users launch it, with the default device: exit 2, one line, no run directory."""
+    paths = {Path(name).stem: str(write(tmp_path / name, text)) for name, text in files.items()}
+    cli = Path(sys.executable).with_name("grpo-lm")
+    done = subprocess.run([str(cli), "train", "--model_name_or_path", str(tiny_model_dir), "--output_dir", str(tmp_path / "run"),
+                           "--max_steps", "1", *[f.format(**paths) for f in flags]], capture_output=True, text=True)
+    assert done.returncode == 2, done.stderr
+    assert message in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert not (tmp_path / "run").exists()
+    # With TRL's default value the option changes nothing, so it is accepted (here: until the missing data stops the run).
+    assert "use_vllm" not in subprocess.run([str(cli), "train", "--use_vllm", "false", "--dataset_name", "none.jsonl"],
+                                            capture_output=True, text=True).stderr
+
+
 def test_cli_refuses_conversations_for_a_model_without_a_chat_template(tmp_path, tiny_model_dir):
     """The console script, as users launch it: exit 2, one line naming the model and the fix, no run directory."""
     model = tmp_path / "no_template"

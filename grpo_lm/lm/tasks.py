@@ -166,23 +166,25 @@ def prepare_splits(
     eval_fraction: float = 0.1,
     seed: int = 0,
     split_names: tuple[str, str] = ("train", "test"),
+    option: str = "dataset_name",
 ) -> DatasetDict:
     """Checked train/test splits with ``prompt`` (and, where the data has it, ``answer``) columns.
 
     Without ``test``, ``eval_fraction`` of ``train`` is held out. Every prompt is checked to be text
-    or well-formed messages, the same kind in both splits; errors name the data (``name``), split and row.
+    or well-formed messages, the same kind in both splits; errors name the option the data came
+    from (``dataset_name``, or the API's ``train_dataset``), the data (``name``), split and row.
     """
     import datasets
 
-    for ds, option in ((train, "train_dataset"), (test, "eval_dataset")):
+    for ds, argument in ((train, "train_dataset"), (test, "eval_dataset")):
         if ds is not None and not isinstance(ds, Dataset):
-            raise ConfigError(f"{option}: expected a datasets.Dataset, got {type(ds).__name__}")
-    _check_columns(train, name, split_names[0], prompt_column, answer_column)
+            raise ConfigError(f"{argument}: expected a datasets.Dataset, got {type(ds).__name__}")
+    _check_columns(train, name, split_names[0], prompt_column, answer_column, option)
     if test is not None:
-        _check_columns(test, name, split_names[1], prompt_column, answer_column)
+        _check_columns(test, name, split_names[1], prompt_column, answer_column, "eval_dataset" if option == "train_dataset" else option)
     else:
         if len(train) < 2:
-            raise ConfigError(f"dataset_name: {name} has {len(train)} row(s); at least 2 are needed to hold one out for evaluation")
+            raise ConfigError(f"{option}: {name} has {len(train)} row(s); at least 2 are needed to hold one out for evaluation")
         split = train.train_test_split(test_size=eval_fraction, seed=seed)
         train, test = split["train"], split["test"]
     out = {}
@@ -222,10 +224,10 @@ def _has_no_rows(path: Path) -> bool:
         return len(list(itertools.islice((line for line in f if line.strip()), needed))) < needed
 
 
-def _check_columns(ds: Dataset, name: str, split: str, prompt_column: str, answer_column: str) -> None:
+def _check_columns(ds: Dataset, name: str, split: str, prompt_column: str, answer_column: str, option: str) -> None:
     # The answer column may be absent (no accuracy then), unless it was named on purpose.
     for col, option in ((prompt_column, "prompt_column"), *(((answer_column, "answer_column"),) if answer_column != "answer" else ())):
         if col not in ds.column_names:
             raise ConfigError(f"{option}: {name} has no column '{col}'; its columns are {', '.join(ds.column_names)}")
     if len(ds) == 0:
-        raise ConfigError(f"dataset_name: the {split} split of {name} is empty")
+        raise ConfigError(f"{option}: the {split} split of {name} is empty")

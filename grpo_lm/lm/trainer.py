@@ -95,9 +95,9 @@ def load_data(cfg: Any, train_dataset: Dataset | None = None, eval_dataset: Data
         if cfg.dataset_name:
             raise ConfigError("train_dataset: also given dataset_name; give the data once")
         data = prepare_splits(train_dataset, eval_dataset, name="train_dataset", prompt_column=cfg.prompt_column,
-                              answer_column=cfg.answer_column, eval_fraction=cfg.eval_fraction, seed=cfg.seed)
-        key = f"datasets:{getattr(train_dataset, '_fingerprint', '')}:{getattr(eval_dataset, '_fingerprint', '')}"
-        return data, key
+                              answer_column=cfg.answer_column, eval_fraction=cfg.eval_fraction, seed=cfg.seed, option="train_dataset")
+        # datasets fingerprints a table by its content (and a split by its input and arguments): the built-in model's cache key.
+        return data, f"dataset-fingerprint:{data['train']._fingerprint}"
     if eval_dataset is not None:
         raise ConfigError("eval_dataset: given without train_dataset; pass train_dataset too")
     if cfg.dataset_name:
