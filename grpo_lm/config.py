@@ -83,6 +83,8 @@ class ModelConfig:
     """Where to run: `auto` takes a GPU when one is visible, else the CPU."""
     use_cpu: bool = False
     """TRL's name for device: cpu."""
+    model_init_kwargs: dict = field(default_factory=dict)
+    """TRL's from_pretrained keywords: dtype (or torch_dtype) and trust_remote_code are taken and set those options; other keys are refused."""
 
     seed: int = 0
     """Seed for data order, sampling and initialisation; the same seed gives the same run on CPU."""
@@ -93,6 +95,7 @@ class ModelConfig:
     """Upper bound on supervised warm-start steps for the built-in model."""
 
     def __post_init__(self) -> None:
+        self._take_model_init_kwargs()
         if self.use_cpu:
             if self.device == "cuda":
                 raise ConfigError("use_cpu: contradicts device: cuda; set one of them")
@@ -103,6 +106,22 @@ class ModelConfig:
             raise ConfigError(f"warmstart_max_steps: must be >= 1, got {self.warmstart_max_steps}")
         if not 0 < self.warmstart_target_accuracy <= 1:
             raise ConfigError(f"warmstart_target_accuracy: must be in (0, 1], got {self.warmstart_target_accuracy}")
+
+
+    def _take_model_init_kwargs(self) -> None:
+        """Move model_init_kwargs' dtype (a torch.dtype or its name) and trust_remote_code into their fields."""
+        kwargs = dict(self.model_init_kwargs)
+        for key in ("dtype", "torch_dtype"):
+            if key in kwargs:
+                name = str(kwargs.pop(key)).removeprefix("torch.")
+                if name not in typing.get_args(typing.get_type_hints(ModelConfig)["dtype"]):
+                    raise ConfigError(f"model_init_kwargs: {key} {name!r} is not taken here; give float32, bfloat16 or float16")
+                self.dtype = name  # type: ignore[assignment]
+        if "trust_remote_code" in kwargs:
+            self.trust_remote_code = bool(kwargs.pop("trust_remote_code"))
+        if kwargs:
+            raise ConfigError(f"model_init_kwargs: {', '.join(map(repr, kwargs))} not taken here (only dtype and trust_remote_code); remove it")
+        self.model_init_kwargs = {}  # taken: the values now live in their own fields
 
 
 @dataclass

@@ -1,8 +1,9 @@
 """The options of TRL 1.20's ``GRPOConfig`` (its ``TrainingArguments`` included) that grpo-lm does not implement, with TRL's defaults.
 
-A TRL script passes them by habit. Given at TRL's default value, which changes nothing in TRL, such
-an option is accepted and dropped; any other value stops with a one-line :class:`ConfigError` that
-names it, so no setting is ever silently ignored. The names and defaults were read off
+A TRL script passes them by habit. Given at TRL's default value, which changes nothing in TRL, or
+at a value in :data:`SAME_HERE`, which describes what grpo-lm does anyway, such an option is
+accepted and dropped. Any other value stops with a one-line :class:`ConfigError` that names it, so
+no setting is ever silently ignored. The names and defaults were read off
 ``dataclasses.fields(trl.GRPOConfig)`` of trl 1.20.0; the options grpo-lm implements (see
 :mod:`grpo_lm.config`) are left out.
 """
@@ -105,7 +106,6 @@ UNIMPLEMENTED: dict[str, Any] = {
     'do_predict': False,
     'resume_from_checkpoint': None,
     'local_rank': -1,
-    'model_init_kwargs': None,
     'router_aux_loss_coef': None,
     'disable_dropout': False,
     'cast_lm_head_to_fp32': False,
@@ -167,22 +167,34 @@ UNIMPLEMENTED: dict[str, Any] = {
 }
 """TRL option name -> its default in TRL."""
 
+SAME_HERE: dict[str, tuple[Any, ...]] = {
+    "gradient_checkpointing_kwargs": ({"use_reentrant": False},),  # gradient_checkpointing is always non-reentrant here
+    "optim": ("adamw_torch",),  # AdamW's maths; the fused kernel only changes float rounding
+}
+"""Values of unimplemented TRL options, other than TRL's default, that describe what grpo-lm does anyway."""
+
 UNIMPLEMENTED_VALUES: dict[str, tuple[str, ...]] = {"loss_type": ("bnpo", "cispo", "sapo", "luspo", "vespo")}
 """Values of options grpo-lm implements that name a TRL variant it does not."""
 
 
 def is_trl_default(name: str, value: Any) -> bool:
-    """Whether ``name`` is a TRL option grpo-lm does not implement, given at TRL's default (so leaving it out changes nothing).
+    """Whether ``name`` is a TRL option grpo-lm does not implement, given at TRL's default or at a value in
+    :data:`SAME_HERE` (so leaving it out changes nothing).
 
     >>> is_trl_default("use_vllm", False), is_trl_default("use_vllm", True), is_trl_default("no_such_option", None)
     (True, False, False)
+    >>> is_trl_default("gradient_checkpointing_kwargs", {"use_reentrant": False})
+    True
     """
     if name not in UNIMPLEMENTED:
         return False
-    default = UNIMPLEMENTED[name]
-    if isinstance(value, bool) or isinstance(default, bool):
-        return value is default
+    return any(_same(value, v) for v in (UNIMPLEMENTED[name], *SAME_HERE.get(name, ())))
+
+
+def _same(value: Any, expected: Any) -> bool:
+    if isinstance(value, bool) or isinstance(expected, bool):
+        return value is expected
     try:
-        return bool(value == default)
+        return bool(value == expected)
     except Exception:  # noqa: BLE001 - a value without a plain equality (a tensor, an object) is not TRL's default
         return False

@@ -232,3 +232,16 @@ def test_bf16_is_mixed_precision_with_float32_weights(tmp_path, tiny_model_dir, 
     assert all(p.dtype == torch.float32 for p in trainer.model.parameters())
     assert not torch.equal(mixed, full) and torch.allclose(mixed, full, atol=0.1)
     assert trainer.train()["steps"] == 3
+
+
+def test_trl_habits_that_change_nothing_here_are_taken():
+    """model_init_kwargs' dtype and trust_remote_code set our fields; TRL's usual gradient_checkpointing_kwargs is what we do anyway."""
+    import torch
+
+    cfg = GRPOConfig(model_init_kwargs={"torch_dtype": torch.bfloat16, "trust_remote_code": True},
+                     gradient_checkpointing=True, gradient_checkpointing_kwargs={"use_reentrant": False})
+    assert (cfg.dtype, cfg.trust_remote_code, cfg.model_init_kwargs) == ("bfloat16", True, {})
+    with pytest.raises(ConfigError, match="model_init_kwargs: 'attn_implementation' not taken here"):
+        GRPOConfig(model_init_kwargs={"attn_implementation": "sdpa"})
+    with pytest.raises(ConfigError, match="gradient_checkpointing_kwargs: a TRL GRPOConfig option"):
+        GRPOConfig(gradient_checkpointing_kwargs={"use_reentrant": True})
