@@ -245,3 +245,13 @@ def test_trl_habits_that_change_nothing_here_are_taken():
         GRPOConfig(model_init_kwargs={"attn_implementation": "sdpa"})
     with pytest.raises(ConfigError, match="gradient_checkpointing_kwargs: a TRL GRPOConfig option"):
         GRPOConfig(gradient_checkpointing_kwargs={"use_reentrant": True})
+
+
+def test_eval_and_generate_render_conversations_as_training_does(tmp_path, tiny_model_dir):
+    """grpo-lm eval and generate on the conversational task: the prompt the model sees is the chat template's text."""
+    cli = str(Path(sys.executable).with_name("grpo-lm"))
+    model = ["--model_name_or_path", str(tiny_model_dir), "--task", "addition_chat"]
+    shown = subprocess.run([cli, "generate", *model, "--num_prompts", "2"], capture_output=True, text=True, check=True).stdout.splitlines()
+    assert len(shown) == 2 and all(line.startswith("<|user|>What is ") and "?<|assistant|>" in line for line in shown)
+    scores = json.loads(subprocess.run([cli, "eval", *model, "--num_eval_prompts", "3"], capture_output=True, text=True, check=True).stdout)
+    assert scores["num_prompts"] == 3 and 0 <= scores["accuracy"] <= 1 and "reward_mean" in scores
