@@ -242,8 +242,8 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """Score completion tokens this many positions at a time, recomputing each chunk's logits in the backward pass, so no [batch, completion, vocab] float32 tensor is held; 0 = all at once."""
     share_prompt_forward: bool = True
     """Run each group's prompt once and reuse its keys and values for the G completions, in generation's prefill and in scoring (the same samples, log-probs and gradients, fewer prompt forwards). Scoring does not share under gradient_checkpointing or logprob_chunk_size, whose passes take no cache."""
-    fast_llama: bool = True
-    """Run a plain LlamaForCausalLM (the built-in model is one) through grpo_lm's own forward and decode loop, on the model's own parameters: the same maths, samples and gradients to float rounding, with fused matmuls, a complex-multiply rotary embedding and a preallocated KV cache. Other models, peft adapters, gradient_checkpointing, logprob_chunk_size and sharded engines use the model's own forward, and the log says which ran. Held-out evaluation always uses model.generate."""
+    fast_decoder: bool = True
+    """Run a Llama-family decoder (Llama and SmolLM, Mistral without a sliding window, Qwen2, Qwen3; the built-in model is a Llama) through grpo_lm's own forward and decode loop, on the model's own parameters: the same maths, samples and gradients to float rounding, with fused matmuls, a complex-multiply rotary embedding and a preallocated KV cache. Other models, peft adapters, gradient_checkpointing, logprob_chunk_size and sharded engines use the model's own forward, and the log says which ran. Held-out evaluation always uses model.generate."""
 
     use_peft: bool = False
     """Train a LoRA adapter (peft) on the frozen model instead of all its weights; with beta > 0 the reference is the same model with the adapter switched off, so no copy is stored."""

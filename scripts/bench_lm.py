@@ -617,7 +617,7 @@ DIFFERENCES = [
     "Optimizer: the same kernel on both sides, torch's fused AdamW (TRL: transformers' default optim, adamw_torch_fused; "
     "ours: torch.optim.AdamW(fused=True) off the sharded engines).",
     "Model code: TRL runs transformers' LlamaForCausalLM (model.generate, then model(...) for the log-probs); ours runs the same "
-    "parameters through fast_llama (our default for a plain Llama): its own forward and decode loop with fused q/k/v and gate/up "
+    "parameters through fast_decoder (our default for a plain Llama): its own forward and decode loop with fused q/k/v and gate/up "
     "matmuls, a complex-multiply rotary embedding, a preallocated KV cache, and padding and finished rows left out of the per-token "
     "operators. Seeded alike the two draw the same tokens, and one batch gives the same loss and gradients (slow tests check both "
     "against TRL's own calls); the difference is work, not maths.",
@@ -665,7 +665,7 @@ def why(results: dict[str, Any]) -> str:
                  f"With mu = {s['num_iterations']} and beta = {s['beta']}, the old/reference log-probs cost {recompute_ms:.1f} ms per step.")
     return (
         f"Both trainers run the same eager PyTorch model, one operator at a time: TRL through transformers' modules "
-        f"(model.generate, then a forward and a backward over prompt + completion), ours through fast_llama, which computes the same "
+        f"(model.generate, then a forward and a backward over prompt + completion), ours through fast_decoder, which computes the same "
         f"function with fewer operators, prompts shared per group and padding left out. Sampling is "
         f"{100 * ours['generate_share']:.0f}% of our training time and {100 * trl['generate_share']:.0f}% of TRL's. "
         f"Our rollout runs at {100 * roof['ours_rollout_fraction_of_raw_generate']:.0f}% of raw model.generate's speed on the same "
@@ -674,7 +674,7 @@ def why(results: dict[str, Any]) -> str:
         f"matmul: at d_model {roof['d_model']} every operator of a decode step is too small to keep the matmul units busy, so "
         f"per-operator overhead, not FLOPs, sets the pace. Forward + backward are {fwd_bwd:.0f}% of our step. A sequence is "
         f"{width:.1f} padded positions (prompt + completion) for {prof['mean_prompt_tokens'] + prof['mean_completion_tokens']:.1f} "
-        f"real tokens; TRL computes every position of every row, ours each group's prompt once and, under fast_llama, only the real "
+        f"real tokens; TRL computes every position of every row, ours each group's prompt once and, under fast_decoder, only the real "
         f"tokens. " + recompute
     )
 

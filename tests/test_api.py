@@ -222,7 +222,7 @@ def test_bf16_is_mixed_precision_with_float32_weights(tmp_path, tiny_model_dir, 
     from grpo_lm.lm.generation import token_logprobs
 
     rows = [{"prompt": f"{i}+1=", "answer": str(i + 1)} for i in range(40)]
-    trainer = GRPOTrainer(model=str(tiny_model_dir), reward_funcs=completion_length, args=trl_config(tmp_path / "run", bf16=True, fast_llama=fast),
+    trainer = GRPOTrainer(model=str(tiny_model_dir), reward_funcs=completion_length, args=trl_config(tmp_path / "run", bf16=True, fast_decoder=fast),
                           train_dataset=Dataset.from_list(rows), log=lambda *_: None)
     rollout, _ = trainer.sample_groups(rows[:2])
     with torch.no_grad():

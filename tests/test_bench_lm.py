@@ -80,7 +80,7 @@ def test_bench_lm_script_runs(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("loss_type", ["grpo", "dapo", "dr_grpo"])
-@pytest.mark.parametrize("fast", [False, True])  # True: the trainer's default path for a Llama, fast_llama
+@pytest.mark.parametrize("fast", [False, True])  # True: the trainer's default path for a Llama, fast_decoder
 def test_one_update_has_trls_loss_and_gradient(tmp_path, tiny_model_dir, loss_type, fast):
     """The benchmark compares like with like: on one batch of sampled completions (left-padded prompts of different
     lengths, completions ending at EOS or clipped), our loss and every parameter's gradient equal TRL's."""
@@ -209,7 +209,8 @@ def test_conversational_prompts_have_trls_prompt_ids(tmp_path, tiny_chat_model_d
 @pytest.mark.slow
 @pytest.mark.parametrize("loss_type", ["grpo", "dapo"])
 @pytest.mark.parametrize("stale", [False, True])  # True: old log-probs off the current ones, as in a later iteration on the batch
-def test_one_conversational_update_has_trls_loss_and_gradient(tmp_path, tiny_chat_model_dir, loss_type, stale):
+@pytest.mark.parametrize("fast", [False, True])  # True: the trainer's default path for a Qwen2, fast_decoder
+def test_one_conversational_update_has_trls_loss_and_gradient(tmp_path, tiny_chat_model_dir, loss_type, stale, fast):
     """On conversational prompts the benchmark still compares like with like: for a batch that our ``sample`` draws from the
     Qwen2 chat model (4 chat-templated prompts of different rendered lengths, so left-padded, in groups of 4; completions
     ended by the template's EOS ``<|im_end|>`` or clipped), our loss, with each group's prompt run once, and every
@@ -236,7 +237,7 @@ def test_one_conversational_update_has_trls_loss_and_gradient(tmp_path, tiny_cha
 
     ours.train()
     logp, _ = token_logprobs(ours, rollout.prompt_ids, rollout.prompt_mask, rollout.completion_ids, rollout.completion_mask,
-                             temperature=1.0, group_size=g, fast=False)
+                             temperature=1.0, group_size=g, fast=fast)
     old_logp = logp.detach()
     if stale:
         old_logp = old_logp + 0.3 * torch.randn(old_logp.shape, generator=torch.Generator().manual_seed(0))
@@ -269,8 +270,8 @@ def test_one_conversational_update_has_trls_loss_and_gradient(tmp_path, tiny_cha
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("group_size", [1, 4])
-def test_trls_generation_draws_our_conversational_samples_under_one_seed(tmp_path, tiny_chat_model_dir, group_size):
+@pytest.mark.parametrize("group_size, fast", [(1, False), (4, False), (4, True)])  # (4, True): our trainer's path
+def test_trls_generation_draws_our_conversational_samples_under_one_seed(tmp_path, tiny_chat_model_dir, group_size, fast):
     """On conversational prompts the benchmark's sampling settings give TRL's generation path and ours one distribution:
     seeded alike, our ``sample`` (chat template rendered by us, ``model.generate``, each group's prompt prefilled once when
     G = 4) and TRL's ``_tokenize_prompts`` + ``_generate_single_turn`` draw the same tokens from the Qwen2 chat model,
@@ -292,7 +293,7 @@ def test_trls_generation_draws_our_conversational_samples_under_one_seed(tmp_pat
     ended = 0
     for seed in range(3):
         torch.manual_seed(seed)
-        ours = sample(model, tokenizer, prompts, max_completion_length=12, group_size=group_size, fast=False)
+        ours = sample(model, tokenizer, prompts, max_completion_length=12, group_size=group_size, fast=fast)
         torch.manual_seed(seed)
         prompt_ids, _, fields = trainer._tokenize_prompts(prompts)
         theirs = trainer._generate_single_turn(prompt_ids, None, fields, 4)[0]  # TRL 1.20: (completion_ids, logprobs, sampling_mask)

@@ -96,7 +96,7 @@ def test_memory_options_leave_the_run_unchanged_and_peak_memory_is_logged(tiny_m
                          reward_funcs=["length_penalty"], reward_kwargs={"length_penalty": {"target": 2}}, num_generations=4,
                          prompts_per_step=4, max_completion_length=4, max_steps=3, num_eval_prompts=4, eval_steps=0, save_steps=0,
                          log_completions_steps=0, learning_rate=1e-3, warmup_steps=0, beta=0.04, num_iterations=2,
-                         fast_llama=False, **kw)  # the slim options take the model's own forward; so does plain here, for like with like
+                         fast_decoder=False, **kw)  # the slim options take the model's own forward; so does plain here, for like with like
         GRPOTrainer(args=cfg, log=lambda *_: None).train()
         rows[name] = [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
     for a, b in zip(rows["plain"], rows["slim"]):

@@ -23,7 +23,7 @@ from torch.utils.checkpoint import checkpoint
 from transformers import DynamicCache, PreTrainedModel, PreTrainedTokenizerBase
 
 from grpo_lm.errors import ConfigError
-from grpo_lm.lm import fast_llama
+from grpo_lm.lm import fast_decoder
 from grpo_lm.lm.chat import Prompt, render_prompts
 
 
@@ -121,8 +121,8 @@ def sample(
     (:func:`grpo_lm.lm.chat.render_prompts`, with ``chat_template_kwargs``); text is used as it is.
     With ``group_size`` G > 1 and the prompts in runs of G equal ones, each distinct prompt is
     prefilled once (see :func:`shared_prompt_cache`); the samples are drawn as without it. With
-    ``fast`` (the caller checks ``fast_llama.unsupported_reason``) the tokens come from
-    :func:`fast_llama.decode` instead of ``model.generate``: the same draws, fewer operators.
+    ``fast`` (the caller checks ``fast_decoder.unsupported_reason``) the tokens come from
+    :func:`fast_decoder.decode` instead of ``model.generate``: the same draws, fewer operators.
     """
     device = next(model.parameters()).device
     tokenizer.padding_side = "left"
@@ -137,8 +137,8 @@ def sample(
         enc = tokenizer(prompts, return_tensors="pt", padding=True, add_special_tokens=False).to(device)
     # top_k=0 switches top-k off; None would fall back to generation_config's default of 50.
     sampling = {} if greedy else {"temperature": temperature, "top_p": top_p, "top_k": top_k}
-    if fast:  # no dropout in fast_llama, so no switch to eval mode (transformers' train() and eval() cost 2 ms each here)
-        out = fast_llama.decode(model, enc["input_ids"], enc["attention_mask"], position_ids_from_mask(enc["attention_mask"]),
+    if fast:  # no dropout in fast_decoder, so no switch to eval mode (transformers' train() and eval() cost 2 ms each here)
+        out = fast_decoder.decode(model, enc["input_ids"], enc["attention_mask"], position_ids_from_mask(enc["attention_mask"]),
                                 max_new_tokens=max_completion_length, eos_token_id=tokenizer.eos_token_id,
                                 pad_token_id=tokenizer.pad_token_id, greedy=greedy,
                                 temperature=temperature, top_p=top_p, top_k=top_k, group_size=group_size if grouped else 1)
@@ -198,7 +198,7 @@ def token_logprobs(
     ``group_size`` G > 1, rows that come in runs of G equal prompts share one prompt forward:
     see :func:`shared_prompt_logits`. Not under gradient checkpointing, which switches the KV
     cache off in training, so the completion pass would lose its prompt. With ``fast`` the logits
-    come from :func:`fast_llama.shared_prompt_logits` (prompts shared the same way).
+    come from :func:`fast_decoder.shared_prompt_logits` (prompts shared the same way).
     """
     input_ids = torch.cat([prompt_ids, completion_ids], dim=1)  # [B, P+T]
     attention_mask = torch.cat([prompt_mask, completion_mask], dim=1)
@@ -206,10 +206,10 @@ def token_logprobs(
     if chunk_size > 0:
         return chunked_token_logprobs(model, input_ids, attention_mask, completion_ids, temperature=temperature,
                                       with_entropy=with_entropy, chunk_size=chunk_size)
-    # fast_llama takes no checkpointing; the check walks every module, so it is left out there.
+    # fast_decoder takes no checkpointing; the check walks every module, so it is left out there.
     shareable = group_size > 1 and (fast or not _checkpointing(model)) and prompts_in_groups(prompt_ids, prompt_mask, group_size)
     if fast:
-        logits = fast_llama.shared_prompt_logits(model, prompt_ids, prompt_mask, completion_ids, completion_mask,
+        logits = fast_decoder.shared_prompt_logits(model, prompt_ids, prompt_mask, completion_ids, completion_mask,
                                                  group_size if shareable else 1, position_ids_from_mask(attention_mask))
     elif shareable:
         logits = shared_prompt_logits(model, prompt_ids, prompt_mask, completion_ids, completion_mask, group_size)

@@ -65,7 +65,7 @@ from grpo_lm.checkpoints import (
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError, NonFiniteLossError, RewardFunctionError, TrainingInterrupted
 from grpo_lm.lm import distributed as dist
-from grpo_lm.lm import fast_llama
+from grpo_lm.lm import fast_decoder
 from grpo_lm.lm.chat import check_chat_template, is_conversational, render_prompts, reward_completions
 from grpo_lm.lm.evaluation import evaluate
 from grpo_lm.lm.generation import Rollout, sample, select_rollouts, token_logprobs
@@ -325,12 +325,12 @@ class GRPOTrainer:
             yield
 
     def _fast_forward(self, model: Any) -> bool:
-        """Whether sampling and scoring run through fast_llama (``fast_llama`` and a model it covers); logs the choice."""
+        """Whether sampling and scoring run through fast_decoder (``fast_decoder`` and a model it covers); logs the choice."""
         cfg = self.cfg
-        reason = ("fast_llama is off" if not cfg.fast_llama else "gradient_checkpointing" if cfg.gradient_checkpointing
+        reason = ("fast_decoder is off" if not cfg.fast_decoder else "gradient_checkpointing" if cfg.gradient_checkpointing
                   else "logprob_chunk_size" if cfg.logprob_chunk_size else "a sharded engine" if self.sharded
-                  else fast_llama.unsupported_reason(model))
-        self.log("forward: grpo_lm fast_llama" if reason is None else f"forward: the model's own ({reason})")
+                  else fast_decoder.unsupported_reason(model))
+        self.log("forward: grpo_lm fast_decoder" if reason is None else f"forward: the model's own ({reason})")
         return reason is None
 
     def _check_output_dir(self) -> Path:

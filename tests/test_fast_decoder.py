@@ -1,4 +1,5 @@
-"""fast_llama computes what transformers' LlamaForCausalLM computes (log-probs, gradients, samples) and refuses what it does not cover."""
+"""fast_decoder computes what transformers' Llama, Mistral, Qwen2 and Qwen3 compute (log-probs, gradients, samples) and refuses what it
+does not cover."""
 
 import json
 
@@ -6,10 +7,24 @@ import pytest
 import torch
 from peft import LoraConfig, get_peft_model
 from support import assert_same_scores, scores_and_grads
-from transformers import AutoModelForCausalLM, AutoTokenizer, GPT2Config, GPT2LMHeadModel, LlamaConfig, LlamaForCausalLM
+from transformers import (
+    AutoModelForCausalLM,
+    AutoTokenizer,
+    GPT2Config,
+    GPT2LMHeadModel,
+    LlamaConfig,
+    LlamaForCausalLM,
+    MistralConfig,
+    MistralForCausalLM,
+    PreTrainedModel,
+    Qwen2Config,
+    Qwen2ForCausalLM,
+    Qwen3Config,
+    Qwen3ForCausalLM,
+)
 
 from grpo_lm.config import GRPOConfig
-from grpo_lm.lm import fast_llama
+from grpo_lm.lm import fast_decoder
 from grpo_lm.lm.generation import sample, token_logprobs
 from grpo_lm.lm.tiny_model import build_tokenizer
 from grpo_lm.lm.trainer import GRPOTrainer
@@ -30,11 +45,40 @@ def gqa_llama(**overrides) -> LlamaForCausalLM:
     return LlamaForCausalLM(LlamaConfig(**config)).eval()
 
 
-@pytest.fixture(params=["builtin", "gqa"])
+def decoder(config_class: type, model_class: type, **overrides) -> PreTrainedModel:
+    """A tiny decoder of another family on the built-in tokenizer, grouped-query, with every bias and norm weight drawn at random:
+    transformers initialises biases to 0 and norms to 1, which would hide a bias or norm weight put in the wrong row."""
+    tok = build_tokenizer()
+    config = dict(vocab_size=len(tok), hidden_size=64, intermediate_size=96, num_hidden_layers=2, num_attention_heads=4,
+                  num_key_value_heads=2, max_position_embeddings=64, pad_token_id=tok.pad_token_id, eos_token_id=tok.eos_token_id,
+                  bos_token_id=None)
+    config.update(overrides)
+    torch.manual_seed(2)
+    model = model_class(config_class(**config))
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith("bias"):
+                p.normal_(std=0.3)
+            elif "norm" in name:
+                p.normal_(mean=1.0, std=0.3)
+    return model.eval()
+
+
+ARCHITECTURES = {
+    "builtin": None,
+    "gqa": gqa_llama,
+    "llama_biases": lambda: decoder(LlamaConfig, LlamaForCausalLM, attention_bias=True, mlp_bias=True),
+    "mistral": lambda: decoder(MistralConfig, MistralForCausalLM, sliding_window=None, tie_word_embeddings=False),
+    "qwen2": lambda: decoder(Qwen2Config, Qwen2ForCausalLM, tie_word_embeddings=True),  # biases on q, k and v
+    "qwen3": lambda: decoder(Qwen3Config, Qwen3ForCausalLM, head_dim=32, tie_word_embeddings=True),  # q/k norms; 4 x 32 != 64
+}
+
+
+@pytest.fixture(params=list(ARCHITECTURES))
 def model_and_tokenizer(request, tiny_model_dir):
     tok = AutoTokenizer.from_pretrained(tiny_model_dir)
-    model = AutoModelForCausalLM.from_pretrained(tiny_model_dir) if request.param == "builtin" else gqa_llama()
-    assert fast_llama.unsupported_reason(model) is None
+    model = AutoModelForCausalLM.from_pretrained(tiny_model_dir) if request.param == "builtin" else ARCHITECTURES[request.param]()
+    assert fast_decoder.unsupported_reason(model) is None
     return model.eval(), tok
 
 
@@ -77,26 +121,27 @@ def test_bfloat16_runs_and_agrees_to_bfloat16_rounding(tiny_model_dir):
 
 
 @pytest.mark.parametrize("make, reason", [
-    (lambda: gqa_llama(attention_bias=True), "biases"),
+    (lambda: decoder(MistralConfig, MistralForCausalLM, sliding_window=16), "sliding attention window"),
+    (lambda: decoder(Qwen2Config, Qwen2ForCausalLM, use_sliding_window=True, sliding_window=16, max_window_layers=1), "sliding attention window"),
     (lambda: gqa_llama(attention_dropout=0.1), "attention_dropout"),
     (lambda: gqa_llama(rope_parameters={"rope_type": "dynamic", "rope_theta": 10000.0, "factor": 2.0}), "rope type 'dynamic'"),
-    (lambda: get_peft_model(gqa_llama(), LoraConfig(r=2, target_modules=["q_proj"])), "not a plain LlamaForCausalLM"),
+    (lambda: get_peft_model(gqa_llama(), LoraConfig(r=2, target_modules=["q_proj"])), "PeftModel is not one of"),
     (lambda: GPT2LMHeadModel(GPT2Config(n_layer=1, n_embd=32, n_head=2, vocab_size=98)), "GPT2LMHeadModel"),
 ])
 def test_what_it_does_not_cover_is_named(make, reason):
-    assert reason in fast_llama.unsupported_reason(make())
+    assert reason in fast_decoder.unsupported_reason(make())
 
 
 def test_a_generation_config_that_only_generate_applies_is_refused():
     model = gqa_llama()
     model.generation_config.repetition_penalty = 1.3
-    assert "generation_config.repetition_penalty" in fast_llama.unsupported_reason(model)
+    assert "generation_config.repetition_penalty" in fast_decoder.unsupported_reason(model)
 
 
 def test_a_lora_adapter_is_refused_at_layer_level_too():
     model = gqa_llama()
     peft = get_peft_model(model, LoraConfig(r=2, target_modules=["q_proj"]))
-    assert "not a plain nn.Linear" in fast_llama.unsupported_reason(peft.get_base_model())
+    assert "not a plain nn.Linear" in fast_decoder.unsupported_reason(peft.get_base_model())
 
 
 def kept_in(lines: list[str]):
@@ -104,22 +149,42 @@ def kept_in(lines: list[str]):
     return lambda *args, **_: lines.append(" ".join(map(str, args)))
 
 
-def test_the_trainer_takes_the_fast_path_and_learns_the_same(tiny_model_dir, sevens_jsonl, tmp_path):
-    """Seeded alike, the fast and the transformers paths sample the same tokens and take the same updates (to float rounding)."""
+@pytest.fixture(scope="module")
+def qwen3_dir(tmp_path_factory):
+    """The tiny Qwen3 of ARCHITECTURES with the built-in tokenizer, saved like a hub checkpoint."""
+    path = tmp_path_factory.mktemp("qwen3")
+    ARCHITECTURES["qwen3"]().save_pretrained(path)
+    build_tokenizer().save_pretrained(path)
+    return path
+
+
+def token_sum_mod_7(completion_ids, **kwargs):
+    """A reward that differs within almost every group, even for an untrained model, so every step updates."""
+    return [float(sum(ids) % 7) for ids in completion_ids]
+
+
+@pytest.mark.parametrize("which", ["builtin", "qwen2_chat", "qwen3"])
+def test_the_trainer_takes_the_fast_path_and_learns_the_same(which, request, sevens_jsonl, tmp_path):
+    """Seeded alike, the fast and the transformers paths sample the same tokens and take the same updates (to float rounding),
+    on the built-in Llama, a Qwen2 chat model and a Qwen3; the log names the fast path."""
+    model_dir = request.getfixturevalue({"builtin": "tiny_model_dir", "qwen2_chat": "tiny_chat_model_dir", "qwen3": "qwen3_dir"}[which])
     runs = []
     for fast in (True, False):
         lines: list[str] = []
-        cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / str(fast)),
-                         reward_funcs=["char_credit"], num_generations=4, prompts_per_step=4, max_completion_length=4, max_steps=3,
-                         num_eval_prompts=4, eval_steps=0, save_steps=0, learning_rate=3e-3, warmup_steps=0, seed=0, fast_llama=fast)
-        GRPOTrainer(args=cfg, log=kept_in(lines)).train()
+        cfg = GRPOConfig(model_name_or_path=str(model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / str(fast)),
+                         num_generations=4, prompts_per_step=4, max_completion_length=4, max_steps=3,
+                         num_eval_prompts=4, eval_steps=0, save_steps=0, learning_rate=3e-3, warmup_steps=0, seed=0, fast_decoder=fast)
+        GRPOTrainer(reward_funcs=token_sum_mod_7, args=cfg, log=kept_in(lines)).train()
         runs.append([json.loads(row) for row in (tmp_path / str(fast) / "metrics.jsonl").read_text().splitlines()])
-        assert ("forward: grpo_lm fast_llama" if fast else "forward: the model's own (fast_llama is off)") in lines
+        assert ("forward: grpo_lm fast_decoder" if fast else "forward: the model's own (fast_decoder is off)") in lines
     fast_rows, plain_rows = runs
     assert [r["reward"] for r in fast_rows] == [r["reward"] for r in plain_rows]
     assert [r["completions/mean_length"] for r in fast_rows] == [r["completions/mean_length"] for r in plain_rows]
     assert [r["loss"] for r in fast_rows] == pytest.approx([r["loss"] for r in plain_rows], abs=1e-5)
-    assert [r["grad_norm"] for r in fast_rows] == pytest.approx([r["grad_norm"] for r in plain_rows], rel=1e-4)
+    # The first update is the same to 1e-4. After it, rounding differences compound: AdamW turns a gradient element that is
+    # rounding noise on one path into a step of ~learning_rate, so by the third step the norms differ by up to 0.7 % (Qwen3).
+    assert fast_rows[0]["grad_norm"] == pytest.approx(plain_rows[0]["grad_norm"], rel=1e-4)
+    assert [r["grad_norm"] for r in fast_rows] == pytest.approx([r["grad_norm"] for r in plain_rows], rel=2e-2)
     assert all(r["grad_norm"] > 0 for r in fast_rows)  # the rewards differ within groups: real updates
 
 

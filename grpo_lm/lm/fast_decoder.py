@@ -1,10 +1,14 @@
-"""A lean forward pass and decode loop for Llama models, run on the model's own parameters.
+"""A lean forward pass and decode loop for the Llama family of decoders, run on the model's own parameters.
 
-For a small model on a CPU, ``transformers``' ``LlamaForCausalLM`` spends most of its time between the
+It covers ``LlamaForCausalLM`` (SmolLM is one), ``MistralForCausalLM`` without a sliding window,
+``Qwen2ForCausalLM`` (biases on q, k and v) and ``Qwen3ForCausalLM`` (an RMSNorm over each head's
+q and k, and an explicit ``head_dim``). These share one block: RMSNorm, rotary position
+embeddings, grouped-query attention, a SwiGLU MLP, and a tied or untied head.
+
+For a small model on a CPU, ``transformers``' modules spend most of their time between the
 matmuls: a decode step of the built-in tiny model (width 128, 4 layers) is 2 MFLOP per token, spread
-over dozens of operators per layer. This module computes the same function as ``modeling_llama``
-(RMSNorm, rotary position embeddings, grouped-query attention, a SwiGLU MLP, a tied or untied head)
-with fewer operators:
+over dozens of operators per layer. This module computes the same function as ``modeling_llama``,
+``modeling_mistral``, ``modeling_qwen2`` and ``modeling_qwen3`` with fewer operators:
 
 * **q, k and v take one matmul**, from weights concatenated on each call. In training the
   concatenation is inside autograd, so the gradients land on the model's own ``q_proj``,
@@ -13,8 +17,11 @@ with fewer operators:
   transformers' half-split layout (dims i and i + d/2 rotate together) into adjacent pairs. One
   permutation is applied to both q and k, so every q.k dot product, and hence the attention, is
   unchanged. v and the output projection are left alone.
-* **The 1/sqrt(d) scale sits in the q weights**, and attention is written out: two matmuls and a
-  float32 softmax. At a few dozen keys, torch's fused CPU kernel took 300-580 us a call.
+* **The 1/sqrt(d) scale sits in the q weights** (and bias), or, where q is normalised per head
+  (Qwen3), in the q norm's weight, which comes after the projection. Attention is written out: two
+  matmuls and a float32 softmax. At a few dozen keys, torch's fused CPU kernel took 300-580 us a call.
+  Biases (Qwen2's q/k/v, or ``attention_bias`` / ``mlp_bias`` elsewhere) are concatenated and paired
+  like their weights.
 * **Several segments share one pass** (:class:`Segment`): a group's prompt, run once, and its G
   completions, which attend to the prompt's keys and values repeated G times. The per-token
   operators run once on all their tokens.
@@ -23,13 +30,13 @@ with fewer operators:
 * **Decoding writes into a preallocated KV cache** (:class:`StaticKV`) instead of concatenating,
   builds its mask once, and samples the way ``generate`` does (:func:`decode`).
 
-Departures from ``modeling_llama``: none in the maths, which matches to float rounding (tests
-compare log-probs, gradients and sampled tokens). There is no dropout, so a model with
-``attention_dropout`` > 0 is refused. :func:`unsupported_reason` lists what is covered: a plain
-``LlamaForCausalLM`` with ``nn.Linear`` projections, no biases, silu, and a rotary table that does
-not depend on the sequence length. Everything else runs through the model's own forward: peft
-adapters, other architectures, and (the trainer decides) gradient checkpointing, chunked scoring
-and the sharded engines.
+Departures from transformers: none in the maths, which matches to float rounding (tests compare
+log-probs, gradients and sampled tokens for each architecture). There is no dropout, so a model
+with ``attention_dropout`` > 0 is refused, and no sliding window, so a model that uses one is
+refused. :func:`unsupported_reason` lists what is covered: one of the four classes, with
+``nn.Linear`` projections, silu, and a rotary table that does not depend on the sequence length.
+Everything else runs through the model's own forward: peft adapters, other architectures, and (the
+trainer decides) gradient checkpointing, chunked scoring and the sharded engines.
 """
 
 from __future__ import annotations
@@ -39,9 +46,11 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from torch import nn
-from transformers import LlamaForCausalLM, PreTrainedModel
+from transformers import LlamaForCausalLM, MistralForCausalLM, PreTrainedModel, Qwen2ForCausalLM, Qwen3ForCausalLM
 from transformers.generation.logits_process import LogitsProcessorList, TemperatureLogitsWarper, TopKLogitsWarper, TopPLogitsWarper
 
+COVERED = (LlamaForCausalLM, MistralForCausalLM, Qwen2ForCausalLM, Qwen3ForCausalLM)
+"""The decoder classes this module runs: one block, with or without biases and per-head q/k norms."""
 STATIC_ROPE = ("default", "linear", "llama3", "yarn")  # inv_freq fixed at init; "dynamic" and "longrope" change it with length
 PLAIN_GENERATION = {  # generation_config fields whose non-default values would make generate() differ from decode()
     "repetition_penalty": (None, 1.0), "no_repeat_ngram_size": (None, 0), "encoder_repetition_penalty": (None, 1.0),
@@ -54,11 +63,12 @@ PLAIN_GENERATION = {  # generation_config fields whose non-default values would 
 
 def unsupported_reason(model: PreTrainedModel) -> str | None:
     """Why this module cannot run ``model`` (None when it can)."""
-    if type(model) is not LlamaForCausalLM:
-        return f"{type(model).__name__} is not a plain LlamaForCausalLM"
+    if type(model) not in COVERED:
+        return f"{type(model).__name__} is not one of {', '.join(c.__name__ for c in COVERED)}"
     cfg = model.config
-    if getattr(cfg, "attention_bias", False) or getattr(cfg, "mlp_bias", False):
-        return "the projections have biases"
+    windows = [getattr(layer.self_attn, "sliding_window", None) for layer in model.model.layers]
+    if any(w is not None for w in windows) or (type(model) is MistralForCausalLM and cfg.sliding_window is not None):
+        return "a sliding attention window (the fast forward attends to every earlier token)"
     if getattr(cfg, "attention_dropout", 0.0):
         return f"attention_dropout {cfg.attention_dropout} (the fast forward has no dropout)"
     if cfg.hidden_act != "silu" or getattr(cfg, "pretraining_tp", 1) != 1:
@@ -66,8 +76,10 @@ def unsupported_reason(model: PreTrainedModel) -> str | None:
     rope_type = getattr(model.model.rotary_emb, "rope_type", "default")
     if rope_type not in STATIC_ROPE:
         return f"rope type '{rope_type}' changes its frequencies with the sequence length"
-    linears = [m for layer in model.model.layers for m in (*layer.self_attn.children(), *layer.mlp.children()) if m is not layer.mlp.act_fn]
-    if any(type(m) is not nn.Linear for m in linears) or type(model.lm_head) is not nn.Linear:
+    attn_parts = ("q_proj", "k_proj", "v_proj", "o_proj")
+    linears = [getattr(layer.self_attn, n) for layer in model.model.layers for n in attn_parts]
+    linears += [getattr(layer.mlp, n) for layer in model.model.layers for n in ("gate_proj", "up_proj", "down_proj")]
+    if any(type(m) is not nn.Linear for m in linears) or type(model.lm_head) is not nn.Linear or model.lm_head.bias is not None:
         return "a projection is not a plain nn.Linear (an adapter or a quantised layer)"
     gen = model.generation_config
     for name, defaults in PLAIN_GENERATION.items():
@@ -77,13 +89,40 @@ def unsupported_reason(model: PreTrainedModel) -> str | None:
 
 
 @dataclass
+class Layer:
+    """One decoder block's parameters, fused: q, k and v rows paired for the complex rotary, q scaled by 1/sqrt(hd)."""
+
+    norm1: torch.Tensor
+    """[D] input RMSNorm weight."""
+    qkv: torch.Tensor
+    """[(H + 2 KV) hd, D]: q (scaled unless q_norm carries the scale), k, v."""
+    qkv_bias: torch.Tensor | None
+    """[(H + 2 KV) hd], arranged as qkv, or None."""
+    q_norm: torch.Tensor | None
+    """[hd] per-head RMSNorm weight of q (Qwen3), paired and scaled, or None."""
+    k_norm: torch.Tensor | None
+    """[hd] per-head RMSNorm weight of k (Qwen3), paired, or None."""
+    o: torch.Tensor
+    """[D, H hd] output projection."""
+    o_bias: torch.Tensor | None
+    norm2: torch.Tensor
+    """[D] post-attention RMSNorm weight."""
+    gate_up: torch.Tensor
+    """[2 I, D]: gate, then up."""
+    gate_up_bias: torch.Tensor | None
+    down: torch.Tensor
+    """[D, I]."""
+    down_bias: torch.Tensor | None
+
+
+@dataclass
 class Weights:
     """The model's parameters arranged for :func:`forward`; build with :func:`weights` once per call (training) or per rollout."""
 
     embed: torch.Tensor
     """[V, D] token embeddings."""
-    layers: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]
-    """Per layer: input norm [D], qkv [(H + 2 KV) hd, D] (q scaled; q, k rows paired), o [D, H hd], post norm [D], gate+up [2 I, D], down [D, I]."""
+    layers: list[Layer]
+    """The decoder blocks."""
     norm: torch.Tensor
     """[D] final norm weight."""
     head: torch.Tensor
@@ -102,7 +141,7 @@ class Weights:
     """The RMSNorm epsilon."""
 
 
-def weights(model: LlamaForCausalLM) -> Weights:
+def weights(model: PreTrainedModel) -> Weights:
     """Gather and fuse the model's parameters (differentiable: gradients reach the model's own tensors)."""
     cfg = model.config
     heads, kv_heads = cfg.num_attention_heads, cfg.num_key_value_heads
@@ -111,15 +150,35 @@ def weights(model: LlamaForCausalLM) -> Weights:
     # Row order within a head: (0, half), (1, half + 1), ... so that dims 2i, 2i + 1 rotate together.
     paired = torch.stack([torch.arange(half), torch.arange(half) + half], dim=1).flatten().to(model.lm_head.weight.device)
 
-    def pair_rows(w: torch.Tensor, n: int) -> torch.Tensor:
-        return w.view(n, head_dim, -1)[:, paired].reshape(n * head_dim, -1)
+    def pair_rows(w: torch.Tensor, n: int) -> torch.Tensor:  # [n hd, ...] or [n hd]
+        return w.view(n, head_dim, -1)[:, paired].reshape(n * head_dim, *w.shape[1:])
+
+    def fused(q: nn.Linear, k: nn.Linear, v: nn.Linear, scale: float, part: str) -> torch.Tensor | None:
+        ts = [getattr(q, part), getattr(k, part), getattr(v, part)]
+        if all(t is None for t in ts):
+            return None
+        qt, kt, vt = (t if t is not None else m.weight.new_zeros(m.out_features) for t, m in zip(ts, (q, k, v)))
+        return torch.cat([pair_rows(qt, heads) * scale, pair_rows(kt, kv_heads), vt])
+
+    def cat_bias(*ms: nn.Linear) -> torch.Tensor | None:
+        return None if all(m.bias is None for m in ms) else torch.cat([m.bias if m.bias is not None else m.weight.new_zeros(m.out_features)
+                                                                        for m in ms])
 
     layers = []
     for layer in model.model.layers:
         attn, mlp = layer.self_attn, layer.mlp
-        qkv = torch.cat([pair_rows(attn.q_proj.weight, heads) * attn.scaling, pair_rows(attn.k_proj.weight, kv_heads), attn.v_proj.weight])
-        layers.append((layer.input_layernorm.weight, qkv, attn.o_proj.weight, layer.post_attention_layernorm.weight,
-                       torch.cat([mlp.gate_proj.weight, mlp.up_proj.weight]), mlp.down_proj.weight))
+        q_norm, k_norm = getattr(attn, "q_norm", None), getattr(attn, "k_norm", None)
+        # A per-head norm after the projection would undo a scale folded into it, so the scale moves into the norm's weight.
+        scale = 1.0 if q_norm is not None else attn.scaling
+        layers.append(Layer(
+            norm1=layer.input_layernorm.weight,
+            qkv=fused(attn.q_proj, attn.k_proj, attn.v_proj, scale, "weight"),  # type: ignore[arg-type]
+            qkv_bias=fused(attn.q_proj, attn.k_proj, attn.v_proj, scale, "bias"),
+            q_norm=None if q_norm is None else q_norm.weight[paired] * attn.scaling,
+            k_norm=None if k_norm is None else k_norm.weight[paired],
+            o=attn.o_proj.weight, o_bias=attn.o_proj.bias, norm2=layer.post_attention_layernorm.weight,
+            gate_up=torch.cat([mlp.gate_proj.weight, mlp.up_proj.weight]), gate_up_bias=cat_bias(mlp.gate_proj, mlp.up_proj),
+            down=mlp.down_proj.weight, down_bias=mlp.down_proj.bias))
     rotary = model.model.rotary_emb
     return Weights(model.model.embed_tokens.weight, layers, model.model.norm.weight, model.lm_head.weight,
                    rotary.inv_freq.float(), float(rotary.attention_scaling), heads, kv_heads, head_dim, cfg.rms_norm_eps)
@@ -204,9 +263,12 @@ def forward(w: Weights, segments: list[Segment]) -> tuple[list[torch.Tensor], li
         biases.append(seg.bias if g == 1 else seg.bias.unsqueeze(2).expand(b, 1, g, s, seg.bias.shape[-1]).reshape(b, 1, g * s, -1))
     x = F.embedding(_flat([_pick(seg.ids.reshape(-1), pick) for seg, pick in zip(segments, picks)]), w.embed)  # [n, D]
     new_kv: list[list[tuple[torch.Tensor, torch.Tensor]]] = [[] for _ in segments]
-    for i, (norm1, qkv_w, o_w, norm2, gate_up_w, down_w) in enumerate(w.layers):
-        qkv = F.linear(F.rms_norm(x, (x.shape[-1],), norm1, w.eps), qkv_w).view(-1, h + 2 * kvh, hd)  # [n, H + 2 KV, hd]
-        qk = torch.view_as_real(torch.view_as_complex(qkv[:, :h + kvh].float().unflatten(-1, (hd // 2, 2))) * rot).flatten(-2).to(x.dtype)
+    for i, layer in enumerate(w.layers):
+        qkv = F.linear(F.rms_norm(x, (x.shape[-1],), layer.norm1, w.eps), layer.qkv, layer.qkv_bias).view(-1, h + 2 * kvh, hd)  # [n, H+2KV, hd]
+        qk = qkv[:, :h + kvh]
+        if layer.q_norm is not None:  # Qwen3: RMSNorm over each head's q and k, before the rotary
+            qk = torch.cat([F.rms_norm(qk[:, :h], (hd,), layer.q_norm, w.eps), F.rms_norm(qk[:, h:], (hd,), layer.k_norm, w.eps)], dim=1)
+        qk = torch.view_as_real(torch.view_as_complex(qk.float().unflatten(-1, (hd // 2, 2))) * rot).flatten(-2).to(x.dtype)
         outs = []
         for j, (seg, pick, bias, qk_rows, v_rows) in enumerate(zip(segments, picks, biases, qk.split(sizes), qkv[:, h + kvh:].split(sizes))):
             b, s = seg.ids.shape
@@ -223,9 +285,9 @@ def forward(w: Weights, segments: list[Segment]) -> tuple[list[torch.Tensor], li
             scores = torch.matmul(q.reshape(b, kvh, g * s, hd), k.transpose(-1, -2)) + bias  # [b, KV, g*s, K]
             out = torch.matmul(torch.softmax(scores, dim=-1, dtype=torch.float32).to(v.dtype), v)  # [b, KV, g*s, hd]
             outs.append(_pick(out.view(b, h, s, hd).transpose(1, 2).reshape(b * s, h * hd), pick))
-        x = x + F.linear(_flat(outs), o_w)
-        gate, up = F.linear(F.rms_norm(x, (x.shape[-1],), norm2, w.eps), gate_up_w).chunk(2, dim=-1)
-        x = x + F.linear(F.silu(gate) * up, down_w)
+        x = x + F.linear(_flat(outs), layer.o, layer.o_bias)
+        gate, up = F.linear(F.rms_norm(x, (x.shape[-1],), layer.norm2, w.eps), layer.gate_up, layer.gate_up_bias).chunk(2, dim=-1)
+        x = x + F.linear(F.silu(gate) * up, layer.down, layer.down_bias)
     kept = []
     for seg, pick, rows in zip(segments, picks, x.split(sizes)):
         rows = _unpick(rows, pick, seg.ids.numel()).view(*seg.ids.shape, -1)  # [b, s, D]
@@ -255,7 +317,7 @@ def _flat(parts: list[torch.Tensor]) -> torch.Tensor:
 
 
 def shared_prompt_logits(
-    model: LlamaForCausalLM,
+    model: PreTrainedModel,
     prompt_ids: torch.Tensor,
     prompt_mask: torch.Tensor,
     completion_ids: torch.Tensor,
@@ -288,7 +350,7 @@ def shared_prompt_logits(
 
 @torch.no_grad()
 def decode(
-    model: LlamaForCausalLM,
+    model: PreTrainedModel,
     prompt_ids: torch.Tensor,
     prompt_mask: torch.Tensor,
     positions: torch.Tensor,
