@@ -238,12 +238,12 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """Recompute each decoder layer's activations in the backward pass instead of storing them (non-reentrant, works with use_peft): less activation memory for one extra forward pass per backward."""
     activation_checkpointing: bool | None = None
     """TRL 1.20's (transformers 5's) name for gradient_checkpointing; when set, it decides."""
-    logprob_chunk_size: int = 0
-    """Score completion tokens this many positions at a time, recomputing each chunk's logits in the backward pass, so no [batch, completion, vocab] float32 tensor is held; 0 = all at once."""
+    logprob_chunk_size: int | None = None
+    """Score completion tokens this many positions at a time, the output head and log-softmax recomputed per chunk in the backward pass, so no [batch, completion, vocab] float32 tensor is held; 0 = all at once; null (default) = chunk by itself once those logits would pass 64 MiB (large vocabularies), in chunks that fit it."""
     share_prompt_forward: bool = True
-    """Run each group's prompt once and reuse its keys and values for the G completions, in generation's prefill and in scoring (the same samples, log-probs and gradients, fewer prompt forwards). Scoring does not share under gradient_checkpointing or logprob_chunk_size, whose passes take no cache."""
+    """Run each group's prompt once and reuse its keys and values for the G completions, in generation's prefill and in scoring (the same samples, log-probs and gradients, fewer prompt forwards). On the model's own forward, scoring does not share under gradient_checkpointing or chunked scoring, whose passes take no cache."""
     fast_decoder: bool = True
-    """Run a Llama-family decoder (Llama and SmolLM, Mistral without a sliding window, Qwen2, Qwen3; the built-in model is a Llama) through grpo_lm's own forward and decode loop, on the model's own parameters: the same maths, samples and gradients to float rounding, with fused matmuls, a complex-multiply rotary embedding and a preallocated KV cache. Other models, peft adapters, gradient_checkpointing, logprob_chunk_size and sharded engines use the model's own forward, and the log says which ran. Held-out evaluation always uses model.generate."""
+    """Run a Llama-family decoder (Llama and SmolLM, Mistral without a sliding window, Qwen2, Qwen3; the built-in model is a Llama) through grpo_lm's own forward and decode loop, on the model's own parameters: the same maths, samples and gradients to float rounding, with fused matmuls, a complex-multiply rotary embedding and a preallocated KV cache. Other models, peft adapters, gradient_checkpointing and sharded engines use the model's own forward, and the log says which ran. Held-out evaluation always uses model.generate."""
 
     use_peft: bool = False
     """Train a LoRA adapter (peft) on the frozen model instead of all its weights; with beta > 0 the reference is the same model with the adapter switched off, so no copy is stored."""
@@ -363,8 +363,8 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
             raise ConfigError(f"max_dynamic_sampling_rounds: must be >= 0, got {self.max_dynamic_sampling_rounds}")
         if self.corpo_threshold is not None and self.scale_rewards != "none":
             raise ConfigError("corpo_threshold: CoRPO's advantage is R - max(group mean, threshold), unscaled; also set scale_rewards: none")
-        if self.logprob_chunk_size < 0:
-            raise ConfigError(f"logprob_chunk_size: must be >= 0 (0 = unchunked), got {self.logprob_chunk_size}")
+        if self.logprob_chunk_size is not None and self.logprob_chunk_size < 0:
+            raise ConfigError(f"logprob_chunk_size: must be >= 0 (0 = unchunked) or null (automatic), got {self.logprob_chunk_size}")
         if self.lora_r < 1:
             raise ConfigError(f"lora_r: must be >= 1, got {self.lora_r}")
         if self.lora_alpha <= 0:

@@ -605,7 +605,7 @@ def settings(args: BenchArgs) -> dict[str, Any]:
     return {
         "shared": shared,
         "ours": {"max_steps": args.steps, "micro_batch_size": "0 (whole round)", "unbiased_std": True, "gradient_checkpointing": False,
-                 "logprob_chunk_size": 0},
+                 "logprob_chunk_size": "null (automatic: unchunked at this vocabulary)"},
         "trl": {"max_steps": args.steps * args.num_iterations, "per_device_train_batch_size": args.batch_size,
                 "gradient_accumulation_steps": 1, "steps_per_generation": 1, "generation_batch_size": args.batch_size,
                 "use_cpu": True, "use_vllm": False, "bf16": False, "activation_checkpointing": False, "shuffle_dataset": False,

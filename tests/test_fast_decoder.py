@@ -195,3 +195,52 @@ def test_the_trainer_falls_back_under_lora(tiny_model_dir, sevens_jsonl, tmp_pat
                      num_eval_prompts=2, eval_steps=0, save_steps=0, use_peft=True, lora_r=2, seed=0)
     GRPOTrainer(args=cfg, log=kept_in(lines)).train()
     assert any(line.startswith("forward: the model's own (PeftModel") for line in lines)
+
+
+@pytest.mark.parametrize("chunk_size", [1, 4])
+@pytest.mark.parametrize("group_size", [1, 4])
+def test_chunked_scoring_on_the_fast_path_is_the_unchunked(model_and_tokenizer, chunk_size, group_size):
+    """The head and log-softmax applied a few positions at a time, recomputed in the backward: the same log-probs, entropies
+    and gradients as one [B, T, V] pass, prompts shared or not."""
+    model, tok = model_and_tokenizer
+    torch.manual_seed(0)
+    r = sample(model, tok, PROMPTS, max_completion_length=6)
+    whole = scores_and_grads(model, r, group_size=group_size, fast=True, chunk_size=0)
+    assert_same_scores(whole, scores_and_grads(model, r, group_size=group_size, fast=True, chunk_size=chunk_size), r.completion_mask)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_scoring_chunks_by_itself_past_the_logits_budget(fast):
+    """A 50,000-token vocabulary and 16 x 24 completion tokens make 77 MB of float32 logits, past the 64 MiB budget: the default
+    (chunk_size None) then keeps no vocabulary-sized tensor for the backward, and gives the unchunked values and gradients."""
+    from grpo_lm.lm.generation import LOGITS_BUDGET_BYTES, auto_chunk_size
+
+    vocab, b, t = 50_000, 16, 24
+    assert b * t * vocab * 4 > LOGITS_BUDGET_BYTES and auto_chunk_size(b, t, vocab) == 20
+    model = decoder(LlamaConfig, LlamaForCausalLM, vocab_size=vocab, hidden_size=16, intermediate_size=32, num_hidden_layers=1,
+                    num_attention_heads=2, num_key_value_heads=1, tie_word_embeddings=False)
+    g = torch.Generator().manual_seed(0)
+    prompt_ids, completion_ids = torch.randint(3, vocab, (b, 5), generator=g), torch.randint(3, vocab, (b, t), generator=g)
+    prompt_mask, completion_mask = torch.ones_like(prompt_ids), torch.ones_like(completion_ids)
+    completion_mask[::2, -5:] = 0
+
+    def run(chunk_size):
+        saved = [0]
+
+        def pack(x):
+            if x.dim() and x.shape[-1] == vocab:
+                saved.append(x.numel())
+            return x
+
+        model.zero_grad()
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda x: x):
+            logp, _ = token_logprobs(model, prompt_ids, prompt_mask, completion_ids, completion_mask, chunk_size=chunk_size, fast=fast)
+        (logp * completion_mask).sum().backward()
+        return logp.detach(), {n: p.grad.clone() for n, p in model.named_parameters()}, max(saved)
+
+    logp, grads, largest = run(None)
+    plain_logp, plain_grads, plain_largest = run(0)
+    assert plain_largest >= b * t * vocab and largest == 0
+    torch.testing.assert_close(logp, plain_logp, atol=1e-5, rtol=1e-5)
+    for name, grad in plain_grads.items():
+        torch.testing.assert_close(grads[name], grad, atol=1e-6, rtol=1e-4, msg=name)

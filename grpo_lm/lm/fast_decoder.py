@@ -243,8 +243,9 @@ class Segment:
         return None if self.real is None else self.real.reshape(-1).nonzero().squeeze(1)
 
 
-def forward(w: Weights, segments: list[Segment]) -> tuple[list[torch.Tensor], list[list[tuple[torch.Tensor, torch.Tensor]]]]:
-    """Logits [b, s', V] per segment, and per segment each layer's own keys and values, [b, KV, s, hd].
+def forward(w: Weights, segments: list[Segment], project: bool = True) -> tuple[list[torch.Tensor], list[list[tuple[torch.Tensor, torch.Tensor]]]]:
+    """Logits [b, s', V] per segment (with ``project`` False, the final-normed hidden states [b, s', D] that the head
+    would take), and per segment each layer's own keys and values, [b, KV, s, hd].
 
     The residual stream is one [n, D] matrix over the segments' n real tokens, so a projection is
     a single matmul however many segments there are (a group's prompt and its completions, say).
@@ -292,8 +293,10 @@ def forward(w: Weights, segments: list[Segment]) -> tuple[list[torch.Tensor], li
     for seg, pick, rows in zip(segments, picks, x.split(sizes)):
         rows = _unpick(rows, pick, seg.ids.numel()).view(*seg.ids.shape, -1)  # [b, s, D]
         kept.append(rows if seg.keep is None else rows[:, seg.keep])
-    logits = F.linear(F.rms_norm(_flat([r.reshape(-1, r.shape[-1]) for r in kept]), (x.shape[-1],), w.norm, w.eps), w.head)
-    return [part.view(*r.shape[:2], -1) for part, r in zip(logits.split([r.shape[0] * r.shape[1] for r in kept]), kept)], new_kv
+    out = F.rms_norm(_flat([r.reshape(-1, r.shape[-1]) for r in kept]), (x.shape[-1],), w.norm, w.eps)
+    if project:
+        out = F.linear(out, w.head)
+    return [part.view(*r.shape[:2], -1) for part, r in zip(out.split([r.shape[0] * r.shape[1] for r in kept]), kept)], new_kv
 
 
 def _pick(flat: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:
@@ -324,8 +327,10 @@ def shared_prompt_logits(
     completion_mask: torch.Tensor,
     group_size: int,
     positions: torch.Tensor,
+    project: bool = True,
 ) -> torch.Tensor:
     """The [B, T, V] logits that predict the completion tokens, each group's prompt run once (as ``generation.shared_prompt_logits``).
+    With ``project`` False, the final-normed hidden states [B, T, D] instead, for a head applied in chunks.
 
     ``positions`` [B, P + T] are the rows' position ids. The N distinct prompts and the B
     completions are two segments of one pass; the completions attend to their prompt's keys and
@@ -338,13 +343,13 @@ def shared_prompt_logits(
     if group_size == 1:
         whole = Segment(torch.cat([prompt_ids, completion_ids], dim=1), positions, attention_bias(key_mask, p + t, dtype), keep=slice(p - 1, -1),
                         real=_padded(key_mask))
-        return forward(w, [whole])[0][0]
+        return forward(w, [whole], project)[0][0]
     first = slice(None, None, group_size)
     prompts = Segment(prompt_ids[first], positions[first, :p], attention_bias(prompt_mask[first], p, dtype), keep=slice(-1, None),
                       real=_padded(prompt_mask[first]))
     completions = Segment(completion_ids, positions[:, p:], attention_bias(key_mask, t, dtype), kv=group_size, keep=slice(None, -1),
                           real=_padded(completion_mask))
-    (head, tail), _ = forward(w, [prompts, completions])
+    (head, tail), _ = forward(w, [prompts, completions], project)
     return torch.cat([head.repeat_interleave(group_size, dim=0), tail], dim=1)
 
 

@@ -186,7 +186,7 @@ def token_logprobs(
     *,
     temperature: float = 1.0,
     with_entropy: bool = False,
-    chunk_size: int = 0,
+    chunk_size: int | None = None,
     group_size: int = 1,
     fast: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -194,7 +194,9 @@ def token_logprobs(
 
     The forward pass sees prompt + completion, [B, P + T]; only the T logits that predict
     completion tokens are kept, so the [B, T, V] float tensor is the largest one made. With
-    ``chunk_size`` > 0 even that is avoided: see :func:`chunked_token_logprobs`. With
+    ``chunk_size`` > 0 even that is avoided: see :func:`chunked_scores`. ``chunk_size`` None
+    (the default) chunks by itself once those logits would pass :data:`LOGITS_BUDGET_BYTES`
+    (:func:`auto_chunk_size`); 0 never chunks. With
     ``group_size`` G > 1, rows that come in runs of G equal prompts share one prompt forward:
     see :func:`shared_prompt_logits`. Not under gradient checkpointing, which switches the KV
     cache off in training, so the completion pass would lose its prompt. With ``fast`` the logits
@@ -202,12 +204,19 @@ def token_logprobs(
     """
     input_ids = torch.cat([prompt_ids, completion_ids], dim=1)  # [B, P+T]
     attention_mask = torch.cat([prompt_mask, completion_mask], dim=1)
-    t = completion_ids.shape[1]
+    b, t = completion_ids.shape
+    if chunk_size is None:
+        chunk_size = auto_chunk_size(b, t, model.config.vocab_size)
+    # fast_decoder takes no checkpointing; the check walks every module, so it is left out there.
+    shareable = group_size > 1 and (fast or not _checkpointing(model)) and prompts_in_groups(prompt_ids, prompt_mask, group_size)
+    if chunk_size > 0 and fast:
+        hidden = fast_decoder.shared_prompt_logits(model, prompt_ids, prompt_mask, completion_ids, completion_mask,
+                                                   group_size if shareable else 1, position_ids_from_mask(attention_mask), project=False)
+        return chunked_scores(hidden, model.get_output_embeddings(), completion_ids, temperature=temperature, with_entropy=with_entropy,
+                              chunk_size=chunk_size)
     if chunk_size > 0:
         return chunked_token_logprobs(model, input_ids, attention_mask, completion_ids, temperature=temperature,
                                       with_entropy=with_entropy, chunk_size=chunk_size)
-    # fast_decoder takes no checkpointing; the check walks every module, so it is left out there.
-    shareable = group_size > 1 and (fast or not _checkpointing(model)) and prompts_in_groups(prompt_ids, prompt_mask, group_size)
     if fast:
         logits = fast_decoder.shared_prompt_logits(model, prompt_ids, prompt_mask, completion_ids, completion_mask,
                                                  group_size if shareable else 1, position_ids_from_mask(attention_mask))
@@ -227,6 +236,25 @@ def token_logprobs(
     if with_entropy:
         entropy = -(logp_all.exp() * logp_all).sum(dim=-1).detach()  # [B, T]
     return logp, entropy
+
+
+LOGITS_BUDGET_BYTES = 64 * 2**20
+"""Scoring chunks by itself (``logprob_chunk_size`` null) once one call's [B, T, V] float32 logits would pass 64 MiB."""
+
+
+def auto_chunk_size(batch: int, length: int, vocab: int) -> int:
+    """Completion positions per chunk when chunking is automatic: 0 (unchunked) while the [batch, length, vocab] float32 logits fit
+    :data:`LOGITS_BUDGET_BYTES`, else the most positions whose [batch, chunk, vocab] logits fit it (at least 1).
+
+    >>> auto_chunk_size(128, 8, 98)  # the built-in model's batch: 0.4 MB of logits
+    0
+    >>> auto_chunk_size(16, 32, 49_152), auto_chunk_size(16, 32, 151_936)  # SmolLM2's and Qwen's vocabularies: 101 and 311 MB
+    (21, 6)
+    """
+    per_position = batch * vocab * 4
+    if per_position * length <= LOGITS_BUDGET_BYTES:
+        return 0
+    return max(1, LOGITS_BUDGET_BYTES // per_position)
 
 
 def prompts_in_groups(prompt_ids: torch.Tensor, prompt_mask: torch.Tensor, group_size: int) -> bool:
@@ -320,12 +348,10 @@ def chunked_token_logprobs(
     with_entropy: bool,
     chunk_size: int,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """What :func:`token_logprobs` returns, scoring ``chunk_size`` completion positions at a time.
+    """What :func:`token_logprobs` returns for a model's own forward, its output head applied in chunks (:func:`chunked_scores`).
 
-    The decoder runs once and gives hidden states [B, P+T, H]; the output head and the log-softmax
-    then run on [B, chunk, H] slices. Under autograd each slice is checkpointed, so its
-    [B, chunk, V] logits are freed after the forward and recomputed in the backward: the graph
-    keeps only hidden states, and the largest vocabulary-sized tensor alive is one chunk's.
+    The decoder runs once over prompt + completion and gives hidden states [B, P+T, H]; the T that
+    predict completion tokens go to :func:`chunked_scores` with the model's output head.
     """
     if _logits_postprocessed(model):
         raise ConfigError(f"logprob_chunk_size: {type(model).__name__} post-processes its logits after the output head, "
@@ -334,7 +360,35 @@ def chunked_token_logprobs(
     hidden = model.get_decoder()(
         input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids_from_mask(attention_mask), use_cache=False,
     ).last_hidden_state[:, -t - 1:-1, :]  # [B, T, H]: position i predicts token i+1
-    head = model.get_output_embeddings()
+    return chunked_scores(hidden, model.get_output_embeddings(), completion_ids, temperature=temperature, with_entropy=with_entropy,
+                          chunk_size=chunk_size)
+
+
+def chunked_scores(
+    hidden: torch.Tensor,
+    head: torch.nn.Module,
+    completion_ids: torch.Tensor,
+    *,
+    temperature: float,
+    with_entropy: bool,
+    chunk_size: int,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Log-probs [B, T] (and entropies) of ``completion_ids`` from the hidden states [B, T, H] that predict them, ``chunk_size``
+    positions at a time.
+
+    The output head and the log-softmax run on [B, chunk, H] slices, and each token's log-prob is
+    selected from its slice before the slice is freed (a selective log-softmax): the largest
+    vocabulary-sized tensor alive is one chunk's, in the forward and in the backward. A bias-free
+    linear head (every ``fast_decoder`` model's) goes through :class:`ChunkedHeadLogprobs`, whose
+    backward accumulates the head's gradient in one [V, H] buffer. Any other head, or a pass under
+    autocast, checkpoints each slice instead, which recomputes its logits in the backward but also
+    allocates a [V, H] gradient per slice.
+    """
+    b, t = completion_ids.shape
+    if isinstance(head, torch.nn.Linear) and head.bias is None and not torch.is_autocast_enabled(hidden.device.type):
+        logp, entropy = ChunkedHeadLogprobs.apply(hidden.reshape(b * t, -1), head.weight, completion_ids.reshape(-1), temperature,
+                                                  chunk_size * b, with_entropy)
+        return logp.view(b, t), entropy.view(b, t) if with_entropy else None
 
     def score(h: torch.Tensor, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         logp_all = torch.log_softmax(head(h).float() / temperature, dim=-1)  # [B, chunk, V]
@@ -348,3 +402,44 @@ def chunked_token_logprobs(
         parts.append(checkpoint(score, h, ids, use_reentrant=False) if torch.is_grad_enabled() else score(h, ids))
     logp = torch.cat([p[0] for p in parts], dim=1)
     return logp, torch.cat([p[1] for p in parts], dim=1) if with_entropy else None
+
+
+class ChunkedHeadLogprobs(torch.autograd.Function):
+    """log_softmax(h W^T / temperature)[token] for N tokens, ``chunk`` at a time, keeping only h, W and the tokens for the backward.
+
+    With z = h W^T / temperature and p = softmax(z), d logp / dz = onehot(token) - p, so for the
+    upstream gradient g [N], dz = g (onehot - p) / temperature per chunk; dh = dz W, and dW
+    accumulates dz^T h in place into one [V, H] buffer. The logits are float32, as in the plain path.
+    Entropies (no gradient) come from the same chunks.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, hidden: torch.Tensor, weight: torch.Tensor, ids: torch.Tensor, temperature: float, chunk: int,
+                with_entropy: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        logp = hidden.new_empty(ids.shape[0], dtype=torch.float32)  # [N]
+        entropy = hidden.new_empty(ids.shape[0] if with_entropy else 0, dtype=torch.float32)
+        for s in range(0, ids.shape[0], chunk):
+            logp_all = torch.log_softmax(F.linear(hidden[s:s + chunk], weight).float() / temperature, dim=-1)  # [c, V]
+            logp[s:s + chunk] = logp_all.gather(-1, ids[s:s + chunk].unsqueeze(-1)).squeeze(-1)
+            if with_entropy:
+                entropy[s:s + chunk] = -(logp_all.exp() * logp_all).sum(dim=-1)
+        ctx.save_for_backward(hidden, weight, ids)
+        ctx.temperature, ctx.chunk = temperature, chunk
+        ctx.mark_non_differentiable(entropy)
+        return logp, entropy
+
+    @staticmethod
+    def backward(ctx: Any, grad_logp: torch.Tensor, _grad_entropy: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        hidden, weight, ids = ctx.saved_tensors
+        grad_hidden = torch.empty_like(hidden) if ctx.needs_input_grad[0] else None
+        grad_weight = torch.zeros_like(weight) if ctx.needs_input_grad[1] else None
+        for s in range(0, ids.shape[0], ctx.chunk):
+            h = hidden[s:s + ctx.chunk]
+            dz = torch.softmax(F.linear(h, weight).float() / ctx.temperature, dim=-1).neg_()  # [c, V]: -p
+            dz.scatter_add_(-1, ids[s:s + ctx.chunk].unsqueeze(-1), torch.ones_like(dz[:, :1]))  # onehot - p
+            dz = (dz * (grad_logp[s:s + ctx.chunk].unsqueeze(-1) / ctx.temperature)).to(weight.dtype)
+            if grad_hidden is not None:
+                grad_hidden[s:s + ctx.chunk] = dz @ weight
+            if grad_weight is not None:
+                grad_weight.addmm_(dz.t(), h)
+        return grad_hidden, grad_weight, None, None, None, None

@@ -328,7 +328,7 @@ class GRPOTrainer:
         """Whether sampling and scoring run through fast_decoder (``fast_decoder`` and a model it covers); logs the choice."""
         cfg = self.cfg
         reason = ("fast_decoder is off" if not cfg.fast_decoder else "gradient_checkpointing" if cfg.gradient_checkpointing
-                  else "logprob_chunk_size" if cfg.logprob_chunk_size else "a sharded engine" if self.sharded
+                  else "a sharded engine" if self.sharded
                   else fast_decoder.unsupported_reason(model))
         self.log("forward: grpo_lm fast_decoder" if reason is None else f"forward: the model's own ({reason})")
         return reason is None
@@ -352,7 +352,8 @@ class GRPOTrainer:
         mid-run checkpoints or adapter merge, whose sharded forms this trainer does not write yet."""
         cfg = self.cfg
         clash = [name for name, bad in (("gradient_accumulation_steps", cfg.gradient_accumulation_steps != 1),
-                                        ("micro_batch_size", cfg.micro_batch_size != 0), ("logprob_chunk_size", cfg.logprob_chunk_size != 0),
+                                        ("micro_batch_size", cfg.micro_batch_size != 0),
+                                        ("logprob_chunk_size", cfg.logprob_chunk_size not in (None, 0)),  # null: unchunked there
                                         ("save_steps", cfg.save_steps != 0), ("resume", cfg.resume),
                                         ("merge_adapter_on_save", cfg.use_peft and cfg.merge_adapter_on_save)) if bad]
         if clash:
@@ -623,7 +624,8 @@ class GRPOTrainer:
         with self._autocast():
             return token_logprobs(model, rollout.prompt_ids[sl], rollout.prompt_mask[sl], rollout.completion_ids[sl],
                               rollout.completion_mask[sl], temperature=self.cfg.temperature, with_entropy=with_entropy,
-                              chunk_size=self.cfg.logprob_chunk_size, group_size=self.prompt_group_size, fast=self.fast)
+                              chunk_size=0 if self.sharded else self.cfg.logprob_chunk_size, group_size=self.prompt_group_size,
+                              fast=self.fast)
 
     @torch.no_grad()
     def reference_logprobs(self, rollout: Rollout, slices: list[slice]) -> torch.Tensor:
