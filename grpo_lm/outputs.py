@@ -95,7 +95,7 @@ def moving_average(values: list[float], window: int = 20) -> list[float]:
 def plot_training_curves(
     rows: Iterable[dict[str, Any]], path: str | Path, *, initial_eval: dict[str, float] | None = None, title: str = ""
 ) -> None:
-    """Two panels against step: batch reward (mean, with the within-group std band) and held-out accuracy."""
+    """Two panels against step: batch reward (smoothed mean) and the held-out scores: accuracy, and each reward function's mean."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -114,13 +114,21 @@ def plot_training_curves(
     ax_r.set_xlabel("step")
     ax_r.set_title("training batch")
     ax_r.legend(loc="lower right", fontsize=8)
-    evals = [(0, initial_eval["accuracy"])] if initial_eval and "accuracy" in initial_eval else []
-    evals += [(r["step"], r["eval/accuracy"]) for r in rows if r.get("eval/accuracy") is not None]
-    if evals:
-        ax_a.plot(*zip(*evals), marker="o", color="tab:green")
-    ax_a.set_ylim(0, 1)
+    keys = ["accuracy"] + sorted({k[len("eval/"):] for r in rows for k in r if k.startswith("eval/rewards/")})
+    within_unit = True
+    for key, style in zip(keys, ["-", "--", ":", "-.", "--", ":"] * len(keys)):
+        points = [(0, initial_eval[key])] if initial_eval and initial_eval.get(key) is not None else []
+        points += [(r["step"], r[f"eval/{key}"]) for r in rows if r.get(f"eval/{key}") is not None]
+        if points:
+            label = key if key == "accuracy" else key[len("rewards/"):-len("/mean")]
+            ax_a.plot(*zip(*points), marker="o", ms=3, ls=style, label=label)
+            within_unit = within_unit and all(0 <= v <= 1 for _, v in points)
+    if within_unit:
+        ax_a.set_ylim(0, 1)
     ax_a.set_xlabel("step")
-    ax_a.set_title("held-out accuracy (greedy)")
+    ax_a.set_title("held-out (greedy): accuracy and each reward's mean")
+    if ax_a.lines:
+        ax_a.legend(loc="best", fontsize=8)
     ax_a.grid(alpha=0.3)
     if title:
         fig.suptitle(title, fontsize=10)

@@ -97,7 +97,7 @@ def test_loaded_model_peft_config_and_eval_dataset_without_answers(tmp_path, tin
     summary = GRPOTrainer(model=model, reward_funcs=has_digit, args=trl_config(out, max_steps=2), train_dataset=Dataset.from_list(prompts[:16]),
                           eval_dataset=Dataset.from_list(prompts[16:]), processing_class=tokenizer,
                           peft_config=LoraConfig(r=4, lora_alpha=8, target_modules=["q_proj", "v_proj"], task_type="CAUSAL_LM")).train()
-    assert set(summary["final_eval"]) == {"reward_mean"} and summary["num_eval_prompts"] == 4
+    assert set(summary["final_eval"]) == {"reward_mean", "rewards/has_digit/mean"} and summary["num_eval_prompts"] == 4
     assert summary["config"]["use_peft"] and summary["config"]["lora_r"] == 4
     assert "accuracy" not in json.loads((out / "metrics.jsonl").read_text().splitlines()[0])
 
@@ -255,3 +255,21 @@ def test_eval_and_generate_render_conversations_as_training_does(tmp_path, tiny_
     assert len(shown) == 2 and all(line.startswith("<|user|>What is ") and "?<|assistant|>" in line for line in shown)
     scores = json.loads(subprocess.run([cli, "eval", *model, "--num_eval_prompts", "3"], capture_output=True, text=True, check=True).stdout)
     assert scores["num_prompts"] == 3 and 0 <= scores["accuracy"] <= 1 and "reward_mean" in scores
+
+
+def test_the_final_line_and_summary_report_each_reward_and_completions_show_the_last_step(tmp_path, tiny_chat_model_dir):
+    """What was optimised is reported: each reward function's held-out mean before and after, in the final line and summary.json;
+    completions.jsonl has the last step, and its rows span several prompts' groups."""
+    lines: list[str] = []
+    out = tmp_path / "run"
+    summary = GRPOTrainer(model=str(tiny_chat_model_dir), reward_funcs=[completion_length, has_digit],
+                          args=trl_config(out, max_steps=3, num_completions_to_log=4, log_completions_steps=100),
+                          train_dataset=Dataset.from_list(chat_rows(24)), log=lambda *a: lines.append(" ".join(map(str, a)))).train()
+    for key in ("rewards/completion_length/mean", "rewards/has_digit/mean"):
+        assert summary["initial_eval"][key] is not None and summary["final_eval"][key] is not None
+    final = lines[-1]
+    assert re.search(r"rewards completion_length \d\.\d{3} -> \d\.\d{3}, has_digit \d\.\d{3} -> \d\.\d{3};", final), final
+    logged = [json.loads(line) for line in (out / "completions.jsonl").read_text().splitlines()]
+    assert sorted({r["step"] for r in logged}) == [1, 3]
+    assert len({json.dumps(r["prompt"]) for r in logged if r["step"] == 3}) == 2  # 4 rows: 2 of each of 2 groups
+    assert {"rewards/has_digit", "rewards/completion_length", "advantage", "correct"} <= set(logged[0])

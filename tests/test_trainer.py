@@ -57,7 +57,7 @@ def test_outputs_contract(tiny_model_dir, sevens_jsonl, tmp_path):
     assert rows[-1]["completions_sampled"] == 4 * 4 * 4
     assert "kl" not in rows[0]  # beta = 0: no reference model, no KL
     assert set(summary) >= {"initial_eval", "final_eval", "steps", "completions_sampled", "wall_seconds"}
-    assert set(summary["final_eval"]) == {"accuracy", "reward_mean"}
+    assert set(summary["final_eval"]) == {"accuracy", "reward_mean", "rewards/test_sevens/mean"}
     assert json.loads((out / "summary.json").read_text())["steps"] == 4
     AutoModelForCausalLM.from_pretrained(out / "final")
     assert (out / "training_curves.png").stat().st_size > 1000

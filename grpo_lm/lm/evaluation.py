@@ -25,13 +25,15 @@ def evaluate(
     batch_size: int = 256,
     chat_template_kwargs: Mapping[str, Any] | None = None,
 ) -> dict[str, float]:
-    """Greedy-decode every row's prompt; return ``accuracy`` (where the rows have an ``answer``) and, given rewards, ``reward_mean``.
+    """Greedy-decode every row's prompt; return ``accuracy`` (where the rows have an ``answer``) and, given rewards, ``reward_mean``
+    (the weighted sum's mean) and each function's mean over the samples it scored, ``rewards/<name>/mean`` (None if it abstained on all).
 
     ``rows`` are dataset rows with at least ``prompt``; other columns reach the reward functions
     as keywords, as in training, and conversational prompts are rendered as in training.
     """
     correct = 0
     reward_sum = 0.0
+    per_func: dict[str, list[float]] = {name: [] for name in (rewards.names if rewards is not None else [])}
     answered = bool(rows) and "answer" in rows[0]
     for start in range(0, len(rows), batch_size):
         chunk = list(rows[start:start + batch_size])
@@ -42,9 +44,13 @@ def evaluate(
             correct += sum(is_correct(c, r["answer"]) for c, r in zip(rollout.texts, chunk))
         if rewards is not None:
             columns = {k: [r[k] for r in chunk] for k in chunk[0] if k != "prompt"}
-            total, _ = rewards.score(prompts, reward_completions(prompts, rollout.texts), rollout.completion_id_lists(), columns, {"step": -1})
+            total, values = rewards.score(prompts, reward_completions(prompts, rollout.texts), rollout.completion_id_lists(), columns,
+                                          {"step": -1})
             reward_sum += float(total.nansum())
+            for name, scored in values.items():
+                per_func[name] += [v for v in scored if v is not None]
     out = {"accuracy": correct / len(rows)} if answered else {}
     if rewards is not None:
         out["reward_mean"] = reward_sum / len(rows)
+        out.update({f"rewards/{name}/mean": sum(v) / len(v) if v else None for name, v in per_func.items()})
     return out

@@ -174,6 +174,10 @@ def frac_pos_adv_incorrect(advantages: torch.Tensor, correct: torch.Tensor) -> f
     return float((advantages[wrong] > 0).float().mean())
 
 
+def _fmt(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.3f}"
+
+
 class GRPOTrainer:
     """GRPO on a causal LM, with TRL's signature; ``.train()`` runs it and returns the summary.
 
@@ -672,9 +676,14 @@ class GRPOTrainer:
         return row
 
     def completion_rows(self, batch: dict[str, Any], rollout: Rollout, n: int) -> list[dict[str, Any]]:
-        """The first ``n`` completions of this process's batch with their prompt, answer, rewards and advantage."""
+        """``n`` completions of this process's batch, two per group from the first groups (so several prompts show, each beside a
+        sibling to compare its advantage with), with their prompt, answer, rewards and advantage."""
+        g = self.cfg.num_generations
+        groups = len(rollout.texts) // g
+        per_group = max(1, min(g, -(-n // max(1, min(groups, n // 2)))))  # ceil(n / groups shown)
+        picked = [k * g + j for k in range(groups) for j in range(per_group)][:n]
         rows = []
-        for i in range(min(n, len(rollout.texts))):
+        for i in picked:
             row = {"step": self.step, "prompt": batch["prompts"][i], "completion": rollout.texts[i]}
             if self.has_answers:
                 row["answer"] = batch["columns"]["answer"][i]
@@ -765,7 +774,7 @@ class GRPOTrainer:
             self.write_metrics()
             if cfg.log_completions and self.is_main:
                 self.print_completions(batch, rollout)
-        if self.is_main and cfg.log_completions_steps and (self.step % cfg.log_completions_steps == 0 or self.step == 1):
+        if self.is_main and cfg.log_completions_steps and (self.step % cfg.log_completions_steps == 0 or self.step == 1 or self.finished):
             self.log_completions(batch, rollout)  # the main process's rows: the step's first shard
         if self.nonfinite_streak >= cfg.max_nonfinite_steps:
             # No checkpoint of this state: the last one written is the one to go back to.
@@ -838,7 +847,9 @@ class GRPOTrainer:
         metric = "accuracy" if "accuracy" in final_eval else "reward_mean"
         before, after = self.initial_eval[metric], final_eval[metric]
         gain = f"{100 * (after - before):+.1f} pp, " if metric == "accuracy" else ""
+        optimised = ", ".join(f"{name} {_fmt(self.initial_eval.get(f'rewards/{name}/mean'))} -> {_fmt(final_eval.get(f'rewards/{name}/mean'))}"
+                              for name in self.rewards.names)
         self.log(f"Held-out {metric.replace('_mean', '')}: initial {before:.3f} -> final {after:.3f} "
-                 f"({gain}{len(self.eval_rows)} prompts, greedy); {self.step} steps, "
+                 f"({gain}{len(self.eval_rows)} prompts, greedy); rewards {optimised}; {self.step} steps, "
                  f"{self.completions_sampled} completions, {wall_seconds:.0f} s. Outputs in {self.output_dir}/")
         return summary
