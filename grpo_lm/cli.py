@@ -51,7 +51,7 @@ def evaluate(argv: list[str]) -> int:
     rows = data["test"].select(range(min(cfg.num_eval_prompts, len(data["test"])))).to_list()
     result = run_eval(model, tokenizer, rows, max_completion_length=cfg.max_completion_length,
                       rewards=RewardSet.from_specs(reward_names(cfg), cfg.reward_weights, cfg.reward_kwargs),
-                      chat_template_kwargs=cfg.chat_template_kwargs)
+                      chat_template_kwargs=cfg.chat_template_kwargs, min_new_tokens=cfg.min_completion_length)
     result = {"model": cfg.model_name_or_path, "task": cfg.dataset_name or cfg.task, "num_prompts": len(rows), **result}
     print(json.dumps(result))
     if cfg.output_json:
@@ -71,7 +71,7 @@ def generate(argv: list[str]) -> int:
     greedy = cfg.greedy and cfg.num_samples == 1
     rollout = sample(model, tokenizer, [p for p in prompts for _ in range(cfg.num_samples)], greedy=greedy,
                      max_completion_length=cfg.max_completion_length, temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k,
-                     chat_template_kwargs=cfg.chat_template_kwargs)
+                     chat_template_kwargs=cfg.chat_template_kwargs, min_new_tokens=cfg.min_completion_length)
     shown = render_prompts(tokenizer, prompts, cfg.chat_template_kwargs)  # as the model saw them
     for i, text in enumerate(rollout.texts):
         print(f"{shown[i // cfg.num_samples]}{text}")

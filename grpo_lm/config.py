@@ -156,13 +156,26 @@ class TaskConfig:
 
     max_completion_length: int = 8
     """Most new tokens sampled per completion; a completion that hits it without EOS counts as clipped."""
+    min_completion_length: int = 1
+    """EOS is forbidden before this many new tokens, in training, evaluation and generate (generate's min_new_tokens). Equal to max_completion_length, every completion has that length, as benchmarks want."""
+    generation_kwargs: dict = field(default_factory=dict)
+    """TRL's extra generate() keywords: only {"min_new_tokens": N} is taken (it sets min_completion_length); other keys are refused."""
     max_prompt_length: int = 64
     """Prompts longer than this many tokens (after the chat template) are refused before training starts."""
 
     def __post_init__(self) -> None:
-        for name in ("max_completion_length", "max_prompt_length", "num_eval_prompts"):
+        kwargs = dict(self.generation_kwargs)
+        if "min_new_tokens" in kwargs:
+            self.min_completion_length = coerce("generation_kwargs", kwargs.pop("min_new_tokens"), int)
+        if kwargs:
+            raise ConfigError(f"generation_kwargs: {', '.join(map(repr, kwargs))} not taken here (only min_new_tokens); remove it")
+        self.generation_kwargs = {}  # taken: the value now lives in min_completion_length
+        for name in ("max_completion_length", "max_prompt_length", "num_eval_prompts", "min_completion_length"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
+        if self.min_completion_length > self.max_completion_length:
+            raise ConfigError(f"min_completion_length: {self.min_completion_length} is more than max_completion_length "
+                              f"({self.max_completion_length}); lower it")
         if not 0 < self.eval_fraction < 1:
             raise ConfigError(f"eval_fraction: must be in (0, 1), got {self.eval_fraction}")
         if self.reward_weights is not None and self.reward_funcs and len(self.reward_weights) != len(self.reward_funcs):

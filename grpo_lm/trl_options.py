@@ -116,7 +116,6 @@ UNIMPLEMENTED: dict[str, Any] = {
     'generation_batch_size': None,
     'steps_per_generation': None,
     'min_p': None,
-    'generation_kwargs': None,
     'repetition_penalty': 1.0,
     'cache_implementation': None,
     'use_vllm': False,

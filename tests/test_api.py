@@ -273,3 +273,36 @@ def test_the_final_line_and_summary_report_each_reward_and_completions_show_the_
     assert sorted({r["step"] for r in logged}) == [1, 3]
     assert len({json.dumps(r["prompt"]) for r in logged if r["step"] == 3}) == 2  # 4 rows: 2 of each of 2 groups
     assert {"rewards/has_digit", "rewards/completion_length", "advantage", "correct"} <= set(logged[0])
+
+
+def test_min_new_tokens_fixes_the_completion_length(tmp_path, tiny_model_dir):
+    """TRL's generation_kwargs={"min_new_tokens": N} sets min_completion_length; at max_completion_length every completion has that
+    length (EOS is forbidden until then), in training and in evaluation."""
+    with pytest.raises(ConfigError, match="generation_kwargs: 'repetition_penalty' not taken here"):
+        GRPOConfig(generation_kwargs={"repetition_penalty": 1.1})
+    with pytest.raises(ConfigError, match="min_completion_length: 9 is more than max_completion_length"):
+        GRPOConfig(min_completion_length=9)
+    cfg = trl_config(tmp_path / "run", generation_kwargs={"min_new_tokens": 6})
+    assert (cfg.min_completion_length, cfg.generation_kwargs) == (6, {})
+    rows = [{"prompt": f"{i}+1=", "answer": str(i + 1)} for i in range(40)]
+    GRPOTrainer(model=str(tiny_model_dir), reward_funcs=completion_length, args=cfg, train_dataset=Dataset.from_list(rows),
+                log=lambda *_: None).train()
+    metrics = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert all(r["completions/min_length"] == r["completions/max_length"] == 6 for r in metrics)
+
+
+def test_a_tracker_whose_package_is_missing_stops_the_run_before_anything_is_written(tmp_path, tiny_model_dir):
+    """report_to names a tracker that is not installed: the console script stops with one line and exit 2, no run directory."""
+    import importlib.util
+
+    from grpo_lm.lm.trainer import TRACKER_PACKAGES
+
+    missing = [name for name, package in TRACKER_PACKAGES.items() if importlib.util.find_spec(package) is None]
+    if not missing:
+        pytest.skip("every tracker package is installed here")
+    cli = str(Path(sys.executable).with_name("grpo-lm"))
+    done = subprocess.run([cli, "train", "--model_name_or_path", str(tiny_model_dir), "--report_to", missing[0], "--output_dir",
+                           str(tmp_path / "run"), "--max_steps", "1"], capture_output=True, text=True)
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert f"report_to: {missing[0]} needs the '{TRACKER_PACKAGES[missing[0]]}' package, which is not installed" in done.stderr
+    assert not (tmp_path / "run").exists()

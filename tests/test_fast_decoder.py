@@ -93,7 +93,8 @@ def test_log_probs_entropies_and_gradients_are_transformers(model_and_tokenizer,
     assert all(float(g.abs().max()) > 0 for g in ref_grads.values())  # every parameter is reached, q/k/v and gate/up included
 
 
-@pytest.mark.parametrize("sampling", [{}, {"temperature": 0.7, "top_k": 5, "top_p": 0.9}, {"greedy": True}])
+@pytest.mark.parametrize("sampling", [{}, {"temperature": 0.7, "top_k": 5, "top_p": 0.9}, {"greedy": True}, {"min_new_tokens": 6},
+                                      {"min_new_tokens": 3, "greedy": True}])
 @pytest.mark.parametrize("group_size", [1, 4])
 def test_decode_draws_generates_tokens_under_one_seed(model_and_tokenizer, sampling, group_size):
     model, tok = model_and_tokenizer

@@ -24,6 +24,7 @@ def evaluate(
     rewards: RewardSet | None = None,
     batch_size: int = 256,
     chat_template_kwargs: Mapping[str, Any] | None = None,
+    min_new_tokens: int = 1,
 ) -> dict[str, float]:
     """Greedy-decode every row's prompt; return ``accuracy`` (where the rows have an ``answer``) and, given rewards, ``reward_mean``
     (the weighted sum's mean) and each function's mean over the samples it scored, ``rewards/<name>/mean`` (None if it abstained on all).
@@ -39,7 +40,7 @@ def evaluate(
         chunk = list(rows[start:start + batch_size])
         prompts = [r["prompt"] for r in chunk]
         rollout = sample(model, tokenizer, prompts, max_completion_length=max_completion_length, greedy=True,
-                         chat_template_kwargs=dict(chat_template_kwargs or {}))
+                         chat_template_kwargs=dict(chat_template_kwargs or {}), min_new_tokens=min_new_tokens)
         if answered:
             correct += sum(is_correct(c, r["answer"]) for c, r in zip(rollout.texts, chunk))
         if rewards is not None:

@@ -368,12 +368,13 @@ def decode(
     top_p: float = 1.0,
     top_k: int = 0,
     group_size: int = 1,
+    min_new_tokens: int = 1,
 ) -> torch.Tensor:
     """New tokens [B, <= max_new_tokens] after the left-padded prompts [B, P], sampled as ``model.generate`` samples them.
 
-    Per step, as in ``generate``: the last logits in float32, EOS forbidden before the first new
-    token (``min_new_tokens`` = 1), then temperature, top-k and top-p (transformers' own warpers,
-    in generate's order), then softmax and one ``torch.multinomial`` draw per row (or argmax).
+    Per step, as in ``generate``: the last logits in float32, EOS forbidden for the first
+    ``min_new_tokens`` tokens (at least 1), then temperature, top-k and top-p (transformers' own
+    warpers, in generate's order), then softmax and one ``torch.multinomial`` draw per row (or argmax).
     Finished rows get ``pad_token_id`` and skip the per-token operators, and the loop stops once
     every row has its EOS. So under one seed the tokens are generate's, up to float rounding in the
     logits. ``positions`` [B, P] are the prompts' position ids. With ``group_size`` G > 1 the
@@ -412,7 +413,7 @@ def decode(
     tokens = []
     for step in range(max_new_tokens):
         scores = logits.float()  # [B, V]
-        if step == 0:
+        if step < min_new_tokens:
             scores[:, eos_token_id] = float("-inf")
         scores = warpers(prompt_ids, scores)  # the warpers ignore input_ids
         new = scores.argmax(dim=-1) if greedy else torch.multinomial(torch.softmax(scores, dim=-1), num_samples=1).squeeze(1)

@@ -114,10 +114,12 @@ def sample(
     top_k: int = 0,
     group_size: int = 1,
     fast: bool = False,
+    min_new_tokens: int = 1,
 ) -> Rollout:
     """Sample (or greedily decode) one completion per prompt; repeat prompts for a group.
 
-    A conversational prompt (a list of messages) is rendered with the tokenizer's chat template
+    EOS is forbidden before ``min_new_tokens`` tokens (at least 1: an empty completion would have
+    no tokens to learn from). A conversational prompt (a list of messages) is rendered with the tokenizer's chat template
     (:func:`grpo_lm.lm.chat.render_prompts`, with ``chat_template_kwargs``); text is used as it is.
     With ``group_size`` G > 1 and the prompts in runs of G equal ones, each distinct prompt is
     prefilled once (see :func:`shared_prompt_cache`); the samples are drawn as without it. With
@@ -141,7 +143,8 @@ def sample(
         out = fast_decoder.decode(model, enc["input_ids"], enc["attention_mask"], position_ids_from_mask(enc["attention_mask"]),
                                 max_new_tokens=max_completion_length, eos_token_id=tokenizer.eos_token_id,
                                 pad_token_id=tokenizer.pad_token_id, greedy=greedy,
-                                temperature=temperature, top_p=top_p, top_k=top_k, group_size=group_size if grouped else 1)
+                                temperature=temperature, top_p=top_p, top_k=top_k, group_size=group_size if grouped else 1,
+                                min_new_tokens=min_new_tokens)
         return _rollout(tokenizer, enc, out)
     was_training = model.training
     model.eval()
@@ -153,7 +156,7 @@ def sample(
         input_ids=enc["input_ids"],
         attention_mask=enc["attention_mask"],
         max_new_tokens=max_completion_length,
-        min_new_tokens=1,  # an empty completion would have no tokens to learn from
+        min_new_tokens=min_new_tokens,
         do_sample=not greedy,
         pad_token_id=tokenizer.pad_token_id,
         eos_token_id=tokenizer.eos_token_id,

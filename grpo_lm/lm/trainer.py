@@ -36,6 +36,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
+import importlib.util
 import math
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -85,6 +86,8 @@ from grpo_lm.losses import policy_loss
 from grpo_lm.outputs import JsonlWriter, peak_memory_mb, plot_training_curves, read_jsonl, write_json
 
 RUN_MARKERS = ("metrics.jsonl", "summary.json", "final")
+TRACKER_PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb", "trackio": "trackio"}
+"""The package each report_to tracker needs; accelerate would only warn without it and run untracked."""
 RewardFuncs = str | Callable[..., Any] | list[str | Callable[..., Any]]
 """What ``reward_funcs`` takes: a registered name or spec, a callable, or a list of them."""
 
@@ -162,6 +165,14 @@ def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prom
                               f"completion tokens passes the model's {context}-token context; shorten the prompt or lower max_completion_length")
 
 
+def check_tracker(report_to: str) -> None:
+    """Refuse a tracker whose package is not installed (accelerate would warn and train untracked)."""
+    package = TRACKER_PACKAGES.get(report_to)
+    if package is not None and importlib.util.find_spec(package) is None:
+        raise ConfigError(f"report_to: {report_to} needs the '{package}' package, which is not installed; "
+                          f"pip install {package}, or set report_to: none")
+
+
 def frac_pos_adv_incorrect(advantages: torch.Tensor, correct: torch.Tensor) -> float | None:
     """Fraction of incorrect completions that got a positive advantage (None if none was incorrect).
 
@@ -218,6 +229,7 @@ class GRPOTrainer:
             raise ConfigError("dynamic_sampling: refills the whole batch in rounds on one process; run it with a single process")
         # Everything that can be checked is checked before the output directory is touched: an error
         # never leaves a half-made run, nor deletes the run that --overwrite would have replaced.
+        check_tracker(cfg.report_to)
         self.rewards = RewardSet.from_specs(self._reward_entries(reward_funcs), cfg.reward_weights, cfg.reward_kwargs)
         self.data, data_key = load_data(cfg, train_dataset, eval_dataset)
         self.has_answers = has_answers(self.data)
@@ -430,7 +442,7 @@ class GRPOTrainer:
               self._autocast()):
             rollout = sample(policy, self.tokenizer, prompts, max_completion_length=cfg.max_completion_length,
                              temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k, group_size=self.prompt_group_size,
-                             fast=self.fast, chat_template_kwargs=cfg.chat_template_kwargs)
+                             fast=self.fast, chat_template_kwargs=cfg.chat_template_kwargs, min_new_tokens=cfg.min_completion_length)
         # Every sampled completion counts, also those dynamic sampling drops; the processes sample equal shares.
         self.completions_sampled += len(prompts) * self.accelerator.num_processes
         state = {"step": self.step, "epoch": self.prompts_consumed / len(self.train_rows)}
@@ -713,7 +725,7 @@ class GRPOTrainer:
             return {}
         with dist.generation_view(self.accelerator, self.model) as policy, self._autocast():
             scores = evaluate(policy, self.tokenizer, self.eval_rows, max_completion_length=self.cfg.max_completion_length, rewards=self.rewards,
-                              chat_template_kwargs=self.cfg.chat_template_kwargs)
+                              chat_template_kwargs=self.cfg.chat_template_kwargs, min_new_tokens=self.cfg.min_completion_length)
         return scores if self.is_main else {}
 
     # ------------------------------------------------------------------------------- loop ----
