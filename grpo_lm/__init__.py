@@ -8,21 +8,25 @@ The Python API has TRL's shape::
                           train_dataset=dataset)
     summary = trainer.train()
 
-``GRPOTrainer`` is imported on first use, so that ``import grpo_lm`` (and the CLI's start) does not
-pay for torch and transformers before it needs them.
+``GRPOConfig`` and ``GRPOTrainer`` are imported on first use, so that importing a light module of
+the package (``grpo_lm.outputs``, ``grpo_lm.errors``) does not load torch: the benchmarks' parent
+processes rely on that to keep their children's memory figures their own.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError
 
 __all__ = ["ConfigError", "GRPOConfig", "GRPOTrainer"]
 
 
 def __getattr__(name: str) -> Any:
+    if name == "GRPOConfig":
+        from grpo_lm.config import GRPOConfig
+
+        return GRPOConfig
     if name == "GRPOTrainer":
         from grpo_lm.lm.trainer import GRPOTrainer
 

@@ -155,8 +155,8 @@ def child_env(threads: int) -> dict[str, str]:
     return env
 
 
-def launch(spec: dict[str, Any], work: Path, name: str, threads: int) -> dict[str, Any]:
-    """Run this file as ``child SPEC`` in a fresh process; its result plus the whole child's peak RSS (os.wait4).
+def launch(spec: dict[str, Any], work: Path, name: str, threads: int, script: Path | None = None) -> dict[str, Any]:
+    """Run ``script`` (default this file) as ``child SPEC`` in a fresh process; its result plus the whole child's peak RSS (os.wait4).
 
     On Linux a child's ru_maxrss starts from the parent's resident set at the fork, so this parent
     keeps to the standard library (no torch): every number a child reports is then its own.
@@ -167,7 +167,7 @@ def launch(spec: dict[str, Any], work: Path, name: str, threads: int) -> dict[st
     result_path.unlink(missing_ok=True)
     spec_path.write_text(json.dumps({**spec, "result": str(result_path)}, indent=2))
     with (work / "logs" / f"{name}.log").open("w") as log:
-        proc = subprocess.Popen([sys.executable, str(Path(__file__).resolve()), "child", str(spec_path)], cwd=ROOT,
+        proc = subprocess.Popen([sys.executable, str((script or Path(__file__)).resolve()), "child", str(spec_path)], cwd=ROOT,
                                 stdout=log, stderr=subprocess.STDOUT, env=child_env(threads))
         # wait4 gives this one child's rusage; RUSAGE_CHILDREN would be the max over all children so far.
         _, status, usage = os.wait4(proc.pid, 0)

@@ -300,3 +300,30 @@ def test_trls_generation_draws_our_conversational_samples_under_one_seed(tmp_pat
         assert ours.completion_id_lists() == theirs, seed
         ended += int((~ours.clipped).sum())
     assert ended > 0  # some completion stopped at EOS, on both sides alike
+
+
+def test_the_scale_ladders_tokenizers_have_the_shapes_vocabulary_and_end_completions():
+    """bench_lm_scale's BPE, trained here and topped up with added tokens, has exactly the vocabulary asked for, an EOS and a pad."""
+    import bench_lm_scale
+
+    tokenizer = bench_lm_scale.bpe_tokenizer(3000)
+    assert len(tokenizer) == 3000 and tokenizer.eos_token == "<eos>" and tokenizer.pad_token == "<pad>"
+    ids = tokenizer("abc def ->", add_special_tokens=False)["input_ids"]
+    assert tokenizer.decode(ids) == "abc def ->"
+    assert [s.name for s in bench_lm_scale.SIZES] == ["builtin-1m", "llama-25m", "smollm2-135m", "qwen2.5-0.5b-6-layers"]
+    assert [s.pairs for s in bench_lm_scale.SIZES] == [5, 3, 2, 2]  # the pairs the issue asks for at each size
+
+
+@pytest.mark.slow
+def test_bench_lm_scale_script_runs(tmp_path):
+    """One pair of two-step runs on the built-in shape: lm_scale.json has the documented keys, the .md its table, the plot exists."""
+    pytest.importorskip("trl")
+    cmd = [sys.executable, "scripts/bench_lm_scale.py", "--sizes", "builtin-1m", "--pairs", "1", "--steps", "2", "--out", str(tmp_path),
+           "--work_dir", str(tmp_path / "work")]
+    subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True)
+    result = json.loads((tmp_path / "lm_scale.json").read_text())
+    assert result["trl_version"] and len(result["sizes"]) == 1
+    size = result["sizes"][0]
+    assert {"name", "params", "vocab", "ratio_completions_per_s", "ratio_peak_rss_mb", "pairs"} <= set(size)
+    assert size["pairs"][0]["ours"]["forward"] == "fast_decoder" and size["ratio_completions_per_s"] > 0
+    assert "| builtin-1m |" in (tmp_path / "lm_scale.md").read_text() and (tmp_path / "lm_scale.png").is_file()
