@@ -297,6 +297,27 @@ def trl_config(args: BenchArgs, seed: int, run_dir: Path) -> Any:
     )
 
 
+def step_clock() -> Any:
+    """A TRL callback that keeps the wall time of each optimizer step (generation included when the step generates), as
+    ``seconds``, and the peak RSS after it, as ``rss``. Built in the child: transformers is imported here, not in the parent."""
+    from transformers import TrainerCallback
+
+    class StepClock(TrainerCallback):
+        def __init__(self) -> None:
+            self.seconds: list[float] = []
+            self.rss = 0.0
+            self._start = 0.0
+
+        def on_step_begin(self, *_: Any, **__: Any) -> None:
+            self._start = time.perf_counter()
+
+        def on_step_end(self, *_: Any, **__: Any) -> None:
+            self.seconds.append(time.perf_counter() - self._start)
+            self.rss = peak_memory_mb()
+
+    return StepClock()
+
+
 def run_trl(spec: dict[str, Any]) -> dict[str, Any]:
     import torch
 
@@ -304,7 +325,7 @@ def run_trl(spec: dict[str, Any]) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     import trl
     from datasets import Dataset
-    from transformers import AutoTokenizer, TrainerCallback
+    from transformers import AutoTokenizer
 
     from grpo_lm.lm.evaluation import evaluate
     from reward_fns import load_reward_func
@@ -319,22 +340,7 @@ def run_trl(spec: dict[str, Any]) -> dict[str, Any]:
         counts["tokens"] += sum(len(ids) for ids in completion_ids)
         return reward(prompts=prompts, completions=completions, completion_ids=completion_ids, **kwargs)
 
-    class StepClock(TrainerCallback):
-        """Wall time of each optimizer step (generation included when the step generates) and the RSS after it."""
-
-        def __init__(self) -> None:
-            self.seconds: list[float] = []
-            self.rss = 0.0
-            self._start = 0.0
-
-        def on_step_begin(self, *_: Any, **__: Any) -> None:
-            self._start = time.perf_counter()
-
-        def on_step_end(self, *_: Any, **__: Any) -> None:
-            self.seconds.append(time.perf_counter() - self._start)
-            self.rss = peak_memory_mb()
-
-    clock = StepClock()
+    clock = step_clock()
     tokenizer = AutoTokenizer.from_pretrained(spec["model_path"])
     rows = json.loads(Path(spec["prompts_file"]).read_text())
     trainer = trl.GRPOTrainer(model=spec["model_path"], reward_funcs=exact_match, args=trl_config(args, spec["seed"], Path(spec["run_dir"])),

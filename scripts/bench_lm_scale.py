@@ -37,8 +37,6 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import bench_lm  # noqa: E402  (a sibling script: its launch, roofline and machine helpers)
 
-from grpo_lm.outputs import peak_memory_mb  # noqa: E402  (standard library only)
-
 
 @dataclass(frozen=True)
 class Size:
@@ -171,7 +169,7 @@ def run_trl(spec: dict[str, Any]) -> dict[str, Any]:
     torch.set_num_threads(THREADS)
     import trl
     from datasets import Dataset
-    from transformers import AutoTokenizer, TrainerCallback
+    from transformers import AutoTokenizer
 
     size = Size(**spec["size"])
     tokens: list[int] = []
@@ -180,20 +178,7 @@ def run_trl(spec: dict[str, Any]) -> dict[str, Any]:
         tokens.append(sum(len(ids) for ids in completion_ids))
         return spread_reward(completion_ids)
 
-    class StepClock(TrainerCallback):
-        def __init__(self) -> None:
-            self.seconds: list[float] = []
-            self.rss = 0.0
-            self._start = 0.0
-
-        def on_step_begin(self, *_: Any, **__: Any) -> None:
-            self._start = time.perf_counter()
-
-        def on_step_end(self, *_: Any, **__: Any) -> None:
-            self.seconds.append(time.perf_counter() - self._start)
-            self.rss = peak_memory_mb()
-
-    clock = StepClock()
+    clock = bench_lm.step_clock()
     batch = size.prompts * size.generations
     config = trl.GRPOConfig(output_dir=spec["run_dir"], seed=0, use_cpu=True, bf16=False, fp16=False, activation_checkpointing=False,
                             model_init_kwargs={"dtype": torch.float32}, per_device_train_batch_size=batch, gradient_accumulation_steps=1,
