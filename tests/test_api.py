@@ -269,6 +269,8 @@ def test_the_final_line_and_summary_report_each_reward_and_completions_show_the_
         assert summary["initial_eval"][key] is not None and summary["final_eval"][key] is not None
     final = lines[-1]
     assert re.search(r"rewards completion_length \d\.\d{3} -> \d\.\d{3}, has_digit \d\.\d{3} -> \d\.\d{3};", final), final
+    acc = summary["final_eval"]["accuracy"]
+    assert f"SE {(acc * (1 - acc) / 3) ** 0.5:.3f}, 3 prompts" in final  # fewer than 100 prompts: the binomial standard error
     logged = [json.loads(line) for line in (out / "completions.jsonl").read_text().splitlines()]
     assert sorted({r["step"] for r in logged}) == [1, 3]
     assert len({json.dumps(r["prompt"]) for r in logged if r["step"] == 3}) == 2  # 4 rows: 2 of each of 2 groups
@@ -306,3 +308,11 @@ def test_a_tracker_whose_package_is_missing_stops_the_run_before_anything_is_wri
     assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
     assert f"report_to: {missing[0]} needs the '{TRACKER_PACKAGES[missing[0]]}' package, which is not installed" in done.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_held_out_prompts_that_are_also_train_prompts_are_counted_in_a_warning(tmp_path, tiny_model_dir):
+    lines: list[str] = []
+    rows = [{"prompt": f"q{i % 5}:", "answer": "7"} for i in range(40)]  # 5 prompts, each 8 times: any split overlaps
+    GRPOTrainer(model=str(tiny_model_dir), reward_funcs=completion_length, args=trl_config(tmp_path / "run", max_steps=1),
+                train_dataset=Dataset.from_list(rows), log=lambda *a: lines.append(" ".join(map(str, a))))
+    assert any(re.match(r"warning: [1-4] of the 4 held-out prompts also appear in the train split", line) for line in lines), lines

@@ -43,6 +43,14 @@ def has_answers(data: DatasetDict) -> bool:
     return "answer" in data["train"].column_names
 
 
+def overlapping_prompts(data: DatasetDict) -> int:
+    """How many held-out prompts also appear in the train split (a dataset with repeated prompts splits into overlapping halves)."""
+    import json
+
+    seen = {json.dumps(p, sort_keys=True) for p in data["train"]["prompt"]}
+    return sum(json.dumps(p, sort_keys=True) in seen for p in data["test"]["prompt"])
+
+
 def is_correct(completion: str, answer: str) -> bool:
     """The correctness check of every built-in task and of user datasets: exact match, stripped."""
     return normalize(completion) == normalize(str(answer))

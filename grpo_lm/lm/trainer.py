@@ -80,7 +80,7 @@ from grpo_lm.lm.models import (
     resolve_model_path,
 )
 from grpo_lm.lm.scoring import RewardSet
-from grpo_lm.lm.tasks import builtin_task_data, get_task, has_answers, is_correct, load_user_data, prepare_splits
+from grpo_lm.lm.tasks import builtin_task_data, get_task, has_answers, is_correct, load_user_data, overlapping_prompts, prepare_splits
 from grpo_lm.lm.tiny_model import BUILTIN_TINY
 from grpo_lm.losses import policy_loss
 from grpo_lm.outputs import JsonlWriter, peak_memory_mb, plot_training_curves, read_jsonl, write_json
@@ -286,6 +286,10 @@ class GRPOTrainer:
             self.model, self.optimizer = model.to(self.accelerator.device), optimizer
         self.train_rows = self.data["train"]
         self.eval_rows = self.data["test"].select(range(min(cfg.num_eval_prompts, len(self.data["test"])))).to_list()
+        overlap = overlapping_prompts(self.data)
+        if overlap:
+            self.log(f"warning: {overlap} of the {len(self.data['test'])} held-out prompts also appear in the train split, so held-out "
+                     "scores partly measure recall; give a test split of distinct prompts (dataset_test_split or eval_dataset)")
         self.metrics = JsonlWriter(self.output_dir / "metrics.jsonl")
         self.completions_log = JsonlWriter(self.output_dir / "completions.jsonl")
         self.step = 0
@@ -859,6 +863,8 @@ class GRPOTrainer:
         metric = "accuracy" if "accuracy" in final_eval else "reward_mean"
         before, after = self.initial_eval[metric], final_eval[metric]
         gain = f"{100 * (after - before):+.1f} pp, " if metric == "accuracy" else ""
+        if metric == "accuracy" and len(self.eval_rows) < 100:  # a small evaluation's accuracy is a noisy figure: say how noisy
+            gain += f"SE {math.sqrt(after * (1 - after) / len(self.eval_rows)):.3f}, "
         optimised = ", ".join(f"{name} {_fmt(self.initial_eval.get(f'rewards/{name}/mean'))} -> {_fmt(final_eval.get(f'rewards/{name}/mean'))}"
                               for name in self.rewards.names)
         self.log(f"Held-out {metric.replace('_mean', '')}: initial {before:.3f} -> final {after:.3f} "
