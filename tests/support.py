@@ -4,10 +4,11 @@ turns NaN on cue, and scoring a rollout with its gradients to compare two ways o
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import subprocess
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -97,6 +98,21 @@ def scores_and_grads(model: Any, r: Rollout, **kwargs: Any) -> tuple[torch.Tenso
                                    with_entropy=True, **kwargs)
     (logp * r.completion_mask).sum().backward()
     return logp.detach(), entropy, {n: p.grad.clone() for n, p in model.named_parameters()}
+
+
+@contextlib.contextmanager
+def largest_saved(last_dim: int) -> Iterator[list[int]]:
+    """Within the block, record the elements of every tensor with ``last_dim`` as its last dimension that autograd keeps for the
+    backward; ``max()`` of the yielded list (which starts at 0) is the largest such tensor."""
+    sizes = [0]
+
+    def pack(t: torch.Tensor) -> torch.Tensor:
+        if t.dim() and t.shape[-1] == last_dim:
+            sizes.append(t.numel())
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        yield sizes
 
 
 def assert_same_scores(a: tuple, b: tuple, mask: torch.Tensor) -> None:

@@ -6,7 +6,7 @@ import json
 import pytest
 import torch
 from peft import LoraConfig, get_peft_model
-from support import assert_same_scores, scores_and_grads
+from support import assert_same_scores, largest_saved, scores_and_grads
 from transformers import (
     AutoModelForCausalLM,
     AutoTokenizer,
@@ -226,15 +226,8 @@ def test_scoring_chunks_by_itself_past_the_logits_budget(fast):
     completion_mask[::2, -5:] = 0
 
     def run(chunk_size):
-        saved = [0]
-
-        def pack(x):
-            if x.dim() and x.shape[-1] == vocab:
-                saved.append(x.numel())
-            return x
-
         model.zero_grad()
-        with torch.autograd.graph.saved_tensors_hooks(pack, lambda x: x):
+        with largest_saved(vocab) as saved:
             logp, _ = token_logprobs(model, prompt_ids, prompt_mask, completion_ids, completion_mask, chunk_size=chunk_size, fast=fast)
         (logp * completion_mask).sum().backward()
         return logp.detach(), {n: p.grad.clone() for n, p in model.named_parameters()}, max(saved)

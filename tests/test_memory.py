@@ -4,6 +4,7 @@ import json
 
 import pytest
 import torch
+from support import largest_saved
 from transformers import AutoModelForCausalLM
 
 from grpo_lm.config import GRPOConfig
@@ -50,14 +51,7 @@ def test_chunked_backward_keeps_no_full_vocabulary_tensor(tiny_model_dir):
 
     def largest_saved_vocab_tensor(chunk_size):
         """The most elements of any [..., vocab] tensor autograd keeps for the backward pass."""
-        sizes = [0]
-
-        def pack(t):
-            if t.dim() and t.shape[-1] == vocab:
-                sizes.append(t.numel())
-            return t
-
-        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        with largest_saved(vocab) as sizes:
             token_logprobs(model, *batch(), chunk_size=chunk_size)
         return max(sizes)
 

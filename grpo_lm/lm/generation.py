@@ -210,19 +210,19 @@ def token_logprobs(
     b, t = completion_ids.shape
     if chunk_size is None:
         chunk_size = auto_chunk_size(b, t, model.config.vocab_size)
-    # fast_decoder takes no checkpointing; the check walks every module, so it is left out there.
-    shareable = group_size > 1 and (fast or not _checkpointing(model)) and prompts_in_groups(prompt_ids, prompt_mask, group_size)
-    if chunk_size > 0 and fast:
-        hidden = fast_decoder.shared_prompt_logits(model, prompt_ids, prompt_mask, completion_ids, completion_mask,
-                                                   group_size if shareable else 1, position_ids_from_mask(attention_mask), project=False)
-        return chunked_scores(hidden, model.get_output_embeddings(), completion_ids, temperature=temperature, with_entropy=with_entropy,
-                              chunk_size=chunk_size)
-    if chunk_size > 0:
+    if chunk_size > 0 and not fast:
         return chunked_token_logprobs(model, input_ids, attention_mask, completion_ids, temperature=temperature,
                                       with_entropy=with_entropy, chunk_size=chunk_size)
+    # fast_decoder takes no checkpointing; the check walks every module, so it is left out there.
+    shareable = group_size > 1 and (fast or not _checkpointing(model)) and prompts_in_groups(prompt_ids, prompt_mask, group_size)
     if fast:
+        # Chunked, the head is applied by chunked_scores: the pass stops at the final norm's hidden states [B, T, D].
         logits = fast_decoder.shared_prompt_logits(model, prompt_ids, prompt_mask, completion_ids, completion_mask,
-                                                 group_size if shareable else 1, position_ids_from_mask(attention_mask))
+                                                 group_size if shareable else 1, position_ids_from_mask(attention_mask),
+                                                 project=chunk_size == 0)
+        if chunk_size > 0:
+            return chunked_scores(logits, model.get_output_embeddings(), completion_ids, temperature=temperature,
+                                  with_entropy=with_entropy, chunk_size=chunk_size)
     elif shareable:
         logits = shared_prompt_logits(model, prompt_ids, prompt_mask, completion_ids, completion_mask, group_size)
     else:

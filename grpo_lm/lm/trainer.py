@@ -741,7 +741,8 @@ class GRPOTrainer:
         if self.initial_eval is None:
             self.initial_eval = self.evaluate()
         if self.is_main:
-            self.log(f"Initial held-out {self.headline(self.initial_eval)} on {len(self.eval_rows)} prompts; "
+            metric = self.headline_metric
+            self.log(f"Initial held-out {metric.removesuffix('_mean')} {self.initial_eval[metric]:.3f} on {len(self.eval_rows)} prompts; "
                      f"training {cfg.max_steps} steps of {cfg.prompts_per_step} prompts x {cfg.num_generations} completions "
                      f"on {self.accelerator.num_processes} process(es) -> {self.output_dir}")
         if cfg.report_to != "none":
@@ -822,9 +823,10 @@ class GRPOTrainer:
         if self.cfg.report_to != "none":
             self.accelerator.log({k: v for k, v in row.items() if isinstance(v, (int, float))}, step=self.step)
 
-    def headline(self, scores: Mapping[str, float]) -> str:
+    @property
+    def headline_metric(self) -> str:
         """The held-out score the logs lead with: accuracy where the data has answers, else the mean reward."""
-        return f"accuracy {scores['accuracy']:.3f}" if "accuracy" in scores else f"reward {scores.get('reward_mean', float('nan')):.3f}"
+        return "accuracy" if self.has_answers else "reward_mean"
 
     def _finish(self, wall_seconds: float) -> dict[str, Any]:
         """Save final/, summary.json and the plot (main process; the others return {})."""
@@ -860,14 +862,14 @@ class GRPOTrainer:
         plot_training_curves(rows, self.output_dir / "training_curves.png", initial_eval=self.initial_eval,
                              title=f"GRPO on {cfg.dataset_name or cfg.task}, seed {cfg.seed}")
         assert self.initial_eval is not None
-        metric = "accuracy" if "accuracy" in final_eval else "reward_mean"
+        metric = self.headline_metric
         before, after = self.initial_eval[metric], final_eval[metric]
         gain = f"{100 * (after - before):+.1f} pp, " if metric == "accuracy" else ""
         if metric == "accuracy" and len(self.eval_rows) < 100:  # a small evaluation's accuracy is a noisy figure: say how noisy
             gain += f"SE {math.sqrt(after * (1 - after) / len(self.eval_rows)):.3f}, "
         optimised = ", ".join(f"{name} {_fmt(self.initial_eval.get(f'rewards/{name}/mean'))} -> {_fmt(final_eval.get(f'rewards/{name}/mean'))}"
                               for name in self.rewards.names)
-        self.log(f"Held-out {metric.replace('_mean', '')}: initial {before:.3f} -> final {after:.3f} "
+        self.log(f"Held-out {metric.removesuffix('_mean')}: initial {before:.3f} -> final {after:.3f} "
                  f"({gain}{len(self.eval_rows)} prompts, greedy); rewards {optimised}; {self.step} steps, "
                  f"{self.completions_sampled} completions, {wall_seconds:.0f} s. Outputs in {self.output_dir}/")
         return summary
