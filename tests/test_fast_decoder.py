@@ -238,3 +238,43 @@ def test_scoring_chunks_by_itself_past_the_logits_budget(fast):
     torch.testing.assert_close(logp, plain_logp, atol=1e-5, rtol=1e-5)
     for name, grad in plain_grads.items():
         torch.testing.assert_close(grads[name], grad, atol=1e-6, rtol=1e-4, msg=name)
+
+
+def test_fast_backward_builds_one_vocabulary_gradient_and_keeps_no_gate_up_copy():
+    """A tied head's and the lookup's gradients land in one [V, D] tensor, and no [2I, D] concatenation waits for the backward."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    model = ARCHITECTURES["qwen2"]().train()  # tied head
+    vocab, width = model.config.vocab_size, model.config.hidden_size
+    gate_up = (2 * model.config.intermediate_size, width)
+
+    class VocabularyBuffers(TorchDispatchMode):
+        """The storages of the [V, D]-sized tensors that operators return (views and in-place results share theirs)."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.storages: set[int] = set()
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            for t in out if isinstance(out, (tuple, list)) else [out]:
+                if isinstance(t, torch.Tensor) and t.numel() == vocab * width:
+                    self.storages.add(t.untyped_storage().data_ptr())
+            return out
+
+    ids = torch.randint(3, vocab, (4, 6))
+    mask = torch.ones_like(ids)
+    saved: list[tuple[int, ...]] = []
+    with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(tuple(t.shape)) or t, lambda t: t):
+        logp, _ = token_logprobs(model, ids[:, :3], mask[:, :3], ids[:, 3:], mask[:, 3:], fast=True)
+    assert gate_up not in saved
+    with VocabularyBuffers() as backward:
+        logp.sum().backward()
+    weight = model.model.embed_tokens.weight
+    assert model.lm_head.weight is weight
+    # Beside the weight's own storage (views of it feed the matmuls), one buffer: the head's gradient, which the lookup adds into.
+    assert backward.storages - {weight.untyped_storage().data_ptr()} == {weight.grad.untyped_storage().data_ptr()}
+    grad = weight.grad.clone()
+    model.zero_grad()
+    token_logprobs(model, ids[:, :3], mask[:, :3], ids[:, 3:], mask[:, 3:])[0].sum().backward()  # transformers' forward
+    torch.testing.assert_close(grad, weight.grad, atol=1e-5, rtol=1e-4)

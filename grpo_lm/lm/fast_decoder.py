@@ -12,7 +12,13 @@ over dozens of operators per layer. This module computes the same function as ``
 
 * **q, k and v take one matmul**, from weights concatenated on each call. In training the
   concatenation is inside autograd, so the gradients land on the model's own ``q_proj``,
-  ``k_proj`` and ``v_proj``. The same goes for ``gate_proj`` and ``up_proj``.
+  ``k_proj`` and ``v_proj``. The same goes for ``gate_proj`` and ``up_proj``, whose concatenation is
+  the largest weight of a block ([2 I, D]): under autograd :class:`ConcatLinear` forms it for the
+  matmul and again in the backward pass, rather than keeping a copy of it alive between the two.
+* **The embedding's gradient is added into the weight's own ``.grad``** (:class:`EmbeddingIntoGrad`).
+  With a tied head, autograd would hold the head's [V, D] gradient while the lookup's backward
+  builds a second dense [V, D] one, then add them: at Qwen's 151,936-entry vocabulary that is
+  545 MB of float32 more at the peak of the backward pass.
 * **The rotary embedding is one complex multiply.** The q and k rows of each head are permuted from
   transformers' half-split layout (dims i and i + d/2 rotate together) into adjacent pairs. One
   permutation is applied to both q and k, so every q.k dot product, and hence the attention, is
@@ -42,6 +48,7 @@ trainer decides) gradient checkpointing, chunked scoring and the sharded engines
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -107,8 +114,8 @@ class Layer:
     o_bias: torch.Tensor | None
     norm2: torch.Tensor
     """[D] post-attention RMSNorm weight."""
-    gate_up: torch.Tensor
-    """[2 I, D]: gate, then up."""
+    gate_up: torch.Tensor | tuple[torch.Tensor, torch.Tensor]
+    """[2 I, D]: gate, then up; under autograd the two [I, D] weights, which :class:`ConcatLinear` concatenates."""
     gate_up_bias: torch.Tensor | None
     down: torch.Tensor
     """[D, I]."""
@@ -164,6 +171,7 @@ def weights(model: PreTrainedModel) -> Weights:
         return None if all(m.bias is None for m in ms) else torch.cat([m.bias if m.bias is not None else m.weight.new_zeros(m.out_features)
                                                                         for m in ms])
 
+    training = torch.is_grad_enabled() and model.model.embed_tokens.weight.requires_grad
     layers = []
     for layer in model.model.layers:
         attn, mlp = layer.self_attn, layer.mlp
@@ -177,7 +185,8 @@ def weights(model: PreTrainedModel) -> Weights:
             q_norm=None if q_norm is None else q_norm.weight[paired] * attn.scaling,
             k_norm=None if k_norm is None else k_norm.weight[paired],
             o=attn.o_proj.weight, o_bias=attn.o_proj.bias, norm2=layer.post_attention_layernorm.weight,
-            gate_up=torch.cat([mlp.gate_proj.weight, mlp.up_proj.weight]), gate_up_bias=cat_bias(mlp.gate_proj, mlp.up_proj),
+            gate_up=(mlp.gate_proj.weight, mlp.up_proj.weight) if training else torch.cat([mlp.gate_proj.weight, mlp.up_proj.weight]),
+            gate_up_bias=cat_bias(mlp.gate_proj, mlp.up_proj),
             down=mlp.down_proj.weight, down_bias=mlp.down_proj.bias))
     rotary = model.model.rotary_emb
     return Weights(model.model.embed_tokens.weight, layers, model.model.norm.weight, model.lm_head.weight,
@@ -262,7 +271,8 @@ def forward(w: Weights, segments: list[Segment], project: bool = True) -> tuple[
     for seg in segments:  # queries of one kv head side by side, [b, 1, g*s, K]
         b, s = seg.ids.shape
         biases.append(seg.bias if g == 1 else seg.bias.unsqueeze(2).expand(b, 1, g, s, seg.bias.shape[-1]).reshape(b, 1, g * s, -1))
-    x = F.embedding(_flat([_pick(seg.ids.reshape(-1), pick) for seg, pick in zip(segments, picks)]), w.embed)  # [n, D]
+    ids = _flat([_pick(seg.ids.reshape(-1), pick) for seg, pick in zip(segments, picks)])  # [n]
+    x = embed(ids, w.embed)  # [n, D]
     new_kv: list[list[tuple[torch.Tensor, torch.Tensor]]] = [[] for _ in segments]
     for i, layer in enumerate(w.layers):
         qkv = F.linear(F.rms_norm(x, (x.shape[-1],), layer.norm1, w.eps), layer.qkv, layer.qkv_bias).view(-1, h + 2 * kvh, hd)  # [n, H+2KV, hd]
@@ -287,7 +297,10 @@ def forward(w: Weights, segments: list[Segment], project: bool = True) -> tuple[
             out = torch.matmul(torch.softmax(scores, dim=-1, dtype=torch.float32).to(v.dtype), v)  # [b, KV, g*s, hd]
             outs.append(_pick(out.view(b, h, s, hd).transpose(1, 2).reshape(b * s, h * hd), pick))
         x = x + F.linear(_flat(outs), layer.o, layer.o_bias)
-        gate, up = F.linear(F.rms_norm(x, (x.shape[-1],), layer.norm2, w.eps), layer.gate_up, layer.gate_up_bias).chunk(2, dim=-1)
+        normed = F.rms_norm(x, (x.shape[-1],), layer.norm2, w.eps)
+        gate_up = (ConcatLinear.apply(normed, *layer.gate_up, layer.gate_up_bias) if isinstance(layer.gate_up, tuple)
+                   else F.linear(normed, layer.gate_up, layer.gate_up_bias))
+        gate, up = gate_up.chunk(2, dim=-1)
         x = x + F.linear(F.silu(gate) * up, layer.down, layer.down_bias)
     kept = []
     for seg, pick, rows in zip(segments, picks, x.split(sizes)):
@@ -297,6 +310,66 @@ def forward(w: Weights, segments: list[Segment], project: bool = True) -> tuple[
     if project:
         out = F.linear(out, w.head)
     return [part.view(*r.shape[:2], -1) for part, r in zip(out.split([r.shape[0] * r.shape[1] for r in kept]), kept)], new_kv
+
+
+class ConcatLinear(torch.autograd.Function):
+    """``F.linear(x, cat([w1, w2]), bias)`` that saves w1 and w2 themselves, not their concatenation, for the backward pass.
+
+    Autograd's own ``cat`` keeps the [2 I, D] copy alive from the forward to the backward pass of
+    its block: 35 MB a layer at Qwen2.5-0.5B's width. Concatenating again in the backward pass costs
+    one copy of the weights and keeps the backward at two matmuls.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor, w1: torch.Tensor, w2: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        ctx.save_for_backward(x, w1, w2)
+        ctx.has_bias = bias is not None
+        return F.linear(x, torch.cat([w1, w2]), bias)  # [n, I1 + I2]
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        x, w1, w2 = ctx.saved_tensors
+        grad_x = grad @ torch.cat([w1, w2]) if ctx.needs_input_grad[0] else None  # [n, D]
+        grad_w = grad.t() @ x if ctx.needs_input_grad[1] or ctx.needs_input_grad[2] else None  # [I1 + I2, D]
+        gw1, gw2 = grad_w.split([w1.shape[0], w2.shape[0]]) if grad_w is not None else (None, None)
+        return grad_x, gw1, gw2, grad.sum(0) if ctx.has_bias and ctx.needs_input_grad[3] else None
+
+
+class EmbeddingIntoGrad(torch.autograd.Function):
+    """``F.embedding(ids, weight)`` whose backward adds the rows' gradients into ``weight.grad`` in place.
+
+    A tied head's gradient is a dense [V, D] tensor and so is a lookup's, and autograd sums the two
+    out of place. Here the weight is not an input of the graph node (a 0-element ``anchor`` that
+    requires grad is, so that the backward runs; the weight rides in a tuple), so autograd writes the head's gradient into
+    ``weight.grad`` as soon as the head's backward is done, and this backward, the last one, puts
+    the rows into it with ``index_add_``. If ``weight.grad`` is still None (an untied embedding), a
+    zero one is made for them, which is what the dense backward would have built. The sum is the
+    same either way; only the peak differs. Gradients taken with ``torch.autograd.grad`` would miss
+    these rows, so the trainer uses ``backward()``.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, ids: torch.Tensor, anchor: torch.Tensor, holder: tuple[torch.Tensor]) -> torch.Tensor:
+        ctx.save_for_backward(ids)
+        ctx.weight = holder[0]
+        return F.embedding(ids, holder[0])  # [n, D]
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[None, None, None]:
+        (ids,) = ctx.saved_tensors
+        weight = ctx.weight
+        if weight.grad is None:
+            weight.grad = torch.zeros_like(weight)
+        weight.grad.index_add_(0, ids, grad.to(weight.dtype))
+        return None, None, None
+
+
+def embed(ids: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """The rows ``ids`` [n] of ``weight`` [V, D]; under autograd through :class:`EmbeddingIntoGrad`."""
+    if not (torch.is_grad_enabled() and weight.requires_grad):
+        return F.embedding(ids, weight)
+    # Wrapped in a tuple, the weight is no input of the node: only the anchor ties it into the graph.
+    return EmbeddingIntoGrad.apply(ids, weight.new_empty(0).requires_grad_(), (weight,))
 
 
 def _pick(flat: torch.Tensor, rows: torch.Tensor | None) -> torch.Tensor:

@@ -438,9 +438,12 @@ class ChunkedHeadLogprobs(torch.autograd.Function):
         grad_weight = torch.zeros_like(weight) if ctx.needs_input_grad[1] else None
         for s in range(0, ids.shape[0], ctx.chunk):
             h = hidden[s:s + ctx.chunk]
-            dz = torch.softmax(F.linear(h, weight).float() / ctx.temperature, dim=-1).neg_()  # [c, V]: -p
+            # One [c, V] buffer, worked in place: the logits become -p, then (onehot - p) g / temperature.
+            dz = F.linear(h, weight).float().div_(ctx.temperature)  # [c, V]
+            dz.sub_(dz.amax(dim=-1, keepdim=True)).exp_()
+            dz.div_(dz.sum(dim=-1, keepdim=True)).neg_()  # -p
             dz.scatter_add_(-1, ids[s:s + ctx.chunk].unsqueeze(-1), torch.ones_like(dz[:, :1]))  # onehot - p
-            dz = (dz * (grad_logp[s:s + ctx.chunk].unsqueeze(-1) / ctx.temperature)).to(weight.dtype)
+            dz = dz.mul_(grad_logp[s:s + ctx.chunk].unsqueeze(-1) / ctx.temperature).to(weight.dtype)
             if grad_hidden is not None:
                 grad_hidden[s:s + ctx.chunk] = dz @ weight
             if grad_weight is not None:
