@@ -5,6 +5,7 @@
     grpo-lm generate [--config FILE.yaml] [--key value ...]   print completions
     grpo-lm classic  [--config FILE.yaml] [--key value ...]   GRPO, PPO or Hybrid GRPO on a gymnasium env
     grpo-lm rewards                                           list the registered reward functions
+    grpo-lm report   RUN_DIR [RUN_DIR ...] [--output FILE]    one offline HTML page of runs' curves and completions
 
 Each command's ``--help`` lists every option with its documentation. A problem the user can fix is
 reported as one line naming the option or file, with exit status 2; ``--debug`` shows the traceback.
@@ -97,9 +98,15 @@ def rewards(argv: list[str]) -> int:
     return 0
 
 
+def report(argv: list[str]) -> int:
+    from grpo_lm.report import main as report_main
+
+    return report_main(argv)
+
+
 LM_COMMANDS = ("train", "eval", "generate")
 COMMANDS: dict[str, Callable[[list[str]], int]] = {"train": train, "eval": evaluate, "generate": generate, "classic": classic,
-                                                   "rewards": rewards}
+                                                   "rewards": rewards, "report": report}
 
 
 def _quiet_library_progress_bars() -> None:
