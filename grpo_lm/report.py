@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from grpo_lm.errors import ConfigError
-from grpo_lm.outputs import read_jsonl
+from grpo_lm.outputs import _clean, read_jsonl  # _clean: NaN and inf as null, as the runs' own files write them
 
 # plotly's default colorway, set per run so that one run has one colour in every panel.
 COLORS = ("#636efa", "#ef553b", "#00cc96", "#ab63fa", "#ffa15a", "#19d3f3", "#ff6692", "#b6e880", "#ff97ff", "#fecb52")
@@ -194,13 +194,25 @@ def completion_columns(rows: list[dict[str, Any]]) -> list[str]:
     return [k for k in ("prompt", "answer", "completion", *rewards, "reward", "advantage", "correct") if k in present]
 
 
+def as_text(value: Any) -> Any:
+    """A table cell: a conversational prompt (a list of messages) as one ``role: content`` line per message, any other
+    list or dict as JSON, a number, boolean, string or null as it is.
+
+    >>> as_text([{"role": "system", "content": "Add."}, {"role": "user", "content": "2+2="}])
+    'system: Add.\\nuser: 2+2='
+    """
+    if isinstance(value, list) and all(isinstance(m, dict) and "role" in m for m in value):
+        return "\n".join(f"{m['role']}: {m.get('content', '')}" for m in value)
+    return json.dumps(value) if isinstance(value, (list, dict)) else value
+
+
 def completions_by_step(run: Run) -> dict[str, Any] | None:
     """A run's logged completions grouped by step (keys are strings: JSON's), with the table's columns; None if it logged none."""
     if not run.completions:
         return None
     steps: dict[str, list[dict[str, Any]]] = {}
     for row in run.completions:
-        steps.setdefault(str(row.get("step")), []).append({k: v for k, v in row.items() if k != "step"})
+        steps.setdefault(str(row.get("step")), []).append({k: as_text(v) for k, v in row.items() if k != "step"})
     return {"run": run.name, "columns": completion_columns(run.completions), "steps": steps}
 
 
@@ -216,8 +228,9 @@ def run_summary(run: Run) -> dict[str, Any]:
         row = {"run": run.name, "kind": "classic", "progress": f"{last['env_steps']} env steps, {last['update']} updates"}
         if not s:
             return {**row, "what": "", "result": "running (no summary.json yet)"}
-        return {**row, "what": f"{s.get('algo')} on {s.get('env_id')}",
-                "result": f"last-20 mean return {_fmt(s.get('final_return_mean'), 1)} (threshold {s.get('return_threshold')})"}
+        threshold = _number(s.get("return_threshold"))
+        result = f"last-20 mean return {_fmt(s.get('final_return_mean'), 1)}" + (f" (threshold {threshold:g})" if threshold is not None else "")
+        return {**row, "what": f"{s.get('algo')} on {s.get('env_id')}", "result": result}
     row = {"run": run.name, "kind": "lm", "progress": f"step {last['step']}, {last.get('completions_sampled')} completions"}
     if not s:
         return {**row, "what": "", "result": "running (no summary.json yet)"}
@@ -242,17 +255,6 @@ def gather(runs: list[Run]) -> dict[str, Any]:
             {"title": "Metrics of the classic-control runs, against environment steps", "panels": classic},
         ],
     }
-
-
-def _clean(value: Any) -> Any:
-    """JSON has no NaN or inf: null, as the runs' own files write them."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_clean(v) for v in value]
-    return value
 
 
 def script_json(data: Any) -> str:
@@ -281,6 +283,8 @@ def write_report(paths: list[str | Path], output: str | Path) -> Path:
     """Read the runs, then write the page atomically (every run is read before anything is written)."""
     runs = load_runs(paths)
     output = Path(output)
+    if output.is_dir():
+        raise ConfigError(f"--output {output}: is a directory; give the HTML file to write, e.g. {output / 'report.html'}")
     if not output.parent.is_dir():
         raise ConfigError(f"--output {output}: the directory {output.parent} does not exist; create it or write elsewhere")
     html = render(runs)
