@@ -316,7 +316,7 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     num_completions_to_print: int | None = None
     """Completions printed by log_completions; default all of the main process's batch."""
     report_to: Literal["none", "tensorboard", "wandb", "trackio"] = "none"
-    """Also send metrics to this tracker through accelerate (metrics.jsonl is always written); from Python, a list of one tracker is taken too."""
+    """Also send each metrics.jsonl row and each completions.jsonl sample (as a table) to this tracker: tensorboard writes output_dir/tensorboard, wandb output_dir/wandb (offline unless WANDB_MODE is set), trackio its own store (TRACKIO_DIR); from Python, a list of one tracker is taken too."""
     bf16: bool = False
     """TRL's mixed precision: forwards run under bfloat16 autocast while the weights and optimizer stay in dtype (float32)."""
     resume: bool = False

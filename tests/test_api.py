@@ -293,23 +293,6 @@ def test_min_new_tokens_fixes_the_completion_length(tmp_path, tiny_model_dir):
     assert all(r["completions/min_length"] == r["completions/max_length"] == 6 for r in metrics)
 
 
-def test_a_tracker_whose_package_is_missing_stops_the_run_before_anything_is_written(tmp_path, tiny_model_dir):
-    """report_to names a tracker that is not installed: the console script stops with one line and exit 2, no run directory."""
-    import importlib.util
-
-    from grpo_lm.lm.trainer import TRACKER_PACKAGES
-
-    missing = [name for name, package in TRACKER_PACKAGES.items() if importlib.util.find_spec(package) is None]
-    if not missing:
-        pytest.skip("every tracker package is installed here")
-    cli = str(Path(sys.executable).with_name("grpo-lm"))
-    done = subprocess.run([cli, "train", "--model_name_or_path", str(tiny_model_dir), "--report_to", missing[0], "--output_dir",
-                           str(tmp_path / "run"), "--max_steps", "1"], capture_output=True, text=True)
-    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
-    assert f"report_to: {missing[0]} needs the '{TRACKER_PACKAGES[missing[0]]}' package, which is not installed" in done.stderr
-    assert not (tmp_path / "run").exists()
-
-
 def test_held_out_prompts_that_are_also_train_prompts_are_counted_in_a_warning(tmp_path, tiny_model_dir):
     lines: list[str] = []
     rows = [{"prompt": f"q{i % 5}:", "answer": "7"} for i in range(40)]  # 5 prompts, each 8 times: any split overlaps

@@ -101,6 +101,8 @@ class ClassicConfig:
     """Continue the run in output_dir from its last checkpoint."""
     overwrite: bool = False
     """Replace a run already in output_dir."""
+    report_to: Literal["none", "tensorboard", "wandb", "trackio"] = "none"
+    """Also send each metrics.jsonl row to this tracker, at its env_steps: tensorboard writes output_dir/tensorboard, wandb output_dir/wandb (offline unless WANDB_MODE is set), trackio its own store (TRACKIO_DIR)."""
     torch_threads: int = 1
     """CPU threads for torch; small MLPs run fastest on one, which also lets seeds run side by side."""
     progress: bool = True

@@ -63,6 +63,7 @@ from grpo_lm.classic.rollout import EpisodeBatch, EpisodeCollector, StepCollecto
 from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
 from grpo_lm.losses import policy_loss
 from grpo_lm.outputs import JsonlWriter, moving_average, read_jsonl, write_json
+from grpo_lm.trackers import TRACKER_DIRS, Tracker, check_tracker, start_tracker
 
 RUN_FILES = ("metrics.jsonl", "summary.json", "learning_curve.png", "config.json")
 RETURN_WINDOW = 20
@@ -109,6 +110,7 @@ class ClassicTrainer:
         self.cfg, self.log = cfg, log
         # Everything that can be refused is refused before the output directory is touched, so an
         # error never leaves a half-made run, nor deletes the run that --overwrite would replace.
+        check_tracker(cfg.report_to)
         self.output_dir = self._check_output_dir()
         torch.set_num_threads(cfg.torch_threads)
         torch.manual_seed(cfg.seed)
@@ -136,6 +138,7 @@ class ClassicTrainer:
         self.resume_from = list_checkpoints(self.output_dir)[-1] if cfg.resume else None
         self._prepare_output_dir()
         self.metrics = JsonlWriter(self.output_dir / "metrics.jsonl")
+        self.run_tracker = Tracker()  # report_to's, started by train()
 
     def _env_threshold(self) -> float | None:
         import gymnasium as gym
@@ -160,7 +163,7 @@ class ClassicTrainer:
         return out
 
     def _prepare_output_dir(self) -> None:
-        prepare_run_dir(self.output_dir, own=(*RUN_FILES, "final_policy.pt"), overwrite=self.cfg.overwrite)
+        prepare_run_dir(self.output_dir, own=(*RUN_FILES, "final_policy.pt", *TRACKER_DIRS), overwrite=self.cfg.overwrite)
 
     def _checkpoint(self) -> Path:
         """Save everything the next update depends on, so a resumed run goes on as this one would have."""
@@ -343,6 +346,8 @@ class ClassicTrainer:
         if self.resume_from is not None:
             self._restore()
         write_json(self.output_dir / "config.json", vars(cfg))
+        self.run_tracker = start_tracker(cfg.report_to, self.output_dir, vars(cfg),
+                                         resume_step=self.env_steps if self.resume_from is not None else None)
         bar = tqdm(total=cfg.total_timesteps, initial=min(self.env_steps, cfg.total_timesteps), unit="step", disable=not cfg.progress,
                    dynamic_ncols=True)
         start = time.perf_counter() - self.wall_seconds
@@ -371,6 +376,7 @@ class ClassicTrainer:
                         "wall_seconds": elapsed,
                     }
                     self.metrics.write(row)
+                    self.run_tracker.log(row, step=self.env_steps)
                     if self.nonfinite_streak >= cfg.max_nonfinite_steps:
                         # No checkpoint of this state: the last one written is the one to go back to.
                         where = last_checkpoint_note(self.output_dir)
@@ -411,6 +417,7 @@ class ClassicTrainer:
         plot_learning_curve(read_jsonl(self.output_dir / "metrics.jsonl"), self.tracker.history, self.output_dir / "learning_curve.png",
                             threshold=self.threshold, title=f"{cfg.algo} on {cfg.env_id} (seed {cfg.seed})")
         hit = summary["env_steps_to_threshold"]
+        self.run_tracker.finish()
         self.log(f"{cfg.algo} on {cfg.env_id}: last-{RETURN_WINDOW} mean return {summary['final_return_mean']:.1f}, "
                  f"threshold {self.threshold} {'reached at ' + str(hit) + ' env steps' if hit else 'not reached'}; "
                  f"{self.env_steps} steps in {wall_seconds:.0f} s ({summary['sps']:.0f} steps/s). Outputs in {self.output_dir}/")

@@ -36,7 +36,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
-import importlib.util
 import math
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -84,10 +83,9 @@ from grpo_lm.lm.tasks import builtin_task_data, get_task, has_answers, is_correc
 from grpo_lm.lm.tiny_model import BUILTIN_TINY
 from grpo_lm.losses import policy_loss
 from grpo_lm.outputs import JsonlWriter, peak_memory_mb, plot_training_curves, read_jsonl, write_json
+from grpo_lm.trackers import TRACKER_DIRS, Tracker, check_tracker, start_tracker
 
 RUN_MARKERS = ("metrics.jsonl", "summary.json", "final")
-TRACKER_PACKAGES = {"tensorboard": "tensorboard", "wandb": "wandb", "trackio": "trackio"}
-"""The package each report_to tracker needs; accelerate would only warn without it and run untracked."""
 RewardFuncs = str | Callable[..., Any] | list[str | Callable[..., Any]]
 """What ``reward_funcs`` takes: a registered name or spec, a callable, or a list of them."""
 
@@ -165,14 +163,6 @@ def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prom
                               f"completion tokens passes the model's {context}-token context; shorten the prompt or lower max_completion_length")
 
 
-def check_tracker(report_to: str) -> None:
-    """Refuse a tracker whose package is not installed (accelerate would warn and train untracked)."""
-    package = TRACKER_PACKAGES.get(report_to)
-    if package is not None and importlib.util.find_spec(package) is None:
-        raise ConfigError(f"report_to: {report_to} needs the '{package}' package, which is not installed; "
-                          f"pip install {package}, or set report_to: none")
-
-
 def frac_pos_adv_incorrect(advantages: torch.Tensor, correct: torch.Tensor) -> float | None:
     """Fraction of incorrect completions that got a positive advantage (None if none was incorrect).
 
@@ -242,8 +232,7 @@ class GRPOTrainer:
         state.wait_for_everyone()  # every process has checked the directory before the main one writes to it
         if self.is_main:
             self._prepare_output_dir()
-        self.accelerator = Accelerator(cpu=cfg.device == "cpu", log_with=None if cfg.report_to == "none" else cfg.report_to,
-                                       project_dir=str(self.output_dir))
+        self.accelerator = Accelerator(cpu=cfg.device == "cpu", project_dir=str(self.output_dir))
         self.sharded = self.accelerator.distributed_type in dist.SHARDED_ENGINES
         if self.sharded:
             self._check_sharded_engine()
@@ -301,6 +290,7 @@ class GRPOTrainer:
         self.initial_eval: dict[str, float] | None = None
         self._perm_cache: dict[int, list[int]] = {}
         self._unlogged: list[dict[str, Any]] = []  # metrics rows of the steps since the last written one (logging_steps)
+        self.tracker = Tracker()  # report_to's, started by train()
 
     # ----------------------------------------------------------------------------- set-up ----
     def _model_argument(self, model: str | PreTrainedModel | None) -> PreTrainedModel | None:
@@ -365,7 +355,7 @@ class GRPOTrainer:
         return out
 
     def _prepare_output_dir(self) -> None:
-        prepare_run_dir(self.output_dir, own=(*RUN_MARKERS, "completions.jsonl", "training_curves.png"), overwrite=self.cfg.overwrite)
+        prepare_run_dir(self.output_dir, own=(*RUN_MARKERS, "completions.jsonl", "training_curves.png", *TRACKER_DIRS), overwrite=self.cfg.overwrite)
 
     def _check_sharded_engine(self) -> None:
         """What a sharded engine (FSDP, DeepSpeed) needs: one forward/backward per update through its wrapper, and no
@@ -711,8 +701,10 @@ class GRPOTrainer:
         return rows
 
     def log_completions(self, batch: dict[str, Any], rollout: Rollout) -> None:
-        for row in self.completion_rows(batch, rollout, self.cfg.num_completions_to_log):
+        rows = self.completion_rows(batch, rollout, self.cfg.num_completions_to_log)
+        for row in rows:
             self.completions_log.write(row)
+        self.tracker.log_completions(rows, step=self.step)
 
     def print_completions(self, batch: dict[str, Any], rollout: Rollout) -> None:
         """log_completions (TRL's console table): one line per completion, its prompt as the model saw it."""
@@ -745,9 +737,9 @@ class GRPOTrainer:
             self.log(f"Initial held-out {metric.removesuffix('_mean')} {self.initial_eval[metric]:.3f} on {len(self.eval_rows)} prompts; "
                      f"training {cfg.max_steps} steps of {cfg.prompts_per_step} prompts x {cfg.num_generations} completions "
                      f"on {self.accelerator.num_processes} process(es) -> {self.output_dir}")
-        if cfg.report_to != "none":
-            self.accelerator.init_trackers("grpo-lm", config={k: v for k, v in dataclasses.asdict(cfg).items()
-                                                              if isinstance(v, (int, float, str, bool))})
+        if self.is_main:
+            self.tracker = start_tracker(cfg.report_to, self.output_dir, dataclasses.asdict(cfg),
+                                         resume_step=self.step if self.resume_from is not None else None)
         last_eval = dict(self.initial_eval)
         bar = tqdm(total=cfg.max_steps, initial=self.step, desc="grpo", unit="step", dynamic_ncols=True, disable=not self.is_main)
         try:
@@ -820,8 +812,7 @@ class GRPOTrainer:
                 continue
             row[key] = max(values) if key == "memory/peak_mb" else sum(values) / len(values)
         self.metrics.write(row)
-        if self.cfg.report_to != "none":
-            self.accelerator.log({k: v for k, v in row.items() if isinstance(v, (int, float))}, step=self.step)
+        self.tracker.log(row, step=self.step)
 
     @property
     def headline_metric(self) -> str:
@@ -829,14 +820,12 @@ class GRPOTrainer:
         return "accuracy" if self.has_answers else "reward_mean"
 
     def _finish(self, wall_seconds: float) -> dict[str, Any]:
-        """Save final/, summary.json and the plot (main process; the others return {})."""
-        cfg = self.cfg
+        """Save final/, summary.json and the plot, and end the tracker's run (main process; the others return {})."""
         # An engine's sharded parameters are assembled on the main process (a collective: every process calls it).
         state_dict = self.accelerator.get_state_dict(self.model) if self.sharded else None
         summary = self._write_final(wall_seconds, state_dict) if self.is_main else {}
         self.accelerator.wait_for_everyone()
-        if cfg.report_to != "none":
-            self.accelerator.end_training()  # also ends the process group, so after the last collective
+        self.tracker.finish()
         return summary
 
     def _write_final(self, wall_seconds: float, state_dict: dict[str, torch.Tensor] | None) -> dict[str, Any]:
