@@ -146,8 +146,13 @@ class WandbTracker(Tracker):
         self.wandb = wandb
         # Offline unless the user chose a mode: a run never needs a login or a network, and `wandb sync` uploads it later.
         mode = None if os.environ.get("WANDB_MODE") else "offline"
-        self.run = wandb.init(project=os.environ.get("WANDB_PROJECT") or PROJECT, name=output_dir.name, dir=str(output_dir),
-                              config=config, mode=mode)
+        try:
+            self.run = wandb.init(project=os.environ.get("WANDB_PROJECT") or PROJECT, name=output_dir.name, dir=str(output_dir),
+                                  config=config, mode=mode)
+        except wandb.errors.Error as exc:  # WANDB_MODE=online without a login, a server that refuses the run, ...
+            reason = " ".join(str(exc).split()).rstrip(".")
+            raise ConfigError(f"report_to: wandb could not start its run ({reason}); log in with `wandb login`, or unset WANDB_MODE "
+                              "to log offline") from None
 
     def log(self, row: Mapping[str, Any], step: int) -> None:
         self.run.log(scalars(row), step=step)

@@ -264,6 +264,21 @@ def test_a_tracker_whose_package_is_missing_stops_the_run_with_one_line_before_a
     assert not out.exists()
 
 
+@pytest.mark.parametrize("tracker", [needs("wandb")])
+def test_wandb_online_without_a_login_stops_with_one_line_and_leaves_no_run(tmp_path, tracker):
+    """WANDB_MODE=online with no API key (a fresh HOME): one line naming the fix, exit 2, and no file that marks a run, so the
+    same command runs once the user logs in or unsets WANDB_MODE."""
+    out, env = tmp_path / "run", run_env(tmp_path) | {"WANDB_MODE": "online"}
+    done = subprocess.run([CLI, "classic", "--report_to", tracker, "--output_dir", str(out), *CLASSIC_ARGS], capture_output=True,
+                          text=True, env=env, timeout=600)
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1, done.stderr
+    assert done.stderr.strip().endswith("report_to: wandb could not start its run (No API key configured. Use `wandb login` to log in); "
+                                        "log in with `wandb login`, or unset WANDB_MODE to log offline"), done.stderr
+    from grpo_lm.classic.trainer import RUN_FILES
+
+    assert not [name for name in RUN_FILES if (out / name).exists()]
+
+
 RESUMED_TRACKIO = """
 import sys
 from pathlib import Path

@@ -345,9 +345,10 @@ class ClassicTrainer:
         cfg = self.cfg
         if self.resume_from is not None:
             self._restore()
-        write_json(self.output_dir / "config.json", vars(cfg))
+        # The tracker first: one that cannot start stops the run before config.json marks the directory as holding one.
         self.run_tracker = start_tracker(cfg.report_to, self.output_dir, vars(cfg),
                                          resume_step=self.env_steps if self.resume_from is not None else None)
+        write_json(self.output_dir / "config.json", vars(cfg))
         bar = tqdm(total=cfg.total_timesteps, initial=min(self.env_steps, cfg.total_timesteps), unit="step", disable=not cfg.progress,
                    dynamic_ncols=True)
         start = time.perf_counter() - self.wall_seconds
