@@ -5,7 +5,7 @@ Accelerator, and accelerate only warns when a tracker's package is missing, then
 Here :func:`check_tracker` refuses that before the run directory is touched, and
 :func:`start_tracker` gives one object with three calls, the same in both modes:
 
-* ``log(row, step)``: the numbers of one metrics.jsonl row (None, text and lists are left out);
+* ``log(row, step)``: the numbers of one metrics.jsonl row (see :func:`scalars` for what is left out);
 * ``log_completions(rows, step)``: completions.jsonl's rows of that step as one table, as TRL
   logs its ``completions`` table: a ``wandb.Table`` or ``trackio.Table``, and for TensorBoard a
   markdown table in a text summary (the text dashboard renders it);
@@ -15,8 +15,9 @@ Where each one writes:
 
 * ``tensorboard``: ``output_dir/tensorboard`` (``tensorboard --logdir output_dir``). A resumed
   run purges the events from the resumed step on, so the curves have no doubled steps;
-* ``wandb``: ``output_dir/wandb``, in offline mode unless ``WANDB_MODE`` is set (``WANDB_MODE=online``
-  syncs as it runs; ``wandb sync output_dir/wandb/offline-run-*`` uploads an offline run later);
+* ``wandb``: ``output_dir/wandb``, in offline mode unless ``WANDB_MODE`` is set, when wandb's own mode
+  applies (``wandb sync output_dir/wandb/offline-run-*`` uploads an offline run later). A run that
+  wandb cannot start (``WANDB_MODE=online`` without a login) is a one-line ConfigError;
 * ``trackio``: trackio's own local store, ``TRACKIO_DIR`` (default ``~/.cache/huggingface/trackio``),
   so that ``trackio show`` compares runs; a resumed run continues the trackio run of the same name.
 

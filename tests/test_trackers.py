@@ -279,6 +279,22 @@ def test_wandb_online_without_a_login_stops_with_one_line_and_leaves_no_run(tmp_
     assert not [name for name in RUN_FILES if (out / name).exists()]
 
 
+def test_a_conversation_and_markdown_characters_survive_tensorboards_table(tmp_path):
+    """A conversational prompt is one cell of 'role: content' lines; a completion holding |, <, > and a newline reads back
+    as written (escaped for the markdown table and the HTML sanitiser, the newline as <br>)."""
+    pytest.importorskip("tensorboard", reason="report_to tensorboard needs 'tensorboard' installed")
+    from grpo_lm.trackers import start_tracker
+
+    conversation = [{"role": "system", "content": "Be brief."}, {"role": "user", "content": "What is 2+2?"}]
+    rows = [{"step": 4, "prompt": conversation, "completion": "a|b <i>4</i>\n&", "rewards/f": None, "advantage": 0.123456, "correct": True}]
+    tracker = start_tracker("tensorboard", tmp_path, {})
+    tracker.log_completions(rows, step=4)
+    tracker.finish()
+    _, tables, _ = read_tensorboard(tmp_path)
+    assert tables == {4: [["step", "prompt", "completion", "rewards/f", "advantage", "correct"],
+                          ["4", "system: Be brief.\nuser: What is 2+2?", "a|b <i>4</i>\n&", "", "0.1235", "True"]]}
+
+
 RESUMED_TRACKIO = """
 import sys
 from pathlib import Path
