@@ -244,7 +244,8 @@ def test_classic_mode_sends_every_metrics_row_to_the_tracker_at_its_env_steps(tm
     assert (json.loads(config.strip("`\n")) if tracker == "tensorboard" else config)["env_id"] == "CartPole-v1"
 
 
-@pytest.mark.parametrize(("mode", "tracker"), [*[("train", t) for t in TRACKERS], ("classic", "tensorboard")])
+# Each tracker in classic mode, whose start-up is the lighter, and LM mode once: both call the one check_tracker.
+@pytest.mark.parametrize(("mode", "tracker"), [*[("classic", t) for t in TRACKERS], ("train", "wandb")])
 def test_a_tracker_whose_package_is_missing_stops_the_run_with_one_line_before_anything_is_written(tmp_path, tiny_model_dir, mode, tracker):
     """The package is hidden from the run (a sitecustomize sets its sys.modules entry to None, so find_spec and import fail
     as if it were not installed): exit 2, one line naming the package and the fix, and no run directory."""
