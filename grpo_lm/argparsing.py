@@ -1,7 +1,8 @@
 """One set of option names for YAML files and command-line flags, built from a config dataclass.
 
 A config is a dataclass whose every field has a docstring written under it, CleanRL-style. That
-docstring is the field's ``--help`` text. Values are resolved in this order, later wins:
+docstring is the field's ``--help`` text, listed under the section comment (``# --- Title ---``)
+above the field in its class body. Values are resolved in this order, later wins:
 
     dataclass defaults  <  ``--config FILE.yaml``  <  ``--key value`` flags
 
@@ -19,6 +20,7 @@ import functools
 import inspect
 import json
 import math
+import re
 import textwrap
 import types
 import typing
@@ -55,6 +57,31 @@ def field_docs(cls: type) -> dict[str, str]:
             ):
                 docs[node.target.id] = " ".join(nxt.value.value.split())
     return docs
+
+
+SECTION = re.compile(r"\s*#\s*---\s*(?P<title>.+?)\s*---\s*$")
+"""A section comment in a config class body, ``# --- Title ---``: the fields below it, up to the next one, are one --help group."""
+
+
+@functools.cache
+def field_sections(cls: type) -> dict[str, str]:
+    """Map each field of a dataclass to the title of the section comment above it in its class body.
+
+    Sections live beside the fields they head, so a field added to a config lands in its group with
+    no list to keep in step; a field above every section comment is left out of the map.
+    """
+    sections: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        source = textwrap.dedent(inspect.getsource(klass))
+        titles = {i + 1: m["title"] for i, line in enumerate(source.splitlines()) if (m := SECTION.match(line))}
+        for node in ast.parse(source).body[0].body:  # type: ignore[attr-defined]
+            if isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name):
+                above = [line for line in titles if line < node.lineno]
+                if above:
+                    sections[node.target.id] = titles[max(above)]
+    return sections
 
 
 def _describe(tp: Any) -> str:
@@ -189,22 +216,30 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
 
 
 def build_parser(cls: type, prog: str, description: str) -> argparse.ArgumentParser:
-    """An argparse parser with one ``--name`` per field; every value arrives as a string."""
-    parser = argparse.ArgumentParser(prog=prog, description=description, allow_abbrev=False)
+    """An argparse parser with one ``--name`` per field, grouped by :func:`field_sections`; every value arrives as a string."""
+    # The usage line names the shape, not every option: argparse's own would run to 70 lines before the help.
+    parser = argparse.ArgumentParser(prog=prog, description=description, allow_abbrev=False,
+                                     usage=f"{prog} [-h] [--config FILE.yaml] [--OPTION VALUE ...]")
     parser.add_argument("--config", metavar="FILE.yaml", default=None, help="YAML file of options; flags given here override it")
     docs = field_docs(cls)
+    sections = field_sections(cls)
     hints = typing.get_type_hints(cls)
+    groups: dict[str, Any] = {}
     for f in dataclasses.fields(cls):
         if not f.init:
             continue
+        title = sections.get(f.name, "other options")
+        if title not in groups:
+            groups[title] = parser.add_argument_group(title)
+        group = groups[title]
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         tp = hints[f.name]
         help_text = f"{docs.get(f.name, '')} [{_describe(tp)}; default: {default}]".replace("%", "%%")
         if tp is bool:
             # `--flag` alone means true; `--flag false` is accepted too, as in YAML.
-            parser.add_argument(f"--{f.name}", nargs="?", const="true", default=argparse.SUPPRESS, metavar="BOOL", help=help_text)
+            group.add_argument(f"--{f.name}", nargs="?", const="true", default=argparse.SUPPRESS, metavar="BOOL", help=help_text)
         else:
-            parser.add_argument(f"--{f.name}", default=argparse.SUPPRESS, metavar=f.name.upper(), help=help_text)
+            group.add_argument(f"--{f.name}", default=argparse.SUPPRESS, metavar=f.name.upper(), help=help_text)
     return parser
 
 

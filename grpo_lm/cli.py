@@ -33,12 +33,16 @@ def train(argv: list[str]) -> int:
 
 
 def _model_and_data(cfg: Any) -> tuple[Any, Any, Any]:
+    """The data and the model, on the configured device (``auto``: a visible GPU, as train's accelerate picks for one process)."""
+    import torch
+
     from grpo_lm.lm.trainer import check_prompt_lengths, load_data, prepare_model
 
     data, key = load_data(cfg)
     model, tokenizer, _ = prepare_model(cfg, data, key, log=lambda m: print(m, file=sys.stderr))
     check_prompt_lengths(model, tokenizer, data, cfg.max_prompt_length, cfg.max_completion_length, cfg.chat_template_kwargs)
-    return model, tokenizer, data
+    device = "cuda" if cfg.device != "cpu" and torch.cuda.is_available() else "cpu"
+    return model.to(device), tokenizer, data
 
 
 def evaluate(argv: list[str]) -> int:
@@ -63,12 +67,15 @@ def evaluate(argv: list[str]) -> int:
 
 def generate(argv: list[str]) -> int:
     cfg = parse_args(GenerateConfig, argv, "grpo-lm generate", "Print completions of a model for some prompts.")
+    from transformers import set_seed
+
     from grpo_lm.lm.chat import render_prompts
     from grpo_lm.lm.generation import sample
 
     model, tokenizer, data = _model_and_data(cfg)
     prompts = cfg.prompts or list(data["test"]["prompt"])[: cfg.num_prompts]
     greedy = cfg.greedy and cfg.num_samples == 1
+    set_seed(cfg.seed)  # the same seed samples the same completions
     rollout = sample(model, tokenizer, [p for p in prompts for _ in range(cfg.num_samples)], greedy=greedy,
                      max_completion_length=cfg.max_completion_length, temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k,
                      chat_template_kwargs=cfg.chat_template_kwargs, min_new_tokens=cfg.min_completion_length)

@@ -1,7 +1,9 @@
 """Every option of ``grpo-lm train``, ``eval`` and ``generate``.
 
-The options shared by the commands live in small base dataclasses (model, task, sampling), so a
-name means the same thing everywhere and is documented once; each command's config combines them.
+The options shared by the commands live in small base dataclasses (model, task, rewards, sampling),
+so a name means the same thing everywhere and is documented once; each command's config combines
+the ones it reads, so its ``--help`` lists only those. A ``# --- Title ---`` comment heads each
+section of fields; ``--help`` lists the options in those sections.
 
 The names follow TRL's ``GRPOConfig`` (and its ``TrainingArguments``) wherever the concept is the
 same, with TRL's meaning, so a TRL script's config carries over: ``per_device_train_batch_size``,
@@ -73,6 +75,7 @@ def check_field_types(cfg: Any) -> None:
 class ModelConfig:
     """Which model to load, and where."""
 
+    # --- model, device and seed ---
     model_name_or_path: str = "builtin:tiny"
     """A local directory or hub id loadable by AutoModelForCausalLM, or `builtin:tiny` for the offline character-level model, built and warm-started on the task on first use and cached."""
     trust_remote_code: bool = False
@@ -89,6 +92,7 @@ class ModelConfig:
     seed: int = 0
     """Seed for data order, sampling and initialisation; the same seed gives the same run on CPU."""
 
+    # --- built-in model (builtin:tiny) ---
     warmstart_target_accuracy: float = 0.2
     """The built-in model's supervised warm start stops once greedy accuracy on a validation slice reaches this, leaving room for RL to show a gain."""
     warmstart_max_steps: int = 3000
@@ -126,8 +130,9 @@ class ModelConfig:
 
 @dataclass
 class TaskConfig:
-    """What the model is asked, how its answers are scored, how long they may be."""
+    """What the model is asked, and how long its answers may be."""
 
+    # --- data ---
     task: str = "addition"
     """Built-in toy task (addition, reversal, sorting). Its data, correctness check and default rewards are used unless dataset_name is set."""
     dataset_name: str | None = None
@@ -144,16 +149,8 @@ class TaskConfig:
     """Column holding the reference answer that the correctness check (accuracy) compares against; a dataset without it trains on its rewards alone, with no accuracy."""
     chat_template_kwargs: dict = field(default_factory=dict)
     """Extra keywords for the chat template when conversational prompts are rendered, e.g. {"enable_thinking": false} (JSON on the command line)."""
-    num_eval_prompts: int = 500
-    """Held-out prompts scored, greedily, at each evaluation (the first N of the held-out split)."""
 
-    reward_funcs: list[str] = field(default_factory=list)
-    """Reward functions: registered names (see `grpo-lm rewards`), `package.module:function`, or `path/to/file.py:function` (that file is executed as code). Empty means the task's default."""
-    reward_weights: list[float] | None = None
-    """One weight per reward function for their weighted sum; default all 1."""
-    reward_kwargs: dict = field(default_factory=dict)
-    """Factory parameters per reward_funcs entry, e.g. {"numeric_match": {"tolerance": 0.5}} (JSON on the command line)."""
-
+    # --- completion and prompt lengths ---
     max_completion_length: int = 8
     """Most new tokens sampled per completion; a completion that hits it without EOS counts as clipped."""
     min_completion_length: int = 1
@@ -170,7 +167,7 @@ class TaskConfig:
         if kwargs:
             raise ConfigError(f"generation_kwargs: {', '.join(map(repr, kwargs))} not taken here (only min_new_tokens); remove it")
         self.generation_kwargs = {}  # taken: the value now lives in min_completion_length
-        for name in ("max_completion_length", "max_prompt_length", "num_eval_prompts", "min_completion_length"):
+        for name in ("max_completion_length", "max_prompt_length", "min_completion_length"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
         if self.min_completion_length > self.max_completion_length:
@@ -178,6 +175,25 @@ class TaskConfig:
                               f"({self.max_completion_length}); lower it")
         if not 0 < self.eval_fraction < 1:
             raise ConfigError(f"eval_fraction: must be in (0, 1), got {self.eval_fraction}")
+
+
+@dataclass
+class RewardConfig:
+    """How answers are scored, in training and held-out evaluation (``train`` and ``eval``; ``generate`` scores nothing)."""
+
+    # --- rewards and evaluation ---
+    reward_funcs: list[str] = field(default_factory=list)
+    """Reward functions: registered names (see `grpo-lm rewards`), `package.module:function`, or `path/to/file.py:function` (that file is executed as code). Empty means the task's default."""
+    reward_weights: list[float] | None = None
+    """One weight per reward function for their weighted sum; default all 1."""
+    reward_kwargs: dict = field(default_factory=dict)
+    """Factory parameters per reward_funcs entry, e.g. {"numeric_match": {"tolerance": 0.5}} (JSON on the command line)."""
+    num_eval_prompts: int = 500
+    """Held-out prompts scored, greedily, at each evaluation (the first N of the held-out split)."""
+
+    def __post_init__(self) -> None:
+        if self.num_eval_prompts < 1:
+            raise ConfigError(f"num_eval_prompts: must be >= 1, got {self.num_eval_prompts}")
         if self.reward_weights is not None and self.reward_funcs and len(self.reward_weights) != len(self.reward_funcs):
             raise ConfigError(
                 f"reward_weights: {len(self.reward_weights)} weights for {len(self.reward_funcs)} reward_funcs; give one per function"
@@ -188,6 +204,7 @@ class TaskConfig:
 class SamplingConfig:
     """How completions are sampled."""
 
+    # --- sampling ---
     temperature: float = 1.0
     """Sampling temperature for rollouts (evaluation is greedy)."""
     top_p: float = 1.0
@@ -206,15 +223,18 @@ class SamplingConfig:
 
 @checked_options
 @dataclass
-class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
+class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     """Options of ``grpo-lm train``."""
 
+    # --- groups and batch ---
     num_generations: int = 8
     """G: completions sampled per prompt, the group whose rewards are normalised together."""
     prompts_per_step: int = DEFAULT_PROMPTS_PER_STEP
     """Distinct prompts per generation step; the step's batch is prompts_per_step * num_generations completions."""
     per_device_train_batch_size: int | None = None
     """TRL's batch size: completions per process per accumulation step. When set, each step samples per_device_train_batch_size x processes x gradient_accumulation_steps / num_generations prompts (it sets prompts_per_step)."""
+
+    # --- algorithm: advantages, loss and clipping ---
     corpo_threshold: float | None = None
     """CoRPO (arXiv 2511.04439): baseline max(group mean, threshold), so an answer rewarded below the threshold never gets a positive advantage. Needs scale_rewards: none."""
     scale_rewards: Literal["group", "batch", "none"] = "group"  # TRL's true and false mean group and none
@@ -243,6 +263,8 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """Weight of the k3 KL to a frozen copy of the starting model (DeepSeekMath used 0.04). 0 loads no reference model."""
     num_iterations: int = 1
     """mu: optimizer updates on each generated batch. Above 1 the old log-probs are computed once before the first update."""
+
+    # --- memory and speed ---
     micro_batch_size: int = 0
     """Completions per forward/backward pass; gradients are accumulated over the batch, so it changes memory, not the maths. 0 = the whole batch."""
     gradient_accumulation_steps: int = 1
@@ -258,6 +280,10 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     fast_decoder: bool = True
     """Run a Llama-family decoder (Llama and SmolLM, Mistral without a sliding window, Qwen2, Qwen3; the built-in model is a Llama) through grpo_lm's own forward and decode loop, on the model's own parameters: the same maths, samples and gradients to float rounding, with fused matmuls, a complex-multiply rotary embedding and a preallocated KV cache. Other models, peft adapters, gradient_checkpointing and sharded engines use the model's own forward, and the log says which ran. Held-out evaluation always uses model.generate."""
 
+    bf16: bool = False
+    """TRL's mixed precision: forwards run under bfloat16 autocast while the weights and optimizer stay in dtype (float32)."""
+
+    # --- LoRA (peft) ---
     use_peft: bool = False
     """Train a LoRA adapter (peft) on the frozen model instead of all its weights; with beta > 0 the reference is the same model with the adapter switched off, so no copy is stored."""
     lora_r: int = 16
@@ -271,6 +297,7 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     merge_adapter_on_save: bool = True
     """With use_peft, write final/ as a full model with the adapter merged in, loadable by from_pretrained without peft; false writes only the adapter there. Checkpoints always hold only the adapter."""
 
+    # --- optimisation ---
     learning_rate: float = 1e-4
     """AdamW peak learning rate."""
     lr_scheduler_type: Literal["constant", "constant_with_warmup", "linear", "cosine"] = "constant_with_warmup"
@@ -291,12 +318,16 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """Clip the global gradient norm to this value; 0 turns clipping off."""
     max_nonfinite_steps: int = 3
     """Optimizer updates in a row with a NaN or inf loss or gradient before the run stops (its last checkpoint intact). Each such update is skipped, leaving the parameters unchanged, and counted in the nonfinite_skipped metric."""
+
+    # --- training length ---
     max_steps: int = DEFAULT_MAX_STEPS
     """Generation steps to train for (with num_iterations 1, also TRL's optimizer steps); -1 trains for num_train_epochs (TRL's default 3)."""
     num_train_epochs: float | None = None
     """Passes over the train prompts: max_steps becomes ceil(epochs x train prompts / prompts_per_step). Applies when max_steps is -1 or left at its default; a max_steps you set overrides it, as in TRL."""
     max_completions: int = 0
     """Also stop after the step in which this many completions have been sampled, dropped ones included; 0 = no limit. With dynamic_sampling it puts arms on the same budget of completions."""
+
+    # --- outputs, evaluation and logging ---
     output_dir: str | None = None
     """Where the run writes metrics, plots, checkpoints and the final model; default runs/<task>-<date>-<time>."""
     eval_steps: int = 100
@@ -317,8 +348,6 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """Completions printed by log_completions; default all of the main process's batch."""
     report_to: Literal["none", "tensorboard", "wandb", "trackio"] = "none"
     """Also send metrics to this tracker through accelerate (metrics.jsonl is always written); from Python, a list of one tracker is taken too."""
-    bf16: bool = False
-    """TRL's mixed precision: forwards run under bfloat16 autocast while the weights and optimizer stay in dtype (float32)."""
     resume: bool = False
     """Continue the run in output_dir from its last checkpoint."""
     overwrite: bool = False
@@ -329,6 +358,7 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
         check_field_types(self)
         ModelConfig.__post_init__(self)
         TaskConfig.__post_init__(self)
+        RewardConfig.__post_init__(self)
         SamplingConfig.__post_init__(self)
         self._resolve_trl_names()
         for name in ("num_generations", "prompts_per_step", "num_iterations", "max_nonfinite_steps", "gradient_accumulation_steps",
@@ -459,9 +489,10 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
 
 @checked_options
 @dataclass
-class EvalConfig(TaskConfig, ModelConfig):
+class EvalConfig(RewardConfig, TaskConfig, ModelConfig):
     """Options of ``grpo-lm eval``: greedy accuracy of a model on a task's held-out split."""
 
+    # --- output ---
     output_json: str | None = None
     """Also write the results to this JSON file."""
 
@@ -469,6 +500,7 @@ class EvalConfig(TaskConfig, ModelConfig):
         check_field_types(self)
         ModelConfig.__post_init__(self)
         TaskConfig.__post_init__(self)
+        RewardConfig.__post_init__(self)
 
 
 @checked_options
@@ -476,6 +508,7 @@ class EvalConfig(TaskConfig, ModelConfig):
 class GenerateConfig(SamplingConfig, TaskConfig, ModelConfig):
     """Options of ``grpo-lm generate``: print completions for some prompts."""
 
+    # --- prompts and decoding ---
     prompts: list[str] = field(default_factory=list)
     """Prompts to complete (comma-separated on the command line); empty takes the first num_prompts held-out prompts of the task."""
     num_prompts: int = 5

@@ -6,8 +6,8 @@ import json
 import math
 import os
 import resource
+import secrets
 import sys
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -42,9 +42,14 @@ def _clean(value: Any) -> Any:
 
 
 def write_json(path: str | Path, data: Any) -> None:
-    """Write JSON atomically: a reader never sees half a file."""
+    """Write JSON atomically: a reader never sees half a file.
+
+    The temporary file is created with mode 0o666 less the umask, as ``open()`` creates the run's
+    other files (0o644 under the usual umask), not with mkstemp's private 0o600.
+    """
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     with os.fdopen(fd, "w") as f:
         json.dump(_clean(data), f, indent=2)
         f.write("\n")

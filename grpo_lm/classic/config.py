@@ -23,8 +23,9 @@ RETURN_TYPES: tuple[str, ...] = ("episode", "reward_to_go")
 
 @dataclass
 class ClassicConfig:
-    """Options of ``grpo-lm classic``."""
+    """Options of ``grpo-lm classic``; a ``# --- Title ---`` comment heads each --help section."""
 
+    # --- environment and algorithm ---
     env_id: str = "CartPole-v1"
     """Any registered gymnasium environment id with a Box observation space and a Discrete or Box action space (MuJoCo ids need the `mujoco` extra)."""
     algo: Literal["grpo", "ppo", "hybrid_grpo"] = "grpo"
@@ -34,6 +35,7 @@ class ClassicConfig:
     total_timesteps: int = 150_000
     """Environment steps to train for (the update that crosses it is finished)."""
 
+    # --- returns and group advantages ---
     num_generations: int = 8
     """G: episodes per group, whose returns are normalised together (grpo, hybrid_grpo)."""
     num_groups: int = 1
@@ -53,6 +55,7 @@ class ClassicConfig:
     baseline_ema_decay: float = 0.9
     """Decay of the ema baseline (the study's 0.9)."""
 
+    # --- PPO and the critic ---
     num_envs: int = 8
     """PPO: parallel environments of the rollout."""
     num_steps: int = 128
@@ -66,6 +69,7 @@ class ClassicConfig:
     norm_adv: bool = True
     """PPO: standardise the advantages within each minibatch, as CleanRL."""
 
+    # --- policy and optimisation ---
     hidden_sizes: list[int] = field(default_factory=lambda: [64, 64])
     """Widths of the tanh MLP hidden layers of the policy (and the critic)."""
     init_log_std: float | None = None
@@ -89,6 +93,7 @@ class ClassicConfig:
     max_nonfinite_steps: int = 3
     """Updates in a row with a NaN or inf loss or gradient before the run stops (its last checkpoint intact). Each optimizer step that has one is skipped, leaving the parameters unchanged, and counted in the nonfinite_skipped metric."""
 
+    # --- run and outputs ---
     return_threshold: float | None = None
     """summary.json's env_steps_to_threshold is the first env step at which the mean of the last 20 episode returns reaches this; default the env's reward_threshold (475 for CartPole-v1)."""
     output_dir: str | None = None

@@ -378,8 +378,14 @@ class ClassicTrainer:
                             f"max_nonfinite_steps: {self.nonfinite_streak} updates in a row (through update {self.update}) had an optimizer step "
                             f"with a NaN or inf loss or gradient, each skipped, so the run stopped; {where}. Lower learning_rate, check the "
                             "environment's observations and rewards for NaN/inf, or raise max_nonfinite_steps")
-                    bar.update(steps)
-                    bar.set_postfix(ret20=f"{self.tracker.recent_mean:.1f}", refresh=False)
+                    bar.set_postfix(ret20=f"{self.tracker.recent_mean:.1f}", refresh=False)  # before update(), which draws it
+                    if self.env_steps < cfg.total_timesteps:
+                        bar.update(steps)
+                    else:
+                        # The last update finishes its episodes, so it may pass total_timesteps: the bar's total becomes
+                        # the steps taken (past it, tqdm drops the total and shows "150025step"), and it is left to
+                        # close() to draw, so the final state is drawn once.
+                        bar.total = bar.n = self.env_steps
                     self.wall_seconds = time.perf_counter() - start
                     signum = stop.requested  # read once: a signal arriving during the save below waits for the next update
                     if signum is not None or (cfg.save_steps and self.update % cfg.save_steps == 0 and self.env_steps < cfg.total_timesteps):

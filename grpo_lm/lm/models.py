@@ -12,6 +12,7 @@ from peft.utils import SAFETENSORS_WEIGHTS_NAME
 from safetensors.torch import load_file
 from transformers import AutoModelForCausalLM, AutoTokenizer, PreTrainedModel, PreTrainedTokenizerBase
 
+from grpo_lm.checkpoints import list_checkpoints
 from grpo_lm.errors import ConfigError
 from grpo_lm.lm.tiny_model import BUILTIN_TINY, builtin_tiny
 
@@ -57,16 +58,28 @@ def resolve_model_path(
     warmstart_max_steps: int,
     max_completion_length: int,
     progress: Callable[[int, float], None] | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> str:
-    """A local directory or hub id for ``from_pretrained``; ``builtin:tiny`` is built (or found in the cache)."""
+    """A local directory or hub id for ``from_pretrained``; ``builtin:tiny`` is built (or found in the cache), ``log`` told of a build."""
     if model_name_or_path == BUILTIN_TINY:
         return str(builtin_tiny(train, data_key, target_accuracy=warmstart_target_accuracy, max_steps=warmstart_max_steps,
-                                max_completion_length=max_completion_length, progress=progress))
+                                max_completion_length=max_completion_length, progress=progress, log=log))
     path = Path(model_name_or_path).expanduser()
     looks_local = path.exists() or model_name_or_path.startswith((".", "/", "~")) or model_name_or_path.count("/") > 1
     if looks_local and not (path / "config.json").is_file():
-        raise ConfigError(f"model_name_or_path: '{model_name_or_path}' is not a model directory (no config.json there)")
+        raise ConfigError(f"model_name_or_path: '{model_name_or_path}' is not a model directory (no config.json there)"
+                          f"{_run_directory_hint(path)}")
     return str(path) if looks_local else model_name_or_path
+
+
+def _run_directory_hint(path: Path) -> str:
+    """For a grpo-lm run directory given as a model: the model inside it to give instead (its final model, else its newest checkpoint's)."""
+    if (path / "final").is_dir():
+        return f"; it is a grpo-lm run directory: use {path / 'final'}"
+    checkpoints = [c for c in list_checkpoints(path) if (c / "model").is_dir()]
+    if checkpoints:
+        return f"; it is a grpo-lm run directory with no final model yet: use {checkpoints[-1] / 'model'}"
+    return ""
 
 
 def load_model_and_tokenizer(

@@ -143,14 +143,17 @@ def builtin_tiny(
     max_steps: int,
     max_completion_length: int,
     progress: Callable[[int, float], None] | None = None,
+    log: Callable[[str], None] | None = None,
 ) -> Path:
-    """Path of the warm-started tiny model for this data, building and caching it if needed."""
+    """Path of the warm-started tiny model for this data, building and caching it if needed; ``log`` hears only of a build."""
     recipe = {"arch": ARCH_VERSION, "data": data_key, "target": target_accuracy, "max_steps": max_steps,
               "max_completion_length": max_completion_length, **WARMSTART}
     digest = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
     path = cache_root() / "builtin-tiny" / digest
     if (path / "config.json").is_file():
         return path
+    if log is not None:
+        log("Preparing the built-in tiny model (warm-started once on the task's train split, then cached) ...")
     tokenizer = build_tokenizer()
     # fork_rng: building the model must not move the caller's RNG, or a run that builds it would
     # sample differently from the same run that finds it cached.

@@ -135,11 +135,10 @@ def prepare_model(cfg: Any, data: DatasetDict, data_key: str, log: Any = print, 
             if not has_answers(data):
                 raise ConfigError(f"model_name_or_path: {BUILTIN_TINY} is warm-started on the data's answers, and it has no "
                                   f"'{cfg.answer_column}' column; give answer_column or a model of your own")
-            log("Preparing the built-in tiny model (warm-started once on the task's train split, then cached) ...")
         path = resolve_model_path(cfg.model_name_or_path, train=data["train"], data_key=data_key,
                                   warmstart_target_accuracy=cfg.warmstart_target_accuracy,
                                   warmstart_max_steps=cfg.warmstart_max_steps,
-                                  max_completion_length=cfg.max_completion_length, progress=progress)
+                                  max_completion_length=cfg.max_completion_length, progress=progress, log=log)
         model, tokenizer = load_model_and_tokenizer(path, dtype=cfg.dtype, trust_remote_code=cfg.trust_remote_code, tokenizer=tokenizer)
     if is_conversational(data["train"][0]["prompt"]):
         check_chat_template(tokenizer, path)
@@ -230,7 +229,11 @@ class GRPOTrainer:
         # Everything that can be checked is checked before the output directory is touched: an error
         # never leaves a half-made run, nor deletes the run that --overwrite would have replaced.
         check_tracker(cfg.report_to)
-        self.rewards = RewardSet.from_specs(self._reward_entries(reward_funcs), cfg.reward_weights, cfg.reward_kwargs)
+        entries = self._reward_entries(reward_funcs)
+        self.rewards = RewardSet.from_specs(entries, cfg.reward_weights, cfg.reward_kwargs)
+        # What summary.json's config records as reward_funcs: the specs that ran (the task's default ones included),
+        # and a Python callable by its name.
+        self.reward_specs = [e if isinstance(e, str) else name for e, name in zip(entries, self.rewards.names)]
         self.data, data_key = load_data(cfg, train_dataset, eval_dataset)
         self.has_answers = has_answers(self.data)
         cfg.resolve_max_steps(len(self.data["train"]))
@@ -856,7 +859,8 @@ class GRPOTrainer:
             "initial_eval": self.initial_eval, "final_eval": final_eval, "steps": self.step,
             "completions_sampled": self.completions_sampled, "num_tokens": self.num_tokens,
             "wall_seconds": round(wall_seconds, 2), "num_eval_prompts": len(self.eval_rows),
-            "model": self.model_path, "rewards": self.rewards.names, "config": dataclasses.asdict(cfg),
+            "model": self.model_path, "rewards": self.rewards.names,
+            "config": {**dataclasses.asdict(cfg), "reward_funcs": self.reward_specs},
         }
         write_json(self.output_dir / "summary.json", summary)
         plot_training_curves(rows, self.output_dir / "training_curves.png", initial_eval=self.initial_eval,
