@@ -113,11 +113,12 @@ def test_builtin_tiny_is_warm_started_once_then_cached(tmp_path, capsys):
     args = ["eval", "--task", "addition", "--warmstart_max_steps", "20", "--num_eval_prompts", "20"]
     assert main(args) == 0
     first = capsys.readouterr()
-    assert "warm start step 20" in first.err
+    assert "Preparing the built-in tiny model" in first.err and "warm start step 20" in first.err
     result = json.loads(first.out)
     assert result["num_prompts"] == 20 and 0 <= result["accuracy"] <= 1
     assert main(args) == 0
-    assert "warm start step" not in capsys.readouterr().err  # cached
+    again = capsys.readouterr().err
+    assert "warm start step" not in again and "Preparing the built-in tiny model" not in again  # cached: nothing is built
 
 
 def test_generate_prints_prompt_and_completion(tiny_model_dir, capsys):
