@@ -68,7 +68,7 @@ def field_sections(cls: type) -> dict[str, str]:
     """Map each field of a dataclass to the title of the section comment above it in its class body.
 
     Sections live beside the fields they head, so a field added to a config lands in its group with
-    no list to keep in step; a field above every section comment is left out of the map.
+    no list to keep in step; a field above every section comment (or in a class with none) is left out.
     """
     sections: dict[str, str] = {}
     for klass in reversed(cls.__mro__):
@@ -228,10 +228,10 @@ def build_parser(cls: type, prog: str, description: str) -> argparse.ArgumentPar
     for f in dataclasses.fields(cls):
         if not f.init:
             continue
-        title = sections.get(f.name, "other options")
-        if title not in groups:
+        title = sections.get(f.name)
+        if title is not None and title not in groups:
             groups[title] = parser.add_argument_group(title)
-        group = groups[title]
+        group = groups[title] if title is not None else parser  # a field under no section goes with --config
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
         tp = hints[f.name]
         help_text = f"{docs.get(f.name, '')} [{_describe(tp)}; default: {default}]".replace("%", "%%")
