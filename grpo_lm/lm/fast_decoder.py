@@ -329,10 +329,13 @@ class ConcatLinear(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         x, w1, w2 = ctx.saved_tensors
-        grad_x = grad @ torch.cat([w1, w2]) if ctx.needs_input_grad[0] else None  # [n, D]
-        grad_w = grad.t() @ x if ctx.needs_input_grad[1] or ctx.needs_input_grad[2] else None  # [I1 + I2, D]
+        # Under bfloat16 autocast the forward's matmul ran in the autocast dtype, the gradient's; so does the backward's,
+        # and each gradient returns in its input's dtype, as autocast's own casts would give it.
+        dtype = grad.dtype
+        grad_x = (grad @ torch.cat([w1, w2]).to(dtype)).to(x.dtype) if ctx.needs_input_grad[0] else None  # [n, D]
+        grad_w = (grad.t() @ x.to(dtype)).to(w1.dtype) if ctx.needs_input_grad[1] or ctx.needs_input_grad[2] else None  # [I1 + I2, D]
         gw1, gw2 = grad_w.split([w1.shape[0], w2.shape[0]]) if grad_w is not None else (None, None)
-        return grad_x, gw1, gw2, grad.sum(0) if ctx.has_bias and ctx.needs_input_grad[3] else None
+        return grad_x, gw1, gw2, grad.sum(0).to(w1.dtype) if ctx.has_bias and ctx.needs_input_grad[3] else None
 
 
 class EmbeddingIntoGrad(torch.autograd.Function):
