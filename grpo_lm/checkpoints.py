@@ -14,10 +14,17 @@ someone else put in an output directory cannot run code when it is resumed.
 
 SIGINT and SIGTERM become a request to checkpoint at the next step boundary (:class:`StopSignals`),
 so stopping a run loses at most the step in progress and ``--resume`` continues from there.
+
+``--resume`` takes the newest checkpoint that reads in full (:func:`resume_checkpoint`): its
+``trainer_state.pt`` and, in LM mode, its weights. One that cannot be read (missing, truncated or
+corrupt, as a partial copy between machines leaves it) is named in a one-line warning and the
+one before it is taken; when none can be read the run stops with one line naming each.
 """
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import os
 import pickle
 import random
@@ -25,7 +32,8 @@ import re
 import shutil
 import signal
 import threading
-from collections.abc import Callable
+import zipfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import FrameType, TracebackType
 from typing import Any
@@ -36,6 +44,15 @@ import torch
 from grpo_lm.errors import ConfigError
 
 CHECKPOINT_RE = re.compile(r"^checkpoint-(\d+)$")
+
+
+class UnreadableCheckpoint(Exception):
+    """A file of a checkpoint is missing, truncated or corrupt; ``--resume`` falls back to an older checkpoint."""
+
+    def __init__(self, path: Path, problem: str):
+        """``problem`` completes the sentence that starts with the file's name, e.g. "is missing"."""
+        self.path = path
+        super().__init__(f"'{path}' {problem}")
 
 
 def rng_state() -> dict[str, Any]:
@@ -99,12 +116,17 @@ def write_checkpoint(output_dir: Path, step: int, state: dict[str, Any], keep: i
     return final
 
 
-def list_checkpoints(output_dir: Path) -> list[Path]:
-    """Complete checkpoints in ``output_dir``, oldest first."""
+def checkpoint_dirs(output_dir: Path) -> list[Path]:
+    """Every ``checkpoint-<step>`` directory in ``output_dir``, oldest first, whether or not its files are all there."""
     if not output_dir.is_dir():
         return []
-    found = [(int(m.group(1)), p) for p in output_dir.iterdir() if (m := CHECKPOINT_RE.match(p.name)) and (p / "trainer_state.pt").is_file()]
+    found = [(int(m.group(1)), p) for p in output_dir.iterdir() if (m := CHECKPOINT_RE.match(p.name)) and p.is_dir()]
     return [p for _, p in sorted(found)]
+
+
+def list_checkpoints(output_dir: Path) -> list[Path]:
+    """Complete checkpoints in ``output_dir`` (those with a ``trainer_state.pt``), oldest first."""
+    return [p for p in checkpoint_dirs(output_dir) if (p / "trainer_state.pt").is_file()]
 
 
 def last_checkpoint_note(output_dir: Path) -> str:
@@ -113,14 +135,115 @@ def last_checkpoint_note(output_dir: Path) -> str:
     return f"{kept[-1]} is intact" if kept else "no checkpoint had been written yet"
 
 
-def load_trainer_state(checkpoint: Path) -> dict[str, Any]:
-    """Read ``trainer_state.pt`` with ``weights_only=True``; a file that needs more is refused, not run."""
-    path = checkpoint / "trainer_state.pt"
+@contextlib.contextmanager
+def reading(path: Path) -> Iterator[None]:
+    """Within the block, which reads ``path``, an error becomes :class:`UnreadableCheckpoint` naming it, in one line.
+
+    Any exception but a ConfigError (a file that reads but does not fit the run) or one that already names its file:
+    a damaged pickle calls torch's rebuild functions with whatever bytes it holds, so truncated, overwritten and
+    bit-flipped ``trainer_state.pt`` files raised RuntimeError, UnpicklingError, EOFError, KeyError, IndexError,
+    UnicodeDecodeError, ValueError, AssertionError, TypeError, AttributeError and struct.error in a trial of 40,000
+    of them; safetensors raises SafetensorError. (1,011 of those files loaded without error: a flipped byte inside a
+    tensor is not detected.)
+    """
     try:
-        return torch.load(path, weights_only=True)
-    except pickle.UnpicklingError:
-        raise ConfigError(f"resume: '{path}' holds objects other than tensors and plain values, so it is not loaded "
-                          "(an older or altered checkpoint); delete that checkpoint to resume from the one before, or use --overwrite") from None
+        yield
+    except (ConfigError, UnreadableCheckpoint):
+        raise
+    except Exception as exc:
+        if not path.exists():
+            raise UnreadableCheckpoint(path, "is missing") from exc
+        # The first sentence only: torch's and transformers' messages run to several lines of advice.
+        detail = str(exc).strip().splitlines()[0].split(". ")[0] if str(exc).strip() else ""
+        raise UnreadableCheckpoint(path, f"is truncated or corrupt ({type(exc).__name__}{': ' + detail if detail else ''})") from exc
+
+
+def load_trainer_state(checkpoint: Path) -> dict[str, Any]:
+    """Read ``trainer_state.pt`` with ``weights_only=True``; a file that needs more is refused, not run.
+
+    Raises :class:`UnreadableCheckpoint` when it is missing, truncated or corrupt, or holds other objects.
+    """
+    path = checkpoint / "trainer_state.pt"
+    with reading(path):
+        try:
+            return torch.load(path, weights_only=True)
+        except pickle.UnpicklingError:
+            # torch.save writes a zip archive: one that opens but will not unpickle holds something other than
+            # tensors and plain values; bytes that are no archive are damage, which reading() reports.
+            if not zipfile.is_zipfile(path):
+                raise
+            raise UnreadableCheckpoint(path, "holds objects other than tensors and plain values, so it is not loaded "
+                                             "(an older or altered checkpoint)") from None
+
+
+def load_model_weights(model: Any, directory: Path, adapter: bool) -> None:
+    """Load ``model/`` of an LM checkpoint into ``model``: the LoRA adapter (``adapter``) or every weight, each accounted for.
+
+    Raises :class:`UnreadableCheckpoint` naming the weights file when it is missing, truncated or corrupt, or lacks weights.
+    """
+    if adapter:
+        from peft.utils import SAFETENSORS_WEIGHTS_NAME
+
+        from grpo_lm.lm.models import load_adapter_weights
+
+        with reading(directory / SAFETENSORS_WEIGHTS_NAME):
+            load_adapter_weights(model, directory)
+        return
+    from transformers.utils import logging
+
+    index = directory / "model.safetensors.index.json"
+    weights = index if index.is_file() else directory / "model.safetensors"
+    verbosity = logging.get_verbosity()
+    logging.set_verbosity_error()  # the missing weights are reported below in one line, not in transformers' table
+    try:
+        with reading(weights):
+            # The run's own config, not the file beside the weights: without config.json transformers would build its default model.
+            loaded, info = type(model).from_pretrained(directory, config=copy.deepcopy(model.config), dtype=model.dtype,
+                                                       use_safetensors=True, output_loading_info=True)
+    finally:
+        logging.set_verbosity(verbosity)
+    missing = sorted(info["missing_keys"]) + sorted(str(k) for k in info["mismatched_keys"])
+    if missing:
+        raise UnreadableCheckpoint(weights, f"lacks {len(missing)} of the model's weights ({missing[0]}, ...)")
+    model.load_state_dict(loaded.state_dict())
+
+
+def load_scheduler_state(scheduler: torch.optim.lr_scheduler.LambdaLR, state: dict[str, Any]) -> None:
+    """Restore a learning-rate schedule's position, and set the rate that this run's schedule gives there.
+
+    The schedule is this run's, built from its max_steps, not the saved run's (as transformers' Trainer
+    does on resume): a run continued to a larger max_steps goes on as a run planned that long would from
+    the same update. The saved rate is the old schedule's, so it is replaced; under the same max_steps
+    (a crash, a signal) the two are equal.
+    """
+    scheduler.load_state_dict(state)
+    for group, base, fn in zip(scheduler.optimizer.param_groups, scheduler.base_lrs, scheduler.lr_lambdas):
+        group["lr"] = base * fn(scheduler.last_epoch)
+
+
+def resume_checkpoint(output_dir: Path, load_files: Callable[[Path], None] | None = None,
+                      log: Callable[[str], Any] = print) -> tuple[Path, dict[str, Any]]:
+    """The newest checkpoint in ``output_dir`` that reads in full, and its trainer state.
+
+    ``load_files`` loads the rest of a checkpoint (LM mode's weights) and raises :class:`UnreadableCheckpoint` if it
+    cannot. Newer checkpoints that could not be read are named in one warning line; when none can be read, a
+    ConfigError names each. Nothing is deleted: a damaged checkpoint stays for the user to inspect, until the
+    resumed run saves that step again.
+    """
+    problems: list[str] = []
+    for checkpoint in reversed(checkpoint_dirs(output_dir)):
+        try:
+            state = load_trainer_state(checkpoint)
+            if load_files is not None:
+                load_files(checkpoint)
+        except UnreadableCheckpoint as exc:
+            problems.append(str(exc))
+            continue
+        if problems:
+            log(f"warning: resume: {'; '.join(problems)}; falling back to {checkpoint}")
+        return checkpoint, state
+    raise ConfigError(f"resume: {'; '.join(problems)}; no checkpoint in '{output_dir}' can be read, so there is nothing to resume "
+                      "from: restore one, or use --overwrite to start again")
 
 
 class StopSignals:
@@ -168,9 +291,9 @@ class StopSignals:
 def check_run_dir(out: Path, *, markers: tuple[str, ...], resume: bool, overwrite: bool) -> None:
     """Refuse ``out``, leaving it untouched, when it holds a run (one of ``markers`` or a checkpoint) and
     neither resume nor overwrite was asked for, or when resume was asked for and there is no checkpoint."""
-    if resume and not list_checkpoints(out):
+    if resume and not checkpoint_dirs(out):
         raise ConfigError(f"resume: '{out}' has no checkpoint to resume from; drop --resume to start a new run")
-    holds_run = out.is_dir() and (any((out / m).exists() for m in markers) or bool(list_checkpoints(out)))
+    holds_run = out.is_dir() and (any((out / m).exists() for m in markers) or bool(checkpoint_dirs(out)))
     if holds_run and not resume and not overwrite:
         raise ConfigError(f"output_dir: '{out}' already holds a run; pass --resume to continue it or --overwrite to replace it")
 

@@ -78,8 +78,9 @@ def test_crashed_run_resumes_to_the_same_result(overrides, tmp_path):
     assert [r["update"] for r in read_jsonl(out / "metrics.jsonl")] == [1, 2, 3]
     assert [p.name for p in list_checkpoints(out)] == ["checkpoint-2"]
     log: list[str] = []
+    env_steps = load_trainer_state(out / "checkpoint-2")["env_steps"]
     ClassicTrainer(dataclasses.replace(cfg, resume=True), log=log.append).train()
-    assert log[0] == f"Resumed from {out}/checkpoint-2 at update 2 ({load_trainer_state(out / 'checkpoint-2')['env_steps']} env steps)."
+    assert log[0] == f"Resumed from {out}/checkpoint-2: continuing from update 2 ({env_steps} env steps) to total_timesteps {cfg.total_timesteps}."
     assert len(read_jsonl(tmp_path / "ref" / "metrics.jsonl")) >= 5  # the resumed part is more than the update in flight
     assert_same_run(tmp_path / "ref", out)
 
@@ -93,8 +94,8 @@ def test_checkpoint_holds_the_whole_trainer_state_as_plain_data(tmp_path):
     ClassicTrainer(cfg, log=quiet).train()
     rows = read_jsonl(out / "metrics.jsonl")
     last = len(rows)
-    # Every update but the last (which writes final_policy.pt) saved one; the newest two are kept, no temporary is left.
-    assert [p.name for p in list_checkpoints(out)] == [f"checkpoint-{last - 2}", f"checkpoint-{last - 1}"]
+    # Every update saved one, the last too (so that the run can be trained further); the newest two are kept, no temporary is left.
+    assert [p.name for p in list_checkpoints(out)] == [f"checkpoint-{last - 1}", f"checkpoint-{last}"]
     assert len([p for p in out.iterdir() if "checkpoint" in p.name]) == 2
     state = torch.load(out / f"checkpoint-{last - 1}" / "trainer_state.pt", weights_only=True)
     assert state.keys() == {"update", "env_steps", "wall_seconds", "run", "policy", "critic", "optimizer", "generator", "collector",

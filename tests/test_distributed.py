@@ -114,13 +114,13 @@ def test_prompts_must_split_over_the_processes(tiny_model_dir, sevens_jsonl, tmp
 def test_two_process_resume_continues_the_same_run(tiny_model_dir, sevens_jsonl, tmp_path):
     straight = run_cli(tiny_model_dir, sevens_jsonl, tmp_path / "straight", "--max_steps", "3", processes=2)
     assert straight.returncode == 0, straight.stderr[-3000:]
-    # Stopped after step 2 with a checkpoint at step 1 (the main process writes it), then resumed to step 3.
+    # Finished at step 2 with checkpoints at steps 1 and 2 (the main process writes them), then continued to step 3.
     first = run_cli(tiny_model_dir, sevens_jsonl, tmp_path / "resumed", "--max_steps", "2", "--save_steps", "1", processes=2)
     assert first.returncode == 0, first.stderr[-3000:]
-    assert sorted(p.name for p in (tmp_path / "resumed").glob("checkpoint-*")) == ["checkpoint-1"]
+    assert sorted(p.name for p in (tmp_path / "resumed").glob("checkpoint-*")) == ["checkpoint-1", "checkpoint-2"]
     again = run_cli(tiny_model_dir, sevens_jsonl, tmp_path / "resumed", "--max_steps", "3", "--resume", processes=2)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert again.stdout.count("checkpoint-1 at step 1.") == 1  # resumed there, said once
+    assert again.stdout.count("checkpoint-2: continuing from step 2 to step 3") == 1  # resumed there, said once
     a, b = (load_file(tmp_path / name / "final" / "model.safetensors") for name in ("straight", "resumed"))
     assert max(float((a[k] - b[k]).abs().max()) for k in a) < 1e-6
     rows = [json.loads(line) for line in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]

@@ -70,11 +70,13 @@ def test_reference_log_probs_are_the_base_models(adapter_run, tiny_model_dir):
 
 def test_checkpoints_hold_only_the_adapter(adapter_run):
     _, out = adapter_run
-    [checkpoint] = list_checkpoints(out)
-    files = {p.name for p in (checkpoint / "model").iterdir()}
-    assert {"adapter_config.json", "adapter_model.safetensors", "tokenizer.json"} <= files
-    assert not files & {"model.safetensors", "config.json"}
-    assert (checkpoint / "model" / "adapter_model.safetensors").stat().st_size < 300_000  # 47k float32 weights, not the 1.1M of the model
+    checkpoints = list_checkpoints(out)
+    assert [c.name for c in checkpoints] == ["checkpoint-2", "checkpoint-4"]
+    for checkpoint in checkpoints:  # the last one too, written before final/ (which may merge the adapter in place)
+        files = {p.name for p in (checkpoint / "model").iterdir()}
+        assert {"adapter_config.json", "adapter_model.safetensors", "tokenizer.json"} <= files
+        assert not files & {"model.safetensors", "config.json"}
+        assert (checkpoint / "model" / "adapter_model.safetensors").stat().st_size < 300_000  # 47k float32 weights, not the model's 1.1M
     assert not (out / "final" / "model.safetensors").exists()  # merge_adapter_on_save: false
 
 

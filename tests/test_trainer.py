@@ -63,7 +63,7 @@ def test_outputs_contract(tiny_model_dir, sevens_jsonl, tmp_path):
     assert (out / "training_curves.png").stat().st_size > 1000
     logged = [json.loads(line) for line in (out / "completions.jsonl").read_text().splitlines()]
     assert {"prompt", "completion", "reward", "advantage"} <= set(logged[0])
-    assert sorted(p.name for p in out.glob("checkpoint-*")) == ["checkpoint-2"]  # the last step writes final/ instead
+    assert sorted(p.name for p in out.glob("checkpoint-*")) == ["checkpoint-2", "checkpoint-4"]  # the last step too, to train further
 
 
 def test_existing_run_is_refused_unless_resume_or_overwrite(tiny_model_dir, sevens_jsonl, tmp_path, capsys):

@@ -36,6 +36,7 @@ slower on CartPole here; see the README's classic-control section).
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections import deque
@@ -50,9 +51,8 @@ from grpo_lm.checkpoints import (
     StopSignals,
     check_run_dir,
     last_checkpoint_note,
-    list_checkpoints,
-    load_trainer_state,
     prepare_run_dir,
+    resume_checkpoint,
     set_rng_state,
     write_checkpoint,
 )
@@ -133,7 +133,8 @@ class ClassicTrainer:
         self.update = 0
         self.nonfinite_streak = 0  # updates in a row with a skipped optimizer step
         self.wall_seconds = 0.0  # training time before this process, on resume
-        self.resume_from = list_checkpoints(self.output_dir)[-1] if cfg.resume else None
+        # The newest checkpoint that reads (its trainer_state.pt holds the networks too), before the directory is touched.
+        self.resume_from, self.resume_state = resume_checkpoint(self.output_dir, log=log) if cfg.resume else (None, None)
         self._prepare_output_dir()
         self.metrics = JsonlWriter(self.output_dir / "metrics.jsonl")
 
@@ -174,10 +175,10 @@ class ClassicTrainer:
         return write_checkpoint(self.output_dir, self.update, state, keep=cfg.save_total_limit)
 
     def _restore(self) -> None:
-        """Load the last checkpoint into this trainer, then drop the metrics rows logged after it."""
-        assert self.resume_from is not None
+        """Load the checkpoint resumed from into this trainer (the metrics rows logged after it are dropped by train)."""
+        assert self.resume_from is not None and self.resume_state is not None
         cfg = self.cfg
-        state = load_trainer_state(self.resume_from)
+        state = self.resume_state
         if "run" not in state:
             raise ConfigError(f"resume: '{self.resume_from}' is not a classic-control checkpoint; resume it with the command that wrote it")
         for name, saved in state["run"].items():
@@ -195,8 +196,6 @@ class ClassicTrainer:
         self.update, self.env_steps, self.wall_seconds = state["update"], state["env_steps"], state["wall_seconds"]
         self.nonfinite_streak = state["nonfinite_streak"]
         set_rng_state(state["rng"])
-        self.metrics.truncate_after(self.update, key="update")
-        self.log(f"Resumed from {self.resume_from} at update {self.update} ({self.env_steps} env steps).")
         if mismatched:
             self.log(f"resume: environments {mismatched} of {cfg.env_id} did not replay to their saved state (their dynamics use "
                      "randomness other than their seeded RNG), so they go on from the replayed one and the run will differ "
@@ -342,6 +341,15 @@ class ClassicTrainer:
         cfg = self.cfg
         if self.resume_from is not None:
             self._restore()
+            if self.env_steps >= cfg.total_timesteps and (self.output_dir / "summary.json").is_file():  # else it stopped before them
+                self.collector.close()
+                self.log(f"Nothing to do: {self.resume_from} is the end of the run ({self.env_steps} env steps, total_timesteps "
+                         f"{cfg.total_timesteps}); raise total_timesteps to train it further")
+                return json.loads((self.output_dir / "summary.json").read_text())
+            self.metrics.truncate_after(self.update, key="update")  # the rows after the checkpoint are produced again
+            # anneal_lr's rate is computed from this run's total_timesteps at each update: a larger one decays from there.
+            self.log(f"Resumed from {self.resume_from}: continuing from update {self.update} ({self.env_steps} env steps) "
+                     f"to total_timesteps {cfg.total_timesteps}.")
         write_json(self.output_dir / "config.json", vars(cfg))
         bar = tqdm(total=cfg.total_timesteps, initial=min(self.env_steps, cfg.total_timesteps), unit="step", disable=not cfg.progress,
                    dynamic_ncols=True)
@@ -382,7 +390,8 @@ class ClassicTrainer:
                     bar.set_postfix(ret20=f"{self.tracker.recent_mean:.1f}", refresh=False)
                     self.wall_seconds = time.perf_counter() - start
                     signum = stop.requested  # read once: a signal arriving during the save below waits for the next update
-                    if signum is not None or (cfg.save_steps and self.update % cfg.save_steps == 0 and self.env_steps < cfg.total_timesteps):
+                    # The last update is saved too, so that --resume with a larger total_timesteps trains the run further.
+                    if signum is not None or (cfg.save_steps and (self.update % cfg.save_steps == 0 or self.env_steps >= cfg.total_timesteps)):
                         checkpoint = self._checkpoint()
                         if signum is not None:
                             raise TrainingInterrupted(signum, self.update, checkpoint, unit="update")

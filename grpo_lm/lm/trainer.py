@@ -37,6 +37,7 @@ import contextlib
 import copy
 import dataclasses
 import importlib.util
+import json
 import math
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -57,9 +58,10 @@ from grpo_lm.checkpoints import (
     StopSignals,
     check_run_dir,
     last_checkpoint_note,
-    list_checkpoints,
-    load_trainer_state,
+    load_model_weights,
+    load_scheduler_state,
     prepare_run_dir,
+    resume_checkpoint,
     save_checkpoint,
     set_rng_state,
 )
@@ -73,7 +75,6 @@ from grpo_lm.lm.generation import Rollout, sample, select_rollouts, token_logpro
 from grpo_lm.lm.models import (
     add_lora_adapter,
     enable_gradient_checkpointing,
-    load_adapter_weights,
     load_model_and_tokenizer,
     load_tokenizer,
     ready_tokenizer,
@@ -247,7 +248,6 @@ class GRPOTrainer:
         self.sharded = self.accelerator.distributed_type in dist.SHARDED_ENGINES
         if self.sharded:
             self._check_sharded_engine()
-        self.resume_from = list_checkpoints(self.output_dir)[-1] if cfg.resume else None
         # Seeded after the model is ready: whether it was built or loaded from the cache, the run
         # then samples the same way.
         set_seed(cfg.seed)
@@ -261,10 +261,11 @@ class GRPOTrainer:
         if cfg.use_peft:
             model = add_lora_adapter(model, r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout,
                                      target_modules=cfg.lora_target_modules, config=self.peft_config)
-        if self.resume_from is not None and cfg.use_peft:
-            load_adapter_weights(model, self.resume_from / "model")
-        elif self.resume_from is not None:
-            model.load_state_dict(type(model).from_pretrained(self.resume_from / "model", dtype=model.dtype, use_safetensors=True).state_dict())
+        # The newest checkpoint whose state and weights both read (its weights are then the model's), after the
+        # reference was copied from the starting policy and the adapter added.
+        self.resume_from, self.resume_state = (
+            resume_checkpoint(self.output_dir, lambda checkpoint: load_model_weights(model, checkpoint / "model", adapter=cfg.use_peft),
+                              self.log) if cfg.resume else (None, None))
         # Only the trainable parameters: all of them, or under LoRA the adapter's.
         self.prompt_group_size = cfg.num_generations if cfg.share_prompt_forward else 1
         self.fast = self._fast_forward(model)
@@ -391,10 +392,10 @@ class GRPOTrainer:
         ds["gradient_clipping"] = self.cfg.max_grad_norm
 
     def _restore(self) -> None:
-        assert self.resume_from is not None
-        state = load_trainer_state(self.resume_from)
+        assert self.resume_state is not None
+        state = self.resume_state
         self.optimizer.load_state_dict(state["optimizer"])
-        self.scheduler.load_state_dict(state["scheduler"])
+        load_scheduler_state(self.scheduler, state["scheduler"])
         self.step = state["step"]
         self.prompts_consumed = state["prompts_consumed"]
         if self.ema is not None:
@@ -404,10 +405,6 @@ class GRPOTrainer:
         self.nonfinite_streak = state["nonfinite_streak"]
         self.initial_eval = state["initial_eval"]
         set_rng_state(state["rng"])
-        if self.is_main:
-            self.metrics.truncate_after(self.step)
-            self.completions_log.truncate_after(self.step)
-        self.log(f"Resumed from {self.resume_from} at step {self.step}.")
 
     def _checkpoint(self) -> Path:
         self.write_metrics()  # a resumed run starts after this step, so no row of it may wait unwritten
@@ -736,15 +733,28 @@ class GRPOTrainer:
     def train(self) -> dict[str, Any]:
         cfg = self.cfg
         start = time.time()
+        plan = (f"{cfg.prompts_per_step} prompts x {cfg.num_generations} completions on {self.accelerator.num_processes} process(es) "
+                f"-> {self.output_dir}")
         if self.resume_from is not None:
             self._restore()
-        if self.initial_eval is None:
+            if self.finished and (self.output_dir / "summary.json").is_file():  # else the run stopped before its final outputs
+                spent = 0 < cfg.max_completions <= self.completions_sampled
+                where = (f"{self.completions_sampled} completions, max_completions {cfg.max_completions}" if spent
+                         else f"step {self.step}, max_steps {cfg.max_steps}")
+                self.log(f"Nothing to do: {self.resume_from} is the end of the run ({where}); raise max_steps or max_completions "
+                         "to train it further")
+                return json.loads((self.output_dir / "summary.json").read_text()) if self.is_main else {}
+            if self.is_main:  # the rows after the checkpoint are produced again
+                self.metrics.truncate_after(self.step)
+                self.completions_log.truncate_after(self.step)
+            # initial_eval, from the checkpoint, is what the run measured before its first step: it is not measured again.
+            self.log(f"Resumed from {self.resume_from}: continuing from step {self.step} to step {cfg.max_steps}, {plan}")
+        else:
             self.initial_eval = self.evaluate()
-        if self.is_main:
-            metric = self.headline_metric
-            self.log(f"Initial held-out {metric.removesuffix('_mean')} {self.initial_eval[metric]:.3f} on {len(self.eval_rows)} prompts; "
-                     f"training {cfg.max_steps} steps of {cfg.prompts_per_step} prompts x {cfg.num_generations} completions "
-                     f"on {self.accelerator.num_processes} process(es) -> {self.output_dir}")
+            if self.is_main:  # the others' evaluate() is empty
+                metric = self.headline_metric
+                self.log(f"Initial held-out {metric.removesuffix('_mean')} {self.initial_eval[metric]:.3f} on {len(self.eval_rows)} prompts; "
+                         f"training {cfg.max_steps} steps of {plan}")
         if cfg.report_to != "none":
             self.accelerator.init_trackers("grpo-lm", config={k: v for k, v in dataclasses.asdict(cfg).items()
                                                               if isinstance(v, (int, float, str, bool))})
@@ -757,7 +767,8 @@ class GRPOTrainer:
                     # Read once: a signal arriving during the save below waits for the next step. Any process's
                     # signal stops them all at the same step.
                     signum = int(dist.max_over_processes(self.accelerator, float(stop.requested or 0))) or None
-                    if signum is not None or (cfg.save_steps and self.step % cfg.save_steps == 0 and not self.finished):
+                    # The last step is saved too, so that --resume with a larger max_steps trains the run further.
+                    if signum is not None or (cfg.save_steps and (self.step % cfg.save_steps == 0 or self.finished)):
                         checkpoint = self._checkpoint()
                         if signum is not None:
                             raise TrainingInterrupted(signum, self.step, checkpoint)
