@@ -141,7 +141,7 @@ def reading(path: Path) -> Iterator[None]:
 
     Any exception but a ConfigError (a file that reads but does not fit the run) or one that already names its file:
     a damaged pickle calls torch's rebuild functions with whatever bytes it holds, so truncated, overwritten and
-    bit-flipped ``trainer_state.pt`` files raised RuntimeError, UnpicklingError, EOFError, KeyError, IndexError,
+    bit-flipped torch.save files raised RuntimeError, UnpicklingError, EOFError, KeyError, IndexError,
     UnicodeDecodeError, ValueError, AssertionError, TypeError, AttributeError and struct.error in a trial of 40,000
     of them; safetensors raises SafetensorError. (1,011 of those files loaded without error: a flipped byte inside a
     tensor is not detected.)
