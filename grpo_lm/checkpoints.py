@@ -15,6 +15,10 @@ someone else put in an output directory cannot run code when it is resumed.
 SIGINT and SIGTERM become a request to checkpoint at the next step boundary (:class:`StopSignals`),
 so stopping a run loses at most the step in progress and ``--resume`` continues from there.
 
+The trainers also save the last step, so that ``--resume`` with a larger ``max_steps`` (classic:
+``total_timesteps``) trains a finished run further; the learning-rate schedule is then the longer
+run's (:func:`load_scheduler_state`).
+
 ``--resume`` takes the newest checkpoint that reads in full (:func:`resume_checkpoint`): its
 ``trainer_state.pt`` and, in LM mode, its weights. One that cannot be read (missing, truncated or
 corrupt, as a partial copy between machines leaves it) is named in a one-line warning and the
