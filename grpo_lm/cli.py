@@ -20,6 +20,7 @@ from typing import Any
 from grpo_lm.argparsing import parse_args
 from grpo_lm.config import EvalConfig, GenerateConfig, GRPOConfig
 from grpo_lm.errors import ConfigError, TrainingInterrupted
+from grpo_lm.launch import require_single_process
 
 USAGE = __doc__.split("\n\n")[1]
 
@@ -43,6 +44,7 @@ def _model_and_data(cfg: Any) -> tuple[Any, Any, Any]:
 
 def evaluate(argv: list[str]) -> int:
     cfg = parse_args(EvalConfig, argv, "grpo-lm eval", "Greedy accuracy and mean reward of a model on a task's held-out split.")
+    require_single_process("grpo-lm eval")  # N launched copies would each do the whole job
     from grpo_lm.lm.evaluation import evaluate as run_eval
     from grpo_lm.lm.scoring import RewardSet
     from grpo_lm.lm.trainer import reward_names
@@ -63,6 +65,7 @@ def evaluate(argv: list[str]) -> int:
 
 def generate(argv: list[str]) -> int:
     cfg = parse_args(GenerateConfig, argv, "grpo-lm generate", "Print completions of a model for some prompts.")
+    require_single_process("grpo-lm generate")
     from grpo_lm.lm.chat import render_prompts
     from grpo_lm.lm.generation import sample
 

@@ -61,6 +61,7 @@ from grpo_lm.classic.policy import Critic, policy_for
 from grpo_lm.classic.returns import discounted_return, gae, hybrid_advantages, reward_to_go
 from grpo_lm.classic.rollout import EpisodeBatch, EpisodeCollector, StepCollector
 from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
+from grpo_lm.launch import require_single_process
 from grpo_lm.losses import policy_loss
 from grpo_lm.outputs import JsonlWriter, moving_average, read_jsonl, write_json
 
@@ -109,6 +110,8 @@ class ClassicTrainer:
         self.cfg, self.log = cfg, log
         # Everything that can be refused is refused before the output directory is touched, so an
         # error never leaves a half-made run, nor deletes the run that --overwrite would replace.
+        # One process: its environments are vectorised in it, and N launched copies would be N runs in one directory.
+        require_single_process("grpo-lm classic")
         self.output_dir = self._check_output_dir()
         torch.set_num_threads(cfg.torch_threads)
         torch.manual_seed(cfg.seed)

@@ -65,6 +65,7 @@ from grpo_lm.checkpoints import (
 )
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError, NonFiniteLossError, RewardFunctionError, TrainingInterrupted
+from grpo_lm.launch import process_state
 from grpo_lm.lm import distributed as dist
 from grpo_lm.lm import fast_decoder
 from grpo_lm.lm.chat import check_chat_template, is_conversational, render_prompts, reward_completions
@@ -218,7 +219,7 @@ class GRPOTrainer:
         given_model = self._model_argument(model)
         self.peft_config = self._peft_argument(peft_config)
         # The process group comes first: the processes agree on the output directory, and only the main one talks.
-        state = PartialState(cpu=cfg.device == "cpu")
+        state, on_cpu = process_state(cfg.device)
         self.is_main = state.is_main_process
         self.log = log if self.is_main else (lambda *args, **kwargs: None)
         self.num_shards = state.num_processes * cfg.gradient_accumulation_steps
@@ -242,7 +243,7 @@ class GRPOTrainer:
         state.wait_for_everyone()  # every process has checked the directory before the main one writes to it
         if self.is_main:
             self._prepare_output_dir()
-        self.accelerator = Accelerator(cpu=cfg.device == "cpu", log_with=None if cfg.report_to == "none" else cfg.report_to,
+        self.accelerator = Accelerator(cpu=on_cpu, log_with=None if cfg.report_to == "none" else cfg.report_to,
                                        project_dir=str(self.output_dir))
         self.sharded = self.accelerator.distributed_type in dist.SHARDED_ENGINES
         if self.sharded:
