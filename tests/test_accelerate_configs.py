@@ -1,7 +1,7 @@
 """The example accelerate configs (configs/accelerate/) pass accelerate's own launch-time checks.
 
 No GPU here, so nothing is launched: each file goes through what ``accelerate launch`` does before
-it starts processes (load, validate, build the processes' environment), and the FSDP/DeepSpeed
+it starts processes (load, validate, build the processes' environment), and the FSDP
 plugin a process would build is built from that environment.
 """
 
@@ -14,14 +14,12 @@ from unittest import mock
 import pytest
 from accelerate.commands.config.config_args import load_config_from_file
 from accelerate.commands.launch import _validate_launch_command, launch_command_parser
-from accelerate.utils import DeepSpeedPlugin, FullyShardedDataParallelPlugin, prepare_deepspeed_cmd_env, prepare_multi_gpu_env
+from accelerate.utils import FullyShardedDataParallelPlugin, prepare_multi_gpu_env
 
 CONFIGS = Path(__file__).parent.parent / "configs" / "accelerate"
 EXPECTED = {  # file: (distributed_type, machines, processes in all)
     "ddp_multi_gpu.yaml": ("MULTI_GPU", 1, 8),
     "fsdp_multi_node.yaml": ("FSDP", 2, 16),
-    "deepspeed_zero2.yaml": ("DEEPSPEED", 2, 16),
-    "deepspeed_zero3.yaml": ("DEEPSPEED", 2, 16),
 }
 
 
@@ -36,19 +34,9 @@ def test_config_passes_accelerate_launch_checks(name):
     config = load_config_from_file(str(path))
     assert (config.distributed_type.value, config.num_machines, config.num_processes) == (kind, machines, processes)
     args = launch_command_parser().parse_args(["--config_file", str(path), "-m", "grpo_lm.cli", "train"])
-    args, defaults, _ = _validate_launch_command(args)
-    if kind == "DEEPSPEED":
-        args.deepspeed_fields_from_accelerate_config = ",".join(defaults.deepspeed_config)  # as `accelerate launch` sets it
-        env = prepare_deepspeed_cmd_env(args)
-        env = env[1] if isinstance(env, tuple) else env
-    else:
-        env = prepare_multi_gpu_env(args)
+    args, _, _ = _validate_launch_command(args)
+    env = prepare_multi_gpu_env(args)
     with mock.patch.dict(os.environ, env, clear=True):
         if kind == "FSDP":
             plugin = FullyShardedDataParallelPlugin()
             assert plugin.fsdp_version == 2 and plugin.state_dict_type.name == "FULL_STATE_DICT"
-        elif kind == "DEEPSPEED":
-            plugin = DeepSpeedPlugin()
-            assert plugin.zero_stage == int(name[-6])  # deepspeed_zero2 / deepspeed_zero3
-            if plugin.zero_stage == 3:  # final/ is assembled on the main process from the gathered 16-bit weights
-                assert plugin.deepspeed_config["zero_optimization"]["stage3_gather_16bit_weights_on_model_save"]

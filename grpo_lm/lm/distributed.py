@@ -20,7 +20,7 @@ What the processes exchange, and why:
   (seed, step, shard, round), so its completions do not depend on which process samples it. With
   one shard, sampling draws from the run's RNG stream, as a single-process run always has.
 
-Sharded engines (FSDP, DeepSpeed ZeRO) own parameters and gradients themselves: there the policy
+Sharded engines (FSDP) own parameters and gradients themselves: there the policy
 is the prepared model, each process makes one forward/backward per update through it, and the
 engine averages the gradients (so the loss is scaled by the process count to keep the sum).
 """
@@ -35,7 +35,7 @@ import torch
 from accelerate import Accelerator, PartialState
 from accelerate.utils import DistributedType, broadcast_object_list, gather_object
 
-SHARDED_ENGINES = (DistributedType.FSDP, DistributedType.DEEPSPEED)
+SHARDED_ENGINES = (DistributedType.FSDP,)
 
 
 def local_shards(rows: list[Any], num_processes: int, process_index: int, accumulation_steps: int) -> list[tuple[int, list[Any]]]:
@@ -134,19 +134,13 @@ def generation_view(accelerator: Accelerator, model: Any) -> Iterator[Any]:
     Under DDP (and one process) the parameters are whole already. FSDP 1 keeps the root's own
     parameters (embeddings, head, final norm) sharded between forwards, so they are gathered for
     the duration (``recurse=False``: each wrapped layer still gathers its own in its forward);
-    FSDP 2 gathers in its forward hooks, which ``generate`` fires. DeepSpeed ZeRO-3 gathers all
-    parameters once for the whole of generation, instead of once per layer per generated token.
+    FSDP 2 gathers in its forward hooks, which ``generate`` fires.
     """
     inner = accelerator.unwrap_model(model)
     if accelerator.distributed_type == DistributedType.FSDP and accelerator.state.fsdp_plugin.fsdp_version == 1:
         from torch.distributed.fsdp import FullyShardedDataParallel
 
         with FullyShardedDataParallel.summon_full_params(model, recurse=False, writeback=False):
-            yield inner
-    elif accelerator.distributed_type == DistributedType.DEEPSPEED and accelerator.state.deepspeed_plugin.zero_stage == 3:
-        import deepspeed
-
-        with deepspeed.zero.GatheredParameters(list(inner.parameters()), modifier_rank=None):
             yield inner
     else:
         yield inner

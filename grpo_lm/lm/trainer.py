@@ -245,6 +245,9 @@ class GRPOTrainer:
             self._prepare_output_dir()
         self.accelerator = Accelerator(cpu=on_cpu, log_with=None if cfg.report_to == "none" else cfg.report_to,
                                        project_dir=str(self.output_dir))
+        if self.accelerator.distributed_type == DistributedType.DEEPSPEED:
+            # Its path could not run here (DeepSpeed's CPU backend needs Intel's extension, built for older torch), so it is not offered.
+            raise ConfigError("distributed_type: DEEPSPEED is not supported; shard with FSDP2 instead (fsdp: full_shard, see docs/scaling.md)")
         self.sharded = self.accelerator.distributed_type in dist.SHARDED_ENGINES
         if self.sharded:
             self._check_sharded_engine()
@@ -280,7 +283,6 @@ class GRPOTrainer:
         self.scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.num_warmup_updates(),
                                        num_training_steps=cfg.max_steps * cfg.num_iterations)
         if self.sharded:
-            self._configure_deepspeed()
             self.model, self.optimizer = self.accelerator.prepare(model, optimizer)
         else:
             # Data parallel without a DDP wrapper: gradients are summed by dist.all_reduce_gradients.
@@ -369,7 +371,7 @@ class GRPOTrainer:
         prepare_run_dir(self.output_dir, own=(*RUN_MARKERS, "completions.jsonl", "training_curves.png"), overwrite=self.cfg.overwrite)
 
     def _check_sharded_engine(self) -> None:
-        """What a sharded engine (FSDP, DeepSpeed) needs: one forward/backward per update through its wrapper, and no
+        """What a sharded engine (FSDP) needs: one forward/backward per update through its wrapper, and no
         mid-run checkpoints or adapter merge, whose sharded forms this trainer does not write yet."""
         cfg = self.cfg
         clash = [name for name, bad in (("gradient_accumulation_steps", cfg.gradient_accumulation_steps != 1),
@@ -381,15 +383,6 @@ class GRPOTrainer:
             raise ConfigError(f"{clash[0]}: under {self.accelerator.distributed_type.value} the trainer makes one forward/backward per "
                               "update and writes only the final model; set gradient_accumulation_steps 1, micro_batch_size 0, "
                               "logprob_chunk_size 0, save_steps 0, no resume, merge_adapter_on_save false")
-
-    def _configure_deepspeed(self) -> None:
-        """Fill the DeepSpeed settings this trainer owns: it feeds no dataloader, accumulates nothing, and clips at max_grad_norm."""
-        if self.accelerator.distributed_type != DistributedType.DEEPSPEED:
-            return
-        ds = self.accelerator.state.deepspeed_plugin.deepspeed_config
-        ds["train_micro_batch_size_per_gpu"] = 1  # a placeholder for DeepSpeed's bookkeeping: batches are the trainer's
-        ds["gradient_accumulation_steps"] = 1
-        ds["gradient_clipping"] = self.cfg.max_grad_norm
 
     def _restore(self) -> None:
         assert self.resume_from is not None
@@ -572,7 +565,7 @@ class GRPOTrainer:
         mb = cfg.micro_batch_size or b_local
         slices = [slice(s, min(s + mb, sh.stop)) for sh in (shards or [slice(0, b_local)]) for s in range(sh.start, sh.stop, mb)]
         n_tokens = int(dist.sum_over_processes(acc, {"n": float(rollout.completion_mask.sum())})["n"])
-        # Engines (FSDP, DeepSpeed) average gradients over the processes; the loss is a share of a sum.
+        # Engines (FSDP) average gradients over the processes; the loss is a share of a sum.
         loss_scale = acc.num_processes if self.sharded else 1
 
         def logps(model: Any, sl: slice, entropy: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -601,8 +594,6 @@ class GRPOTrainer:
                     num_sequences=b, num_tokens=n_tokens,
                 )
                 finite_loss = finite_loss and bool(torch.isfinite(out.loss.detach()))
-                if self.sharded and dist.any_process(acc, not finite_loss):
-                    break  # DeepSpeed steps inside its backward, so a non-finite loss must not reach it
                 acc.backward(out.loss * loss_scale)
                 # Token-weighted means over the whole batch and all iterations.
                 w = float(rollout.completion_mask[sl].sum()) / max(n_tokens, 1) / cfg.num_iterations
@@ -620,8 +611,6 @@ class GRPOTrainer:
             finite_loss = not dist.any_process(acc, not finite_loss)
             max_norm = cfg.max_grad_norm if cfg.max_grad_norm > 0 else float("inf")
             grad_norm = acc.clip_grad_norm_(self.model.parameters(), max_norm) if finite_loss else None
-            if grad_norm is None and finite_loss:  # DeepSpeed clips (at max_grad_norm) and keeps the norm itself
-                grad_norm = self.model.get_global_grad_norm()
             grad_norm = float("nan") if grad_norm is None else float(grad_norm)
             totals["grad_norm"] += grad_norm / cfg.num_iterations
             if finite_loss and math.isfinite(grad_norm):
