@@ -247,6 +247,8 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
     """Completions per forward/backward pass; gradients are accumulated over the batch, so it changes memory, not the maths. 0 = the whole batch."""
     gradient_accumulation_steps: int = 1
     """Shards of the step's prompts each process samples and backpropagates in turn, one optimizer update over all of them. Each process takes prompts_per_step / (processes x this) prompts per shard; the update is that of the whole step, so 1 process with 2 equals 2 processes with 1."""
+    fsdp: str | None = None
+    """TRL's FSDP switch: shard parameters, gradients and optimizer state over the processes with PyTorch's FSDP2 (fully_shard, one unit per decoder layer; checkpoints through torch.distributed.checkpoint). full_shard gathers each layer for its forward and again for its backward; shard_grad_op keeps it gathered between the two (more memory, fewer gathers). TRL's auto_wrap may follow (the wrap is always per decoder layer). See docs/scaling.md."""
     gradient_checkpointing: bool = False
     """Recompute each decoder layer's activations in the backward pass instead of storing them (non-reentrant, works with use_peft): less activation memory for one extra forward pass per backward."""
     activation_checkpointing: bool | None = None
@@ -395,7 +397,19 @@ class GRPOConfig(SamplingConfig, TaskConfig, ModelConfig):
             raise ConfigError("dynamic_sampling: refills the whole batch in rounds, so it needs gradient_accumulation_steps: 1")
         if self.resume and self.overwrite:
             raise ConfigError("resume and overwrite: choose one")
+        self._check_fsdp()
         assert self.scale_rewards in SCALES and self.loss_type in LOSS_TYPES and self.baseline in BASELINES
+
+    def _check_fsdp(self) -> None:
+        """fsdp: TRL's space-separated options, of which FSDP2 here takes full_shard or shard_grad_op (and auto_wrap)."""
+        words = (self.fsdp or "").split()
+        if not words:
+            return
+        modes = [w for w in words if w in ("full_shard", "shard_grad_op")]
+        other = [w for w in words if w not in ("full_shard", "shard_grad_op", "auto_wrap")]
+        if other or len(modes) != 1:
+            raise ConfigError(f"fsdp: {self.fsdp!r}; give full_shard or shard_grad_op (optionally with auto_wrap): offload and hybrid "
+                              "sharding are not implemented")
 
     def _normalise_trl_values(self) -> None:
         """TRL's spellings of values that mean ours: scale_rewards true/false, report_to as a list or "none"."""

@@ -96,7 +96,6 @@ UNIMPLEMENTED: dict[str, Any] = {
     'ddp_static_graph': None,
     'ddp_backend': None,
     'ddp_timeout': 1800,
-    'fsdp': None,
     'fsdp_config': None,
     'deepspeed': None,
     'debug': '',

@@ -1,4 +1,4 @@
-"""What several test files share: a silent logger, output-dir snapshots, waiting on a child run,
+"""What several test files share: a free port, a silent logger, output-dir snapshots, waiting on a child run,
 a reward that crashes a run once (and the crash-then-resume it is for), a policy loss that
 turns NaN on cue, and scoring a rollout with its gradients to compare two ways of computing them."""
 
@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import socket
 import subprocess
 import time
 from collections.abc import Callable, Iterator
@@ -20,6 +21,13 @@ from grpo_lm.lm.generation import Rollout, token_logprobs
 from reward_fns.registry import REWARD_FUNCS, register
 
 CRASHED: list[bool] = []  # clear it before a run that should crash at step 3
+
+
+def free_port() -> str:
+    """A TCP port free on this machine now, for a launcher's rendezvous: concurrent test runs then do not meet."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return str(s.getsockname()[1])
 
 
 def quiet(*_args: object) -> None:

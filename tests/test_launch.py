@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 import torch
-from support import quiet
+from support import free_port, quiet
 
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError
@@ -27,12 +26,6 @@ TORCHRUN = [sys.executable, "-m", "torch.distributed.run"]
 ACCELERATE = str(Path(sys.executable).with_name("accelerate"))
 SMALL = ["--prompts_per_step", "4", "--num_generations", "4", "--max_steps", "2", "--max_completion_length", "4",
          "--num_eval_prompts", "4", "--eval_steps", "0", "--save_steps", "0"]
-
-
-def free_port() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return str(s.getsockname()[1])
 
 
 def launch(cmd: list[str], cwd: Path, **env: str) -> subprocess.CompletedProcess:

@@ -20,9 +20,8 @@ What the processes exchange, and why:
   (seed, step, shard, round), so its completions do not depend on which process samples it. With
   one shard, sampling draws from the run's RNG stream, as a single-process run always has.
 
-Sharded engines (FSDP) own parameters and gradients themselves: there the policy
-is the prepared model, each process makes one forward/backward per update through it, and the
-engine averages the gradients (so the loss is scaled by the process count to keep the sum).
+Under FSDP2 (:mod:`grpo_lm.lm.fsdp`) all of this holds, but each process holds a shard of every
+parameter, and the gradients are summed by FSDP2's reduce-scatter instead of the all-reduce here.
 """
 
 from __future__ import annotations
@@ -33,9 +32,7 @@ from typing import Any
 
 import torch
 from accelerate import Accelerator, PartialState
-from accelerate.utils import DistributedType, broadcast_object_list, gather_object
-
-SHARDED_ENGINES = (DistributedType.FSDP,)
+from accelerate.utils import broadcast_object_list, gather_object
 
 
 def local_shards(rows: list[Any], num_processes: int, process_index: int, accumulation_steps: int) -> list[tuple[int, list[Any]]]:
@@ -125,22 +122,3 @@ def all_reduce_gradients(accelerator: Accelerator, params: list[torch.nn.Paramet
         n = g.numel()
         p.grad = flat[offset:offset + n].view_as(p).to(p.dtype)
         offset += n
-
-
-@contextlib.contextmanager
-def generation_view(accelerator: Accelerator, model: Any) -> Iterator[Any]:
-    """The policy as ``generate`` needs it: whole parameters, no wrapper.
-
-    Under DDP (and one process) the parameters are whole already. FSDP 1 keeps the root's own
-    parameters (embeddings, head, final norm) sharded between forwards, so they are gathered for
-    the duration (``recurse=False``: each wrapped layer still gathers its own in its forward);
-    FSDP 2 gathers in its forward hooks, which ``generate`` fires.
-    """
-    inner = accelerator.unwrap_model(model)
-    if accelerator.distributed_type == DistributedType.FSDP and accelerator.state.fsdp_plugin.fsdp_version == 1:
-        from torch.distributed.fsdp import FullyShardedDataParallel
-
-        with FullyShardedDataParallel.summon_full_params(model, recurse=False, writeback=False):
-            yield inner
-    else:
-        yield inner

@@ -46,7 +46,7 @@ from typing import Any
 
 import torch
 from accelerate import Accelerator, PartialState
-from accelerate.utils import DistributedType, set_seed
+from accelerate.utils import set_seed
 from datasets import Dataset, DatasetDict
 from peft import LoraConfig
 from tqdm.auto import tqdm
@@ -67,7 +67,7 @@ from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError, NonFiniteLossError, RewardFunctionError, TrainingInterrupted
 from grpo_lm.launch import process_state
 from grpo_lm.lm import distributed as dist
-from grpo_lm.lm import fast_decoder
+from grpo_lm.lm import fast_decoder, fsdp
 from grpo_lm.lm.chat import check_chat_template, is_conversational, render_prompts, reward_completions
 from grpo_lm.lm.evaluation import evaluate
 from grpo_lm.lm.generation import Rollout, sample, select_rollouts, token_logprobs
@@ -228,6 +228,11 @@ class GRPOTrainer:
                               f"x {cfg.gradient_accumulation_steps} accumulation steps; make it a multiple of {self.num_shards}")
         if cfg.dynamic_sampling and state.num_processes > 1:
             raise ConfigError("dynamic_sampling: refills the whole batch in rounds on one process; run it with a single process")
+        self.reshard = fsdp.sharding(cfg.fsdp)  # FSDP2's reshard_after_forward, None when the model is not sharded
+        self.sharded = self.reshard is not None
+        if self.sharded and cfg.use_peft:
+            raise ConfigError("use_peft: LoRA under fsdp is not implemented; shard the full model (use_peft: false), "
+                              "or train the adapter with plain data parallel (no fsdp)")
         # Everything that can be checked is checked before the output directory is touched: an error
         # never leaves a half-made run, nor deletes the run that --overwrite would have replaced.
         check_tracker(cfg.report_to)
@@ -245,13 +250,9 @@ class GRPOTrainer:
             self._prepare_output_dir()
         self.accelerator = Accelerator(cpu=on_cpu, log_with=None if cfg.report_to == "none" else cfg.report_to,
                                        project_dir=str(self.output_dir))
-        if self.accelerator.distributed_type == DistributedType.DEEPSPEED:
-            # Its path could not run here (DeepSpeed's CPU backend needs Intel's extension, built for older torch), so it is not offered.
-            raise ConfigError("distributed_type: DEEPSPEED is not supported; shard with FSDP2 instead (fsdp: full_shard, see docs/scaling.md)")
-        self.sharded = self.accelerator.distributed_type in dist.SHARDED_ENGINES
-        if self.sharded:
-            self._check_sharded_engine()
         self.resume_from = list_checkpoints(self.output_dir)[-1] if cfg.resume else None
+        if self.resume_from is not None:
+            fsdp.check_checkpoint_kind(self.resume_from, self.sharded)
         # Seeded after the model is ready: whether it was built or loaded from the cache, the run
         # then samples the same way.
         set_seed(cfg.seed)
@@ -267,26 +268,27 @@ class GRPOTrainer:
                                      target_modules=cfg.lora_target_modules, config=self.peft_config)
         if self.resume_from is not None and cfg.use_peft:
             load_adapter_weights(model, self.resume_from / "model")
-        elif self.resume_from is not None:
+        elif self.resume_from is not None and not self.sharded:  # sharded weights are loaded with the optimizer (_restore)
             model.load_state_dict(type(model).from_pretrained(self.resume_from / "model", dtype=model.dtype, use_safetensors=True).state_dict())
         # Only the trainable parameters: all of them, or under LoRA the adapter's.
         self.prompt_group_size = cfg.num_generations if cfg.share_prompt_forward else 1
         self.fast = self._fast_forward(model)
+        if self.sharded:  # before the optimizer is built: it must hold the sharded parameters
+            model = fsdp.shard(model, self.accelerator.device, self.reshard)
+            if self.ref_model is not None:
+                self.ref_model = fsdp.shard(self.ref_model, self.accelerator.device, self.reshard)
         self.trainable = [p for p in model.parameters() if p.requires_grad]
         # torch's fused AdamW (TRL's default too) is one kernel for all tensors: 0.8 ms against 4.3 ms
-        # for the built-in model's 38 on this 2-core CPU. The engines keep the for-each kernel,
-        # whose path through them is the tested one.
+        # for the built-in model's 38 on this 2-core CPU. FSDP2 keeps the for-each kernel, whose
+        # path over its sharded parameters is the tested one.
         fused = not self.sharded and self.accelerator.device.type in ("cpu", "cuda")
         optimizer = torch.optim.AdamW(self.trainable, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, betas=(cfg.adam_beta1, cfg.adam_beta2),
                                       eps=cfg.adam_epsilon, fused=fused or None)
         # The scheduler stays ours, not accelerate's: its wrapper steps once per process per update.
         self.scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.num_warmup_updates(),
                                        num_training_steps=cfg.max_steps * cfg.num_iterations)
-        if self.sharded:
-            self.model, self.optimizer = self.accelerator.prepare(model, optimizer)
-        else:
-            # Data parallel without a DDP wrapper: gradients are summed by dist.all_reduce_gradients.
-            self.model, self.optimizer = model.to(self.accelerator.device), optimizer
+        # Data parallel without a DDP wrapper: gradients are summed by dist.all_reduce_gradients, or by FSDP2's reduce-scatter.
+        self.model, self.optimizer = model.to(self.accelerator.device), optimizer
         self.train_rows = self.data["train"]
         self.eval_rows = self.data["test"].select(range(min(cfg.num_eval_prompts, len(self.data["test"])))).to_list()
         overlap = overlapping_prompts(self.data)
@@ -351,10 +353,14 @@ class GRPOTrainer:
         """Whether sampling and scoring run through fast_decoder (``fast_decoder`` and a model it covers); logs the choice."""
         cfg = self.cfg
         reason = ("fast_decoder is off" if not cfg.fast_decoder else "gradient_checkpointing" if cfg.gradient_checkpointing
-                  else "a sharded engine" if self.sharded
+                  else "fsdp: its layers must gather their parameters in their own forwards" if self.sharded
                   else fast_decoder.unsupported_reason(model))
         self.log("forward: grpo_lm fast_decoder" if reason is None else f"forward: the model's own ({reason})")
         return reason is None
+
+    def _generation_view(self) -> contextlib.AbstractContextManager[Any]:
+        """The policy as generation needs it: its parameters whole (gathered once under FSDP2, for the whole of generation)."""
+        return fsdp.gathered(self.model, bool(self.reshard)) if self.sharded else contextlib.nullcontext(self.model)
 
     def _check_output_dir(self) -> Path:
         """The output directory, refused (untouched) if it holds a run and neither --resume nor --overwrite is given."""
@@ -370,24 +376,13 @@ class GRPOTrainer:
     def _prepare_output_dir(self) -> None:
         prepare_run_dir(self.output_dir, own=(*RUN_MARKERS, "completions.jsonl", "training_curves.png"), overwrite=self.cfg.overwrite)
 
-    def _check_sharded_engine(self) -> None:
-        """What a sharded engine (FSDP) needs: one forward/backward per update through its wrapper, and no
-        mid-run checkpoints or adapter merge, whose sharded forms this trainer does not write yet."""
-        cfg = self.cfg
-        clash = [name for name, bad in (("gradient_accumulation_steps", cfg.gradient_accumulation_steps != 1),
-                                        ("micro_batch_size", cfg.micro_batch_size != 0),
-                                        ("logprob_chunk_size", cfg.logprob_chunk_size not in (None, 0)),  # null: unchunked there
-                                        ("save_steps", cfg.save_steps != 0), ("resume", cfg.resume),
-                                        ("merge_adapter_on_save", cfg.use_peft and cfg.merge_adapter_on_save)) if bad]
-        if clash:
-            raise ConfigError(f"{clash[0]}: under {self.accelerator.distributed_type.value} the trainer makes one forward/backward per "
-                              "update and writes only the final model; set gradient_accumulation_steps 1, micro_batch_size 0, "
-                              "logprob_chunk_size 0, save_steps 0, no resume, merge_adapter_on_save false")
-
     def _restore(self) -> None:
         assert self.resume_from is not None
         state = load_trainer_state(self.resume_from)
-        self.optimizer.load_state_dict(state["optimizer"])
+        if self.sharded:
+            fsdp.load_checkpoint(self.resume_from, self.model, self.optimizer)
+        else:
+            self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step = state["step"]
         self.prompts_consumed = state["prompts_consumed"]
@@ -405,10 +400,13 @@ class GRPOTrainer:
 
     def _checkpoint(self) -> Path:
         self.write_metrics()  # a resumed run starts after this step, so no row of it may wait unwritten
-        state = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(), "step": self.step,
+        state = {"scheduler": self.scheduler.state_dict(), "step": self.step,
                  "prompts_consumed": self.prompts_consumed, "ema": self.ema.state_dict() if self.ema is not None else None,
                  "completions_sampled": self.completions_sampled, "num_tokens": self.num_tokens,
                  "nonfinite_streak": self.nonfinite_streak, "initial_eval": self.initial_eval}
+        if self.sharded:
+            return fsdp.save_checkpoint(self.output_dir, self.step, self.model, self.optimizer, state, self.cfg.save_total_limit, self.is_main)
+        state["optimizer"] = self.optimizer.state_dict()
         path = self.output_dir / f"checkpoint-{self.step}"
         if self.is_main:
             path = save_checkpoint(self.output_dir, self.step, self.accelerator.unwrap_model(self.model), self.tokenizer, state,
@@ -436,7 +434,7 @@ class GRPOTrainer:
         cfg, g = self.cfg, self.cfg.num_generations
         prompts = [r["prompt"] for r in rows for _ in range(g)]  # groups are contiguous: [p0]*G + [p1]*G ...
         columns = {k: [r[k] for r in rows for _ in range(g)] for k in rows[0] if k != "prompt"}
-        with (dist.generation_view(self.accelerator, self.model) as policy, dist.seeded_sampling(seed, self.accelerator.device),
+        with (self._generation_view() as policy, dist.seeded_sampling(seed, self.accelerator.device),
               self._autocast()):
             rollout = sample(policy, self.tokenizer, prompts, max_completion_length=cfg.max_completion_length,
                              temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k, group_size=self.prompt_group_size,
@@ -565,13 +563,11 @@ class GRPOTrainer:
         mb = cfg.micro_batch_size or b_local
         slices = [slice(s, min(s + mb, sh.stop)) for sh in (shards or [slice(0, b_local)]) for s in range(sh.start, sh.stop, mb)]
         n_tokens = int(dist.sum_over_processes(acc, {"n": float(rollout.completion_mask.sum())})["n"])
-        # Engines (FSDP) average gradients over the processes; the loss is a share of a sum.
-        loss_scale = acc.num_processes if self.sharded else 1
 
         def logps(model: Any, sl: slice, entropy: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
             return self.logprobs(model, rollout, sl, with_entropy=entropy)
 
-        policy = self.model if self.sharded else acc.unwrap_model(self.model)  # engines' forwards go through their wrapper
+        policy = self.model
         with torch.no_grad():
             # On-policy (mu = 1) the old policy *is* the current one: ratio = exp(logp - logp.detach()) = 1,
             # so there is nothing to recompute. Off-policy, the old log-probs are taken once, before any update.
@@ -594,7 +590,7 @@ class GRPOTrainer:
                     num_sequences=b, num_tokens=n_tokens,
                 )
                 finite_loss = finite_loss and bool(torch.isfinite(out.loss.detach()))
-                acc.backward(out.loss * loss_scale)
+                acc.backward(out.loss)
                 # Token-weighted means over the whole batch and all iterations.
                 w = float(rollout.completion_mask[sl].sum()) / max(n_tokens, 1) / cfg.num_iterations
                 totals["loss"] += float(out.loss.detach()) / cfg.num_iterations
@@ -610,7 +606,9 @@ class GRPOTrainer:
                 dist.all_reduce_gradients(acc, self.trainable)
             finite_loss = not dist.any_process(acc, not finite_loss)
             max_norm = cfg.max_grad_norm if cfg.max_grad_norm > 0 else float("inf")
-            grad_norm = acc.clip_grad_norm_(self.model.parameters(), max_norm) if finite_loss else None
+            grad_norm = None
+            if finite_loss:
+                grad_norm = fsdp.clip_grad_norm(self.trainable, max_norm) if self.sharded else acc.clip_grad_norm_(self.model.parameters(), max_norm)
             grad_norm = float("nan") if grad_norm is None else float(grad_norm)
             totals["grad_norm"] += grad_norm / cfg.num_iterations
             if finite_loss and math.isfinite(grad_norm):
@@ -631,11 +629,13 @@ class GRPOTrainer:
 
     def logprobs(self, model: Any, rollout: Rollout, sl: slice, with_entropy: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Per-token log-probs [b, T] (and entropies) of rows ``sl`` of the rollout under ``model``."""
-        with self._autocast():
-            return token_logprobs(model, rollout.prompt_ids[sl], rollout.prompt_mask[sl], rollout.completion_ids[sl],
-                              rollout.completion_mask[sl], temperature=self.cfg.temperature, with_entropy=with_entropy,
-                              chunk_size=0 if self.sharded else self.cfg.logprob_chunk_size, group_size=self.prompt_group_size,
-                              fast=self.fast)
+        def score() -> tuple[torch.Tensor, torch.Tensor | None]:
+            with self._autocast():
+                return token_logprobs(model, rollout.prompt_ids[sl], rollout.prompt_mask[sl], rollout.completion_ids[sl],
+                                      rollout.completion_mask[sl], temperature=self.cfg.temperature, with_entropy=with_entropy,
+                                      chunk_size=self.cfg.logprob_chunk_size, group_size=self.prompt_group_size, fast=self.fast)
+
+        return fsdp.scoring(model, score) if self.sharded else score()
 
     @torch.no_grad()
     def reference_logprobs(self, rollout: Rollout, slices: list[slice]) -> torch.Tensor:
@@ -717,7 +717,7 @@ class GRPOTrainer:
         """Held-out greedy scores. On the main process only (the others get {}), unless an engine shards the model."""
         if not (self.is_main or self.sharded):
             return {}
-        with dist.generation_view(self.accelerator, self.model) as policy, self._autocast():
+        with self._generation_view() as policy, self._autocast():
             scores = evaluate(policy, self.tokenizer, self.eval_rows, max_completion_length=self.cfg.max_completion_length, rewards=self.rewards,
                               chat_template_kwargs=self.cfg.chat_template_kwargs, min_new_tokens=self.cfg.min_completion_length)
         return scores if self.is_main else {}
@@ -821,8 +821,8 @@ class GRPOTrainer:
     def _finish(self, wall_seconds: float) -> dict[str, Any]:
         """Save final/, summary.json and the plot (main process; the others return {})."""
         cfg = self.cfg
-        # An engine's sharded parameters are assembled on the main process (a collective: every process calls it).
-        state_dict = self.accelerator.get_state_dict(self.model) if self.sharded else None
+        # Sharded parameters are assembled on the main process (a collective: every process calls it).
+        state_dict = fsdp.full_state_dict(self.model) if self.sharded else None
         summary = self._write_final(wall_seconds, state_dict) if self.is_main else {}
         self.accelerator.wait_for_everyone()
         if cfg.report_to != "none":
