@@ -16,6 +16,8 @@ from accelerate.commands.config.config_args import load_config_from_file
 from accelerate.commands.launch import _validate_launch_command, launch_command_parser
 from accelerate.utils import FullyShardedDataParallelPlugin, prepare_multi_gpu_env
 
+from grpo_lm.lm.fsdp import accelerate_fsdp
+
 CONFIGS = Path(__file__).parent.parent / "configs" / "accelerate"
 EXPECTED = {  # file: (distributed_type, machines, processes in all)
     "ddp_multi_gpu.yaml": ("MULTI_GPU", 1, 8),
@@ -40,3 +42,4 @@ def test_config_passes_accelerate_launch_checks(name):
         if kind == "FSDP":
             plugin = FullyShardedDataParallelPlugin()
             assert plugin.fsdp_version == 2 and plugin.state_dict_type.name == "FULL_STATE_DICT"
+            assert accelerate_fsdp() is True  # the trainer's reader takes it: fully_shard, resharding after forward

@@ -1,9 +1,9 @@
-# FSDP 2 over 2 machines x 8 GPUs: parameters, gradients and optimizer state sharded per decoder layer.
+# FSDP2 over 2 machines x 8 GPUs: parameters, gradients and optimizer state sharded per decoder layer.
 # Run the same command on every machine, with machine_rank 0 and 1 and main_process_ip set to machine 0:
 #   accelerate launch --config_file configs/accelerate/fsdp_multi_node.yaml --machine_rank 0 \
-#     -m grpo_lm.cli train --config configs/addition.yaml --save_steps 0 --dtype bfloat16
-# The trainer writes only final/ under FSDP (save_steps 0, no resume) and makes one forward/backward
-# per update (gradient_accumulation_steps 1, micro_batch_size 0, logprob_chunk_size 0).
+#     -m grpo_lm.cli train --config configs/addition.yaml --dtype bfloat16
+# The trainer applies fully_shard itself (as the config key fsdp: full_shard does); checkpoints are DCP
+# shards, so output_dir must be on a filesystem every machine shares. See docs/scaling.md. Never run: no GPU here.
 compute_environment: LOCAL_MACHINE
 distributed_type: FSDP
 num_machines: 2
