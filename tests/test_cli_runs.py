@@ -23,7 +23,7 @@ CLI = str(Path(sys.executable).with_name("grpo-lm"))
 
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory, tiny_model_dir, sevens_jsonl) -> Path:
-    """A 2-step run of the console script, under umask 0o027, with its final model and a checkpoint of step 1."""
+    """A 2-step run of the console script, under umask 0o027, with its final model and checkpoints of steps 1 and 2."""
     out = tmp_path_factory.mktemp("finished") / "run"
     subprocess.run([CLI, "train", "--model_name_or_path", str(tiny_model_dir), "--dataset_name", str(sevens_jsonl), "--output_dir", str(out),
                     "--max_steps", "2", "--save_steps", "1", "--num_generations", "2", "--prompts_per_step", "2",
@@ -66,7 +66,9 @@ def test_a_run_directory_given_as_the_model_names_the_model_inside_it(tmp_path, 
     assert eval_error() == (f"grpo-lm eval: error: model_name_or_path: '{out}' is not a model directory (no config.json there); "
                             f"it is a grpo-lm run directory: use {out / 'final'}")
     shutil.rmtree(out / "final")  # a run stopped before its end has only checkpoints
-    assert eval_error().endswith(f"it is a grpo-lm run directory with no final model yet: use {out / 'checkpoint-1' / 'model'}")
+    newest = max(out.glob("checkpoint-*"), key=lambda d: int(d.name.split("-")[1]))
+    assert newest.name != "checkpoint-1"  # the hint names the newest of several
+    assert eval_error().endswith(f"it is a grpo-lm run directory with no final model yet: use {newest / 'model'}")
 
 
 def test_the_classic_progress_bar_ends_at_the_steps_taken_and_draws_its_end_once(tmp_path):
