@@ -120,7 +120,7 @@ def test_sigkill_then_resume_from_sharded_checkpoints_matches_the_straight_run(r
     assert not (last / "model").exists() and (last / "trainer_state.pt").is_file()
     again = launch([*resumable, "--resume"], 2, tmp_path)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert f"Resumed from {last} at step {last.name.split('-')[1]}." in again.stdout
+    assert f"Resumed from {last}: continuing from step {last.name.split('-')[1]} to step 3, " in again.stdout
     a, b = rows(runs / "two"), rows(out)
     assert [r["step"] for r in b] == [1, 2, 3]
     for ra, rb in zip(a, b):
