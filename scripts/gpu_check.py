@@ -69,8 +69,10 @@ from pathlib import Path
 from typing import Any, Literal
 
 ROOT = Path(__file__).resolve().parent.parent
-GRPO_LM = str(Path(sys.executable).with_name("grpo-lm"))
-TORCHRUN = str(Path(sys.executable).with_name("torchrun"))
+# The console scripts beside this interpreter (a venv's bin/), else on PATH (an install with pip --target puts them elsewhere).
+SEARCH_PATH = os.pathsep.join([str(Path(sys.executable).parent), os.environ.get("PATH", "")])
+GRPO_LM = shutil.which("grpo-lm", path=SEARCH_PATH)
+TORCHRUN = shutil.which("torchrun", path=SEARCH_PATH)
 TASK = "addition"
 FLOAT32_LOGPROB_ATOL = 1e-4
 BFLOAT16_LOGPROB_ATOL = 0.25
@@ -234,9 +236,18 @@ def run_logged(cmd: list[str], log: Path, clock: Clock) -> int:
     with log.open("w") as f:
         f.write(" ".join(cmd) + "\n")
         f.flush()
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, env=env)
         try:
-            return subprocess.run(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT, env=env, timeout=clock.left()).returncode
+            return proc.wait(timeout=max(clock.left(), 0.0))
         except subprocess.TimeoutExpired:
+            # SIGTERM first: torchrun passes it on to its workers (each in a session of its own, out of reach of a
+            # process-group kill), and the trainer stops at a step boundary. SIGKILL only if that hangs.
+            proc.terminate()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
             raise OutOfTime(f"stopped after {clock.elapsed():.0f} s: the {clock.budget_s:.0f} s budget ran out; see {log}") from None
 
 
@@ -248,7 +259,7 @@ def train_run(name: str, flags: list[str], args: CheckArgs, clock: Clock, launch
     """One ``grpo-lm train`` run of the default preset through the console script (under ``launcher`` if given); its figures."""
     work = Path(args.work_dir).resolve()
     run_dir, log = work / name, work / "logs" / f"{name}.log"
-    cmd = [*(launcher or []), GRPO_LM, "train", "--device", args.device, "--eval_steps", "0", "--output_dir", str(run_dir),
+    cmd = [*(launcher or []), str(GRPO_LM), "train", "--device", args.device, "--eval_steps", "0", "--output_dir", str(run_dir),
            "--overwrite", *flags]
     started = time.perf_counter()
     code = run_logged(cmd, log, clock)
@@ -328,7 +339,7 @@ def part_preset(args: CheckArgs, clock: Clock) -> tuple[dict[str, Any], list[dic
 
 def part_fsdp(args: CheckArgs, clock: Clock) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     steps = args.budget("fsdp_steps")
-    launcher = [TORCHRUN, "--standalone", "--nproc_per_node", "1"]
+    launcher = [str(TORCHRUN), "--standalone", "--nproc_per_node", "1"]
     common = ["--max_steps", str(steps), "--num_eval_prompts", "8", "--fast_decoder", "false"]
     results: dict[str, Any] = {}
     for arm, flags in (("unsharded", []), ("fsdp full_shard", ["--fsdp", "full_shard"])):
@@ -467,6 +478,10 @@ def validate(args: CheckArgs) -> None:
             raise ConfigError(f"{name}: must be >= 1, got {getattr(args, name)}")
     if args.seeds < 1:
         raise ConfigError(f"seeds: must be >= 1, got {args.seeds}")
+    for name, found in (("grpo-lm", GRPO_LM), ("torchrun", TORCHRUN)):
+        if found is None:
+            raise ConfigError(f"{name}: no such console script beside {sys.executable} or on PATH; install the project "
+                              "(pip install -e . in a venv) or put the bin/ folder holding it on PATH")
     if args.device == "cpu" and Path(args.out).resolve() == (ROOT / "benchmarks").resolve():
         raise ConfigError("out: --device cpu is a smoke test and must not write benchmarks/gpu.md; pass --out elsewhere, e.g. --out /tmp/gpu_check")
     if args.device == "cuda":
