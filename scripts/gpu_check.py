@@ -379,10 +379,11 @@ def environment(device: str) -> dict[str, Any]:
     env: dict[str, Any] = {"python": platform.python_version(), "platform": platform.platform(), "torch": torch.__version__,
                            "transformers": transformers.__version__, "cuda": torch.version.cuda, "cpu_count": os.cpu_count()}
     if device == "cuda":
-        props = torch.cuda.get_device_properties(0)
+        props, nccl = torch.cuda.get_device_properties(0), torch.cuda.nccl.version()  # a tuple in torch >= 1.13, an int before
         env.update({"device_name": props.name, "device_memory_gb": props.total_memory / 1e9, "device_count": torch.cuda.device_count(),
-                    "cudnn": torch.backends.cudnn.version(), "nccl": ".".join(map(str, torch.cuda.nccl.version())),
-                    "driver": driver_version()})
+                    "cudnn": torch.backends.cudnn.version(), "nccl": ".".join(map(str, nccl)) if isinstance(nccl, tuple) else str(nccl),
+                    "driver": driver_version(), "tf32_matmul": torch.backends.cuda.matmul.allow_tf32,
+                    "float32_matmul_precision": torch.get_float32_matmul_precision()})
     else:
         cpuinfo = Path("/proc/cpuinfo")
         text = cpuinfo.read_text() if cpuinfo.is_file() else ""
