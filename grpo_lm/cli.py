@@ -5,6 +5,7 @@
     grpo-lm generate [--config FILE.yaml] [--key value ...]   print completions
     grpo-lm classic  [--config FILE.yaml] [--key value ...]   GRPO, PPO or Hybrid GRPO on a gymnasium env
     grpo-lm rewards                                           list the registered reward functions
+    grpo-lm environments                                      list the built-in LM-mode environments
     grpo-lm report   RUN_DIR [RUN_DIR ...] [--output FILE]    one offline HTML page of runs' curves and completions
 
 Each command's ``--help`` lists every option with its documentation. A problem the user can fix is
@@ -108,6 +109,14 @@ def rewards(argv: list[str]) -> int:
     return 0
 
 
+def environments(argv: list[str]) -> int:
+    from grpo_lm.lm.environments import ENVIRONMENTS
+
+    for name, cls in sorted(ENVIRONMENTS.items()):
+        print(f"{name:20s} {(cls.__doc__ or '').strip().splitlines()[0]}")
+    return 0
+
+
 def report(argv: list[str]) -> int:
     from grpo_lm.report import main as report_main
 
@@ -116,7 +125,7 @@ def report(argv: list[str]) -> int:
 
 LM_COMMANDS = ("train", "eval", "generate")
 COMMANDS: dict[str, Callable[[list[str]], int]] = {"train": train, "eval": evaluate, "generate": generate, "classic": classic,
-                                                   "rewards": rewards, "report": report}
+                                                   "rewards": rewards, "environments": environments, "report": report}
 
 
 def _quiet_library_progress_bars() -> None:

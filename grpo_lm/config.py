@@ -234,6 +234,16 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     per_device_train_batch_size: int | None = None
     """TRL's batch size: completions per process per accumulation step. When set, each step samples per_device_train_batch_size x processes x gradient_accumulation_steps / num_generations prompts (it sets prompts_per_step)."""
 
+    # --- multi-turn environments (docs/environments.md) ---
+    environment: str | None = None
+    """LM-mode environment that plays each completion as an episode: a built-in name (grpo-lm environments), file.py:Class or module:Class. Default: the task's own (tool_addition, guess_number), else none (single-turn)."""
+    max_turns: int = 4
+    """Most model turns per episode (TRL's max_tool_calling_iterations + 1); with an environment only."""
+    max_transcript_length: int = 96
+    """Token budget of an episode's whole transcript after the prompt: model turns and observations (each turn is still capped by max_completion_length)."""
+    tool_timeout: float = 2.0
+    """Seconds a tool call may run; a slower one returns a timeout error to the model as its observation."""
+
     # --- algorithm: advantages, loss and clipping ---
     corpo_threshold: float | None = None
     """CoRPO (arXiv 2511.04439): baseline max(group mean, threshold), so an answer rewarded below the threshold never gets a positive advantage. Needs scale_rewards: none."""
@@ -371,6 +381,12 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
                      "save_total_limit", "num_completions_to_log"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
+        if self.max_turns < 1:
+            raise ConfigError(f"max_turns: must be >= 1 (model turns per episode), got {self.max_turns}")
+        if self.max_transcript_length < 1:
+            raise ConfigError(f"max_transcript_length: must be >= 1, got {self.max_transcript_length}")
+        if not self.tool_timeout > 0:
+            raise ConfigError(f"tool_timeout: must be > 0 seconds, got {self.tool_timeout}")
         if self.max_steps < 1 and self.max_steps != -1:
             raise ConfigError(f"max_steps: must be >= 1, or -1 to train for num_train_epochs; got {self.max_steps}")
         if self.warmup_steps >= 1 and not float(self.warmup_steps).is_integer():

@@ -14,6 +14,10 @@ class RewardFunctionError(ConfigError):
     """A reward function raised, or returned something that is not one finite number (or None) per sample."""
 
 
+class EnvironmentFailure(ConfigError):
+    """An LM-mode environment's reset or step raised; the message names the environment, the row and the turn."""
+
+
 class NonFiniteLossError(ConfigError):
     """Too many optimizer updates in a row had a NaN or inf loss or gradient, so each was skipped.
 

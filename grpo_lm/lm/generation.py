@@ -43,6 +43,14 @@ class Rollout:
     """Decoded completions without special tokens."""
     clipped: torch.Tensor
     """[B] bool, True where the completion reached T tokens without an EOS."""
+    attention_mask: torch.Tensor | None = None
+    """[B, T] 1 on every real completion-side token, where that is more than ``completion_mask``: an episode's transcript, whose
+    environment and tool tokens are attended to but not trained (:mod:`grpo_lm.lm.environments`). None: ``completion_mask``."""
+
+    @property
+    def attend_mask(self) -> torch.Tensor:
+        """[B, T] the completion-side tokens the model sees when scoring: ``attention_mask``, else ``completion_mask``."""
+        return self.completion_mask if self.attention_mask is None else self.attention_mask
 
     def completion_id_lists(self) -> list[list[int]]:
         """Each completion's token ids without padding (EOS kept), as TRL hands them to rewards."""
@@ -70,6 +78,8 @@ def select_rollouts(parts: list[tuple[Rollout, list[int]]], pad_token_id: int) -
         return F.pad(t, (0, length - t.shape[1]), value=value)
 
     pick = [(r, torch.tensor(idx, dtype=torch.long, device=r.prompt_ids.device)) for r, idx in parts]
+    attention = (torch.cat([right_pad(r.attend_mask[i], 0) for r, i in pick])
+                 if any(r.attention_mask is not None for r, _ in parts) else None)
     return Rollout(
         prompt_ids=torch.cat([left_pad(r.prompt_ids[i], pad_token_id) for r, i in pick]),
         prompt_mask=torch.cat([left_pad(r.prompt_mask[i], 0) for r, i in pick]),
@@ -77,6 +87,7 @@ def select_rollouts(parts: list[tuple[Rollout, list[int]]], pad_token_id: int) -
         completion_mask=torch.cat([right_pad(r.completion_mask[i], 0) for r, i in pick]),
         texts=[r.texts[j] for r, idx in parts for j in idx],
         clipped=torch.cat([r.clipped[i] for r, i in pick]),
+        attention_mask=attention,
     )
 
 
@@ -137,13 +148,36 @@ def sample(
         enc = {key: distinct[key].repeat_interleave(group_size, dim=0).to(device) for key in ("input_ids", "attention_mask")}
     else:
         enc = tokenizer(prompts, return_tensors="pt", padding=True, add_special_tokens=False).to(device)
+    return sample_encoded(model, tokenizer, enc, max_completion_length=max_completion_length, greedy=greedy, temperature=temperature,
+                          top_p=top_p, top_k=top_k, group_size=group_size if grouped else 1, fast=fast, min_new_tokens=min_new_tokens)
+
+
+@torch.no_grad()
+def sample_encoded(
+    model: PreTrainedModel,
+    tokenizer: PreTrainedTokenizerBase,
+    enc: Any,
+    *,
+    max_completion_length: int,
+    greedy: bool = False,
+    temperature: float = 1.0,
+    top_p: float = 1.0,
+    top_k: int = 0,
+    group_size: int = 1,
+    fast: bool = False,
+    min_new_tokens: int = 1,
+) -> Rollout:
+    """:func:`sample` from left-padded token ids (``enc``: ``input_ids`` and ``attention_mask`` [B, P] on the model's device),
+    ``group_size`` G > 1 only where the rows come in runs of G equal ones. An episode's later turns start here, from the
+    transcript's own ids, so that no turn is re-tokenized differently from how it was sampled."""
+    grouped = group_size > 1
     # top_k=0 switches top-k off; None would fall back to generation_config's default of 50.
     sampling = {} if greedy else {"temperature": temperature, "top_p": top_p, "top_k": top_k}
     if fast:  # no dropout in fast_decoder, so no switch to eval mode (transformers' train() and eval() cost 2 ms each here)
         out = fast_decoder.decode(model, enc["input_ids"], enc["attention_mask"], position_ids_from_mask(enc["attention_mask"]),
                                 max_new_tokens=max_completion_length, eos_token_id=tokenizer.eos_token_id,
                                 pad_token_id=tokenizer.pad_token_id, greedy=greedy,
-                                temperature=temperature, top_p=top_p, top_k=top_k, group_size=group_size if grouped else 1,
+                                temperature=temperature, top_p=top_p, top_k=top_k, group_size=group_size,
                                 min_new_tokens=min_new_tokens)
         return _rollout(tokenizer, enc, out)
     was_training = model.training

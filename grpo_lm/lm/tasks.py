@@ -36,6 +36,8 @@ class Task:
     make_rows: Callable[[random.Random], tuple[list[dict[str, str]], list[dict[str, str]]]]
     """Given a seeded RNG, return (train rows, held-out rows)."""
     default_rewards: tuple[str, ...]
+    environment: str | None = None
+    """The environment that plays the task's episodes (:mod:`grpo_lm.lm.environments`); None: single-turn."""
 
 
 def has_answers(data: DatasetDict) -> bool:
@@ -95,6 +97,47 @@ def _sorting_rows(rng: random.Random) -> tuple[list[dict[str, str]], list[dict[s
     return rows[1000:], rows[:1000]
 
 
+def _tool_addition_rows(rng: random.Random) -> tuple[list[dict], list[dict]]:
+    # 3-4 digit sums, which the tiny model cannot learn to add in a warm start; 1,000 held-out pairs, none in the train split.
+    # A third of the train rows carry a tool-use demonstration (call, result, answer); the rest are answered directly.
+    pairs: set[tuple[int, int]] = set()
+    while len(pairs) < 21000:
+        pairs.add((rng.randint(100, 9999), rng.randint(100, 9999)))
+    ordered = sorted(pairs)
+    rng.shuffle(ordered)
+
+    def row(a: int, b: int, demo: bool) -> dict:
+        calls = [f"<tool>add({a},{b})</tool>", f"[{a + b}]", str(a + b)] if demo else []
+        return {"prompt": f"{a}+{b}=", "answer": str(a + b), "demonstration": calls}
+
+    return [row(a, b, rng.random() < 1 / 3) for a, b in ordered[1000:]], [row(a, b, False) for a, b in ordered[:1000]]
+
+
+def _guess_number_rows(rng: random.Random) -> tuple[list[dict], list[dict]]:
+    # Ranges lo..hi (8-16 numbers), each secret in it a row; 40 ranges are held out whole, so no held-out prompt is trained on.
+    ranges = [(lo, lo + w) for lo in range(1, 41) for w in range(7, 16)]
+    rng.shuffle(ranges)
+
+    def demo(lo: int, hi: int, secret: int) -> list[str]:
+        # The midpoint first, then uniform guesses within what the feedback allows: it knows the format and the feedback, not bisection.
+        out, a, z, guess = [], lo, hi, (lo + hi) // 2
+        for _ in range(6):
+            out.append(str(guess))
+            if guess == secret:
+                break
+            a, z = (guess + 1, z) if guess < secret else (a, guess - 1)
+            out.append("higher;" if guess < secret else "lower;")
+            guess = rng.randint(a, z)
+        return out if out[-1] == str(secret) else out[:-1]
+
+    def rows(rs: list[tuple[int, int]]) -> list[dict]:
+        return [{"prompt": f"guess {lo}-{hi}:", "answer": str(s), "demonstration": demo(lo, hi, s)} for lo, hi in rs for s in range(lo, hi + 1)]
+
+    train, test = rows(ranges[40:]), rows(ranges[:40])
+    rng.shuffle(train)
+    return train, test
+
+
 TASKS: dict[str, Task] = {
     t.name: t
     for t in (
@@ -103,6 +146,10 @@ TASKS: dict[str, Task] = {
              _addition_chat_rows, ("exact_match",)),
         Task("reversal", "rev:w= for lowercase words of 3-6 letters, answered reversed", _reversal_rows, ("exact_match",)),
         Task("sorting", "sort:d= for 4-6 digits, answered sorted; graded per-character credit", _sorting_rows, ("char_credit",)),
+        Task("tool_addition", "a+b= for 3-4 digit a, b, with an add tool (<tool>add(a,b)</tool>); warm-started on a third of tool-use "
+             "demonstrations", _tool_addition_rows, (), environment="tool_addition"),
+        Task("guess_number", "guess lo-hi: a hidden number in 8-16, told higher; or lower; after each guess; reward falls with the turns",
+             _guess_number_rows, (), environment="guess_number"),
     )
 }
 

@@ -82,13 +82,23 @@ def build_model(tokenizer: PreTrainedTokenizerFast, seed: int = 0) -> LlamaForCa
 
 
 def _sft_batch(tokenizer: PreTrainedTokenizerFast, rows: list[dict]) -> dict[str, torch.Tensor]:
-    """Right-padded prompt+answer+EOS with labels only on answer and EOS ([B, L] each); conversations through the chat template."""
+    """Right-padded prompt+answer+EOS with labels only on answer and EOS ([B, L] each); conversations through the chat template.
+
+    A row with a non-empty ``demonstration`` (an episode's turns: model, environment, model, ...) is that transcript instead,
+    each model turn ending with EOS and labelled, the environment's turns not: the episode rollout's layout.
+    """
     seqs, labels = [], []
     for r, prompt in zip(rows, render_prompts(tokenizer, [r["prompt"] for r in rows])):
         p = tokenizer(prompt, add_special_tokens=False)["input_ids"]
-        a = tokenizer(str(r["answer"]), add_special_tokens=False)["input_ids"] + [tokenizer.eos_token_id]
-        seqs.append(p + a)
-        labels.append([-100] * len(p) + a)
+        seq, lab = list(p), [-100] * len(p)
+        for k, segment in enumerate(r.get("demonstration") or [str(r["answer"])]):
+            ids = tokenizer(segment, add_special_tokens=False)["input_ids"]
+            model_turn = k % 2 == 0
+            ids = ids + [tokenizer.eos_token_id] if model_turn else ids
+            seq += ids
+            lab += ids if model_turn else [-100] * len(ids)
+        seqs.append(seq)
+        labels.append(lab)
     width = max(map(len, seqs))
     ids = torch.full((len(rows), width), tokenizer.pad_token_id)
     lab = torch.full((len(rows), width), -100)
@@ -114,6 +124,8 @@ def warm_start(
     rows = train.to_list()
     n_val = min(WARMSTART["validation_rows"], max(1, len(rows) // 10))
     val, fit = rows[-n_val:], rows[:-n_val] or rows
+    # A demonstration's first model turn is what validation asks for: the warm start stops once the model has its format.
+    val = [{**r, "answer": r["demonstration"][0]} if r.get("demonstration") else r for r in val]
     rng = random.Random(WARMSTART["seed"])
     opt = torch.optim.AdamW(model.parameters(), lr=WARMSTART["learning_rate"])
     accuracy, step = 0.0, 0

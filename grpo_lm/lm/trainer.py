@@ -70,6 +70,7 @@ from grpo_lm.launch import process_state
 from grpo_lm.lm import distributed as dist
 from grpo_lm.lm import fast_decoder, fsdp
 from grpo_lm.lm.chat import check_chat_template, is_conversational, render_prompts, reward_completions
+from grpo_lm.lm.environments import Episodes, load_environment, run_episodes
 from grpo_lm.lm.evaluation import evaluate
 from grpo_lm.lm.generation import Rollout, sample, select_rollouts, token_logprobs
 from grpo_lm.lm.models import (
@@ -109,6 +110,13 @@ def load_data(cfg: Any, train_dataset: Dataset | None = None, eval_dataset: Data
                               eval_fraction=cfg.eval_fraction, seed=cfg.seed)
         return data, f"dataset:{Path(cfg.dataset_name).resolve() if Path(cfg.dataset_name).exists() else cfg.dataset_name}"
     return builtin_task_data(cfg.task), f"task:{cfg.task}"
+
+
+def environment_spec(cfg: Any) -> str | None:
+    """The configured environment, or the built-in task's own (None: single-turn)."""
+    if cfg.environment:
+        return cfg.environment
+    return get_task(cfg.task).environment if not cfg.dataset_name else None
 
 
 def reward_names(cfg: Any) -> list[str]:
@@ -232,13 +240,15 @@ class GRPOTrainer:
         # and a Python callable by its name.
         self.reward_specs = [e if isinstance(e, str) else name for e, name in zip(entries, self.rewards.names)]
         self.data, data_key = load_data(cfg, train_dataset, eval_dataset)
+        self.env_name, self.env = self._environment()
         self.has_answers = has_answers(self.data)
         cfg.resolve_max_steps(len(self.data["train"]))
         self.output_dir = self._check_output_dir()
         with state.main_process_first():  # the main process builds and caches the built-in model; the others then load it
             model, self.tokenizer, self.model_path = prepare_model(cfg, self.data, data_key, self.log, model=given_model,
                                                                    tokenizer=processing_class)
-        check_prompt_lengths(model, self.tokenizer, self.data, cfg.max_prompt_length, cfg.max_completion_length, cfg.chat_template_kwargs)
+        check_prompt_lengths(model, self.tokenizer, self.data, cfg.max_prompt_length,
+                             cfg.max_transcript_length if self.env is not None else cfg.max_completion_length, cfg.chat_template_kwargs)
         state.wait_for_everyone()  # every process has checked the directory before the main one writes to it
         if self.is_main:
             self._prepare_output_dir()
@@ -330,6 +340,19 @@ class GRPOTrainer:
         cfg.use_peft, cfg.lora_r, cfg.lora_alpha, cfg.lora_dropout = True, peft_config.r, peft_config.lora_alpha, peft_config.lora_dropout
         cfg.lora_target_modules = sorted(targets) if isinstance(targets, (list, set, tuple)) else []
         return peft_config
+
+    def _environment(self) -> tuple[str | None, Callable[[], Any] | None]:
+        """The episodes' environment (its name and class), or (None, None) for single-turn; what it cannot run with is refused."""
+        spec = environment_spec(self.cfg)
+        if spec is None:
+            return None, None
+        if is_conversational(self.data["train"][0]["prompt"]):
+            raise ConfigError(f"environment: '{spec}' runs on text prompts only here; chat-template tool calls are not implemented, "
+                              "give text prompts")
+        if self.cfg.dynamic_sampling:
+            raise ConfigError("dynamic_sampling: not implemented with an environment; switch one of them off")
+        name, cls = load_environment(spec)
+        return name, cls
 
     def _reward_entries(self, reward_funcs: RewardFuncs | None) -> list[Any]:
         """The reward functions to load: the API's, else the config's names, else the task's default."""
@@ -426,19 +449,58 @@ class GRPOTrainer:
         cfg, g = self.cfg, self.cfg.num_generations
         prompts = [r["prompt"] for r in rows for _ in range(g)]  # groups are contiguous: [p0]*G + [p1]*G ...
         columns = {k: [r[k] for r in rows for _ in range(g)] for k in rows[0] if k != "prompt"}
+        episodes = None
         with (self._generation_view() as policy, dist.seeded_sampling(seed, self.accelerator.device),
               self._autocast()):
-            rollout = sample(policy, self.tokenizer, prompts, max_completion_length=cfg.max_completion_length,
-                             temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k, group_size=self.prompt_group_size,
-                             fast=self.fast, chat_template_kwargs=cfg.chat_template_kwargs, min_new_tokens=cfg.min_completion_length)
+            if self.env is not None:
+                episodes = self.episodes(policy, [r for r in rows for _ in range(g)], greedy=False)
+                rollout = episodes.rollout
+            else:
+                rollout = sample(policy, self.tokenizer, prompts, max_completion_length=cfg.max_completion_length,
+                                 temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k, group_size=self.prompt_group_size,
+                                 fast=self.fast, chat_template_kwargs=cfg.chat_template_kwargs, min_new_tokens=cfg.min_completion_length)
         # Every sampled completion counts, also those dynamic sampling drops; the processes sample equal shares.
         self.completions_sampled += len(prompts) * self.accelerator.num_processes
         state = {"step": self.step, "epoch": self.prompts_consumed / len(self.train_rows)}
-        total, per_func = self.rewards.score(prompts, reward_completions(prompts, rollout.texts), rollout.completion_id_lists(), columns, state)
+        if episodes is not None:
+            total, per_func = self.episode_rewards(episodes, prompts, columns, state)
+        else:
+            total, per_func = self.rewards.score(prompts, reward_completions(prompts, rollout.texts), rollout.completion_id_lists(), columns,
+                                                 state)
         # Without answers there is no correctness; zeros keep the batch's shape and no accuracy is reported.
         correct = (torch.tensor([is_correct(c, a) for c, a in zip(rollout.texts, columns["answer"])], dtype=torch.float32)
                    if self.has_answers else torch.zeros(len(prompts)))
-        return rollout, {"prompts": prompts, "columns": columns, "total": total, "per_func": per_func, "correct": correct}
+        batch = {"prompts": prompts, "columns": columns, "total": total, "per_func": per_func, "correct": correct}
+        if episodes is not None:
+            batch.update(turns=episodes.turns, episode_stats=self._episode_counts(episodes))
+        return rollout, batch
+
+    def episodes(self, policy: Any, rows: list[dict[str, Any]], greedy: bool) -> Episodes:
+        """One episode per row in the configured environment (sampled, or greedy for evaluation)."""
+        cfg = self.cfg
+        assert self.env is not None and self.env_name is not None
+        return run_episodes(policy, self.tokenizer, rows, self.env, self.env_name, max_turns=cfg.max_turns,
+                            max_completion_length=cfg.max_completion_length, max_transcript_length=cfg.max_transcript_length,
+                            greedy=greedy, temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k, fast=self.fast,
+                            min_new_tokens=cfg.min_completion_length, row_ids=[r.get("prompt") for r in rows])
+
+    def episode_rewards(self, episodes: Episodes, prompts: list[Any], columns: dict[str, list[Any]],
+                        state: dict[str, Any]) -> tuple[torch.Tensor, dict[str, list[float | None]]]:
+        """Each episode's reward [B]: the environment's summed rewards plus the weighted reward_funcs over the whole transcript
+        (NaN where none has an opinion), and each source's values, the environment's as ``environment``."""
+        per_func: dict[str, list[float | None]] = {"environment": list(episodes.rewards)}
+        total = torch.tensor([math.nan if r is None else r for r in episodes.rewards], dtype=torch.float32)
+        if self.rewards.names:
+            funcs, values = self.rewards.score(prompts, episodes.transcripts, episodes.rollout.completion_id_lists(), columns, state)
+            per_func.update(values)
+            total = torch.where(total.isnan(), funcs, torch.where(funcs.isnan(), total, total + funcs))
+        return total, per_func
+
+    @staticmethod
+    def _episode_counts(episodes: Episodes) -> torch.Tensor:
+        """[B, 3] model turns, tool calls and tool errors of each episode."""
+        return torch.tensor([[sum(t["role"] == "model" for t in ts), c, e]
+                             for ts, c, e in zip(episodes.turns, episodes.tool_calls, episodes.tool_errors)], dtype=torch.float32)
 
     def dynamic_sample(self, rollout: Rollout, batch: dict[str, Any]) -> tuple[Rollout, dict[str, Any], dict[str, float]]:
         """DAPO dynamic sampling: drop all-equal groups, sample more prompts until N groups or the round cap."""
@@ -496,6 +558,9 @@ class GRPOTrainer:
             "total": torch.cat([b["total"][idx] for _, b, idx in parts]),
             "correct": torch.cat([b["correct"][idx] for _, b, idx in parts]),
         }
+        if "turns" in first:
+            batch["turns"] = [b["turns"][i] for _, b, idx in parts for i in idx]
+            batch["episode_stats"] = torch.cat([b["episode_stats"][idx] for _, b, idx in parts])
         return rollout, batch
 
     def generate_and_score(self) -> tuple[Rollout, dict[str, Any]]:
@@ -521,8 +586,10 @@ class GRPOTrainer:
             total=dist.gather_tensor(acc, batch["total"]), correct=dist.gather_tensor(acc, batch["correct"]),
             per_func={k: dist.gather_list(acc, v) for k, v in batch["per_func"].items()},
             lengths=dist.gather_tensor(acc, rollout.lengths.float().cpu()), clipped=dist.gather_tensor(acc, rollout.clipped.cpu().float()).bool(),
-            num_tokens=dist.sum_over_processes(acc, {"n": float(rollout.prompt_mask.sum() + rollout.completion_mask.sum())})["n"],
+            num_tokens=dist.sum_over_processes(acc, {"n": float(rollout.prompt_mask.sum() + rollout.attend_mask.sum())})["n"],
         )
+        if "episode_stats" in batch:
+            batch["episode_stats"] = dist.gather_tensor(acc, batch["episode_stats"])
         abstained = torch.isnan(batch["total"])
         rewards = batch["total"].nan_to_num(0.0)  # [B], the whole step
         ema_value = self.ema.baseline_for(float(rewards.mean())) if self.ema is not None else None
@@ -623,8 +690,9 @@ class GRPOTrainer:
         """Per-token log-probs [b, T] (and entropies) of rows ``sl`` of the rollout under ``model``."""
         def score() -> tuple[torch.Tensor, torch.Tensor | None]:
             with self._autocast():
+                # The attention covers an episode's environment tokens too; the loss, KL and entropy take completion_mask alone.
                 return token_logprobs(model, rollout.prompt_ids[sl], rollout.prompt_mask[sl], rollout.completion_ids[sl],
-                                      rollout.completion_mask[sl], temperature=self.cfg.temperature, with_entropy=with_entropy,
+                                      rollout.attend_mask[sl], temperature=self.cfg.temperature, with_entropy=with_entropy,
                                       chunk_size=self.cfg.logprob_chunk_size, group_size=self.prompt_group_size, fast=self.fast)
 
         return fsdp.scoring(model, score) if self.sharded else score()
@@ -655,6 +723,9 @@ class GRPOTrainer:
         if self.has_answers:
             row.update(accuracy=float(batch["correct"].mean()),
                        frac_pos_adv_incorrect=frac_pos_adv_incorrect(batch["advantages"], batch["correct"]))
+        if "episode_stats" in batch:
+            means = batch["episode_stats"].mean(dim=0).tolist()
+            row.update({"turns/mean": means[0], "tool_calls/mean": means[1], "tool_errors/mean": means[2]})
         for name, values in batch["per_func"].items():
             v = torch.tensor([x for x in values if x is not None], dtype=torch.float32)
             row[f"rewards/{name}/mean"] = float(v.mean()) if len(v) else None
@@ -683,6 +754,8 @@ class GRPOTrainer:
         rows = []
         for i in picked:
             row = {"step": self.step, "prompt": batch["prompts"][i], "completion": rollout.texts[i]}
+            if "turns" in batch:  # an episode: the whole transcript, and its turns marked model or environment
+                row.update(completion="".join(t["text"] for t in batch["turns"][i]), turns=batch["turns"][i])
             if self.has_answers:
                 row["answer"] = batch["columns"]["answer"][i]
             row.update({f"rewards/{k}": v[i] for k, v in batch["per_func"].items()})
@@ -712,9 +785,31 @@ class GRPOTrainer:
         if not (self.is_main or self.sharded):
             return {}
         with self._generation_view() as policy, self._autocast():
+            if self.env is not None:
+                return self.evaluate_episodes(policy) if self.is_main else {}
             scores = evaluate(policy, self.tokenizer, self.eval_rows, max_completion_length=self.cfg.max_completion_length, rewards=self.rewards,
                               chat_template_kwargs=self.cfg.chat_template_kwargs, min_new_tokens=self.cfg.min_completion_length)
         return scores if self.is_main else {}
+
+    def evaluate_episodes(self, policy: Any, batch_size: int = 256) -> dict[str, float]:
+        """Held-out greedy episodes: accuracy (the last turn against the answer), the mean episode reward and the turn and tool counts."""
+        correct, reward, counts = 0.0, 0.0, torch.zeros(3)
+        rows = self.eval_rows
+        for start in range(0, len(rows), batch_size):
+            chunk = rows[start:start + batch_size]
+            episodes = self.episodes(policy, chunk, greedy=True)
+            prompts = [r["prompt"] for r in chunk]
+            columns = {k: [r[k] for r in chunk] for k in chunk[0] if k != "prompt"}
+            total, _ = self.episode_rewards(episodes, prompts, columns, {"step": -1})
+            reward += float(total.nansum())
+            counts += self._episode_counts(episodes).sum(dim=0)
+            if self.has_answers:
+                correct += sum(is_correct(t, r["answer"]) for t, r in zip(episodes.rollout.texts, chunk))
+        n = len(rows)
+        out = {"accuracy": correct / n} if self.has_answers else {}
+        means = (counts / n).tolist()
+        out.update({"reward_mean": reward / n, "turns/mean": means[0], "tool_calls/mean": means[1], "tool_errors/mean": means[2]})
+        return out
 
     # ------------------------------------------------------------------------------- loop ----
     def train(self) -> dict[str, Any]:
