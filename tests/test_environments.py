@@ -199,7 +199,7 @@ def test_a_tool_that_cannot_be_described_is_refused_in_one_line(tiny_model_dir, 
     done = launch("train", "--model_name_or_path", tiny_model_dir, "--dataset_name", sevens_jsonl, "--environment", f"{plugin}:Tools",
                   "--output_dir", tmp_path / "run", "--max_steps", 1)
     assert "tools: 'mystery' cannot be described" in one_line_error(done)
-    assert not (tmp_path / "run" / "metrics.jsonl").exists()
+    assert not (tmp_path / "run").exists()  # refused before the output directory is made
 
 
 def test_the_builtin_tool_addition_environment_calls_its_calculator():

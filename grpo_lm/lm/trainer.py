@@ -65,7 +65,7 @@ from grpo_lm.checkpoints import (
     set_rng_state,
 )
 from grpo_lm.config import GRPOConfig
-from grpo_lm.errors import ConfigError, NonFiniteLossError, RewardFunctionError, TrainingInterrupted
+from grpo_lm.errors import ConfigError, EnvironmentFailure, NonFiniteLossError, RewardFunctionError, TrainingInterrupted
 from grpo_lm.launch import process_state
 from grpo_lm.lm import distributed as dist
 from grpo_lm.lm import fast_decoder, fsdp
@@ -352,6 +352,12 @@ class GRPOTrainer:
         if self.cfg.dynamic_sampling:
             raise ConfigError("dynamic_sampling: not implemented with an environment; switch one of them off")
         name, cls = load_environment(spec)
+        try:  # one instance now, so that a tool that cannot be described is refused before the output directory is touched
+            cls()
+        except ConfigError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - user code; named
+            raise EnvironmentFailure(f"environment '{name}' raised {type(exc).__name__} when constructed: {exc}; fix the environment") from None
         return name, cls
 
     def _reward_entries(self, reward_funcs: RewardFuncs | None) -> list[Any]:
