@@ -234,7 +234,7 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     per_device_train_batch_size: int | None = None
     """TRL's batch size: completions per process per accumulation step. When set, each step samples per_device_train_batch_size x processes x gradient_accumulation_steps / num_generations prompts (it sets prompts_per_step)."""
 
-    # --- multi-turn environments (docs/environments.md) ---
+    # --- multi-turn environments ---
     environment: str | None = None
     """LM-mode environment that plays each completion as an episode: a built-in name (grpo-lm environments), file.py:Class or module:Class. Default: the task's own (tool_addition, guess_number), else none (single-turn)."""
     max_turns: int = 4
