@@ -195,7 +195,7 @@ ENVIRONMENTS: dict[str, type] = {"tool_addition": ToolAddition, "guess_number": 
 """The built-in environments by name (``grpo-lm environments``)."""
 
 
-def load_environment(spec: str) -> tuple[str, Callable[[], Any]]:
+def load_environment(spec: str) -> tuple[str, Callable[[], Environment]]:
     """The environment's name and class (called once per episode): a built-in name, ``file.py:Class`` or ``module:Class``."""
     if spec in ENVIRONMENTS:
         return spec, ENVIRONMENTS[spec]
@@ -243,18 +243,12 @@ class Episodes:
         """Each whole transcript as one text (model turns and observations, as the model read them)."""
         return ["".join(t["text"] for t in turns) for turns in self.turns]
 
-    def stats(self) -> dict[str, float]:
-        """``turns/mean``, ``tool_calls/mean`` and ``tool_errors/mean`` over the episodes."""
-        n = max(len(self.turns), 1)
-        return {"turns/mean": sum(sum(t["role"] == "model" for t in ts) for ts in self.turns) / n,
-                "tool_calls/mean": sum(self.tool_calls) / n, "tool_errors/mean": sum(self.tool_errors) / n}
-
 
 def run_episodes(
     model: PreTrainedModel,
     tokenizer: PreTrainedTokenizerBase,
     rows: Sequence[dict[str, Any]],
-    make_env: Callable[[], Any],
+    make_env: Callable[[], Environment],
     env_name: str,
     *,
     max_turns: int,

@@ -70,7 +70,7 @@ from grpo_lm.launch import process_state
 from grpo_lm.lm import distributed as dist
 from grpo_lm.lm import fast_decoder, fsdp
 from grpo_lm.lm.chat import check_chat_template, is_conversational, render_prompts, reward_completions
-from grpo_lm.lm.environments import Episodes, load_environment, run_episodes
+from grpo_lm.lm.environments import Environment, Episodes, load_environment, run_episodes
 from grpo_lm.lm.evaluation import evaluate
 from grpo_lm.lm.generation import Rollout, sample, select_rollouts, token_logprobs
 from grpo_lm.lm.models import (
@@ -341,7 +341,7 @@ class GRPOTrainer:
         cfg.lora_target_modules = sorted(targets) if isinstance(targets, (list, set, tuple)) else []
         return peft_config
 
-    def _environment(self) -> tuple[str | None, Callable[[], Any] | None]:
+    def _environment(self) -> tuple[str | None, Callable[[], Environment] | None]:
         """The episodes' environment (its name and class), or (None, None) for single-turn; what it cannot run with is refused."""
         spec = environment_spec(self.cfg)
         if spec is None:
