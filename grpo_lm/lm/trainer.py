@@ -154,10 +154,11 @@ def prepare_model(cfg: Any, data: DatasetDict, data_key: str, log: Any = print, 
 
 
 def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prompt_length: int, max_completion_length: int,
-                         chat_template_kwargs: Mapping[str, Any] | None = None) -> None:
+                         chat_template_kwargs: Mapping[str, Any] | None = None, length_option: str = "max_completion_length") -> None:
     """Refuse, before any training, a prompt longer than max_prompt_length tokens (after the chat template),
     or one whose completion would run past the model's context (positions it was never trained on, or an
-    index error in a model with learned position embeddings)."""
+    index error in a model with learned position embeddings). ``length_option`` names what ``max_completion_length`` is
+    (an episode's is its transcript's, ``max_transcript_length``)."""
     context = getattr(model.config, "max_position_embeddings", None)
     for split in ("train", "test"):
         prompts = render_prompts(tokenizer, list(data[split]["prompt"]), chat_template_kwargs)
@@ -168,8 +169,8 @@ def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prom
         if longest > max_prompt_length:
             raise ConfigError(f"max_prompt_length: {split} row {i} has a {longest}-token prompt; raise max_prompt_length or shorten it")
         if context is not None and longest + max_completion_length > context:
-            raise ConfigError(f"max_completion_length: {split} row {i} has a {longest}-token prompt, which with {max_completion_length} "
-                              f"completion tokens passes the model's {context}-token context; shorten the prompt or lower max_completion_length")
+            raise ConfigError(f"{length_option}: {split} row {i} has a {longest}-token prompt, which with {max_completion_length} "
+                              f"completion tokens passes the model's {context}-token context; shorten the prompt or lower {length_option}")
 
 
 def frac_pos_adv_incorrect(advantages: torch.Tensor, correct: torch.Tensor) -> float | None:
@@ -247,8 +248,11 @@ class GRPOTrainer:
         with state.main_process_first():  # the main process builds and caches the built-in model; the others then load it
             model, self.tokenizer, self.model_path = prepare_model(cfg, self.data, data_key, self.log, model=given_model,
                                                                    tokenizer=processing_class)
-        check_prompt_lengths(model, self.tokenizer, self.data, cfg.max_prompt_length,
-                             cfg.max_transcript_length if self.env is not None else cfg.max_completion_length, cfg.chat_template_kwargs)
+        if self.env is not None:
+            check_prompt_lengths(model, self.tokenizer, self.data, cfg.max_prompt_length, cfg.max_transcript_length, cfg.chat_template_kwargs,
+                                 length_option="max_transcript_length")
+        else:
+            check_prompt_lengths(model, self.tokenizer, self.data, cfg.max_prompt_length, cfg.max_completion_length, cfg.chat_template_kwargs)
         state.wait_for_everyone()  # every process has checked the directory before the main one writes to it
         if self.is_main:
             self._prepare_output_dir()
