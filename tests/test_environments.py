@@ -239,6 +239,13 @@ def test_max_turns_below_one_is_refused_in_one_line(tmp_path):
     assert one_line_error(launch("train", "--max_turns", 0, "--output_dir", tmp_path / "run")).endswith("got 0")
 
 
+def test_a_transcript_budget_past_the_models_context_is_refused_in_one_line(tiny_model_dir, sevens_jsonl, echo_env, tmp_path):
+    done = launch(*train_args(tiny_model_dir, sevens_jsonl, echo_env, tmp_path / "run", 1, "--max_transcript_length", 200))
+    line = one_line_error(done)
+    assert line.startswith("grpo-lm train: error: max_transcript_length: train row ") and line.endswith("lower max_transcript_length")
+    assert not (tmp_path / "run").exists()
+
+
 # ------------------------------------------------------------------- a plug-in env, end to end ----
 def test_a_plugin_environment_from_a_file_trains_and_writes_whole_transcripts(tiny_model_dir, sevens_jsonl, echo_env, tmp_path):
     out = tmp_path / "run"
