@@ -134,7 +134,7 @@ class TaskConfig:
 
     # --- data ---
     task: str = "addition"
-    """Built-in toy task (addition, reversal, sorting). Its data, correctness check and default rewards are used unless dataset_name is set."""
+    """Built-in toy task (addition, addition_chat, reversal, sorting; multi-turn: tool_addition, guess_number). Its data, correctness check and default rewards are used unless dataset_name is set."""
     dataset_name: str | None = None
     """A local .jsonl/.json/.csv/.parquet file, a local dataset directory, or a hub dataset id, with prompt and answer columns. Overrides the built-in task's data."""
     dataset_train_split: str = "train"
