@@ -211,7 +211,8 @@ def test_the_builtin_tool_addition_environment_calls_its_calculator():
     _, guess = load_environment("guess_number")
     g = guess()
     g.reset({"prompt": "guess 1-15:", "answer": "9"})
-    assert [g.step("8"), g.step("12"), g.step("9")] == [("higher;", 0.0, False), ("lower;", 0.0, False), (None, 1 - 2 / 6, True)]
+    assert [g.step("--5"), g.step("8"), g.step("12"), g.step("9")] == [("number?;", 0.0, False), ("higher;", 0.0, False),
+                                                                        ("lower;", 0.0, False), (None, 1 - 3 / 6, True)]
 
 
 # --------------------------------------------------------------------------------- max_turns ----

@@ -183,7 +183,7 @@ class GuessNumber:
     def step(self, completion_text: str) -> tuple[str | None, float | None, bool]:
         self.turn += 1
         text = completion_text.strip()
-        if not text.lstrip("-").isdigit():
+        if not re.fullmatch(r"-?[0-9]+", text):  # ASCII digits: int() reads others ('٣'), and refuses '--5'
             return "number?;", 0.0, False
         guess = int(text)
         if guess == self.secret:
