@@ -113,16 +113,19 @@ def load_data(cfg: Any, train_dataset: Dataset | None = None, eval_dataset: Data
 
 
 def environment_spec(cfg: Any) -> str | None:
-    """The configured environment, or the built-in task's own (None: single-turn)."""
-    if cfg.environment:
+    """The configured environment, or the built-in task's own (None: single-turn). ``eval`` and ``generate`` have no
+    ``environment`` option: there it is the task's."""
+    if getattr(cfg, "environment", None):
         return cfg.environment
     return get_task(cfg.task).environment if not cfg.dataset_name else None
 
 
 def reward_names(cfg: Any) -> list[str]:
-    """The configured reward functions, or the task's default ones."""
+    """The configured reward functions, or the task's default ones (none with an environment, which owns the reward)."""
     if cfg.reward_funcs:
         return list(cfg.reward_funcs)
+    if environment_spec(cfg) is not None:
+        return []
     return list(get_task(cfg.task).default_rewards) if not cfg.dataset_name else ["exact_match"]
 
 
@@ -804,14 +807,17 @@ class GRPOTrainer:
     def evaluate_episodes(self, policy: Any, batch_size: int = 256) -> dict[str, float]:
         """Held-out greedy episodes: accuracy (the last turn against the answer), the mean episode reward and the turn and tool counts."""
         correct, reward, counts = 0.0, 0.0, torch.zeros(3)
+        scored: dict[str, list[float]] = {name: [] for name in self.rewards.names}
         rows = self.eval_rows
         for start in range(0, len(rows), batch_size):
             chunk = rows[start:start + batch_size]
             episodes = self.episodes(policy, chunk, greedy=True)
             prompts = [r["prompt"] for r in chunk]
             columns = {k: [r[k] for r in chunk] for k in chunk[0] if k != "prompt"}
-            total, _ = self.episode_rewards(episodes, prompts, columns, {"step": -1})
+            total, values = self.episode_rewards(episodes, prompts, columns, {"step": -1})
             reward += float(total.nansum())
+            for name in scored:
+                scored[name] += [v for v in values[name] if v is not None]
             counts += self._episode_counts(episodes).sum(dim=0)
             if self.has_answers:
                 correct += sum(is_correct(t, r["answer"]) for t, r in zip(episodes.rollout.texts, chunk))
@@ -819,6 +825,7 @@ class GRPOTrainer:
         out = {"accuracy": correct / n} if self.has_answers else {}
         means = (counts / n).tolist()
         out.update({"reward_mean": reward / n, "turns/mean": means[0], "tool_calls/mean": means[1], "tool_errors/mean": means[2]})
+        out.update({f"rewards/{name}/mean": sum(v) / len(v) if v else None for name, v in scored.items()})
         return out
 
     # ------------------------------------------------------------------------------- loop ----
