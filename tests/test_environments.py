@@ -250,7 +250,8 @@ def test_a_transcript_budget_past_the_models_context_is_refused_in_one_line(tiny
 # ------------------------------------------------------------------- a plug-in env, end to end ----
 def test_a_plugin_environment_from_a_file_trains_and_writes_whole_transcripts(tiny_model_dir, sevens_jsonl, echo_env, tmp_path):
     out = tmp_path / "run"
-    ok(launch(*train_args(tiny_model_dir, sevens_jsonl, echo_env, out, 2)))
+    done = launch(*train_args(tiny_model_dir, sevens_jsonl, echo_env, out, 2))
+    ok(done)
     rows = read_jsonl(out / "metrics.jsonl")
     assert [r["step"] for r in rows] == [1, 2]
     assert all(1 <= r["turns/mean"] <= 3 and r["tool_calls/mean"] == 0 for r in rows)
@@ -259,6 +260,10 @@ def test_a_plugin_environment_from_a_file_trains_and_writes_whole_transcripts(ti
     assert {t["role"] for r in logged for t in r["turns"]} == {"model", "environment"}
     summary = json.loads((out / "summary.json").read_text())
     assert "turns/mean" in summary["final_eval"] and "reward_mean" in summary["final_eval"]
+    # The last line names what was optimised, the environment's reward, and the episodes' turns and tool calls.
+    before, after = summary["initial_eval"], summary["final_eval"]
+    assert (f"rewards environment {before['reward_mean']:.3f} -> {after['reward_mean']:.3f}, turns {before['turns/mean']:.3f} -> "
+            f"{after['turns/mean']:.3f}, tool calls 0.000 -> 0.000; 2 steps") in done.stdout
 
 
 def test_environments_command_lists_the_builtins():

@@ -977,6 +977,11 @@ class GRPOTrainer:
             gain += f"SE {math.sqrt(after * (1 - after) / len(self.eval_rows)):.3f}, "
         optimised = ", ".join(f"{name} {_fmt(self.initial_eval.get(f'rewards/{name}/mean'))} -> {_fmt(final_eval.get(f'rewards/{name}/mean'))}"
                               for name in self.rewards.names)
+        if not self.rewards.names:  # an environment's own reward, with no reward function beside it
+            optimised = f"environment {_fmt(self.initial_eval.get('reward_mean'))} -> {_fmt(final_eval.get('reward_mean'))}"
+        for key in ("turns/mean", "tool_calls/mean"):  # an episode's length and tool use, where episodes ran
+            if key in final_eval:
+                optimised += f", {key.removesuffix('/mean').replace('_', ' ')} {_fmt(self.initial_eval.get(key))} -> {_fmt(final_eval[key])}"
         self.log(f"Held-out {metric.removesuffix('_mean')}: initial {before:.3f} -> final {after:.3f} "
                  f"({gain}{len(self.eval_rows)} prompts, greedy); rewards {optimised}; {self.step} steps, "
                  f"{self.completions_sampled} completions, {wall_seconds:.0f} s. Outputs in {self.output_dir}/")
