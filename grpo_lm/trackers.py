@@ -138,13 +138,27 @@ class TensorBoardTracker(Tracker):
         self.writer.close()
 
 
-class WandbTracker(Tracker):
+class RunTracker(Tracker):
+    """A tracker whose ``run.log`` takes a dict at a step, and whose ``Table(columns, data)`` holds the completions (wandb, trackio)."""
+
+    run: Any
+    Table: Any
+
+    def log(self, row: Mapping[str, Any], step: int) -> None:
+        self.run.log(scalars(row), step=step)
+
+    def log_completions(self, rows: Sequence[Mapping[str, Any]], step: int) -> None:
+        columns, data = table(rows)
+        self.run.log({"completions": self.Table(columns=columns, data=data)}, step=step)
+
+
+class WandbTracker(RunTracker):
     """A wandb run in output_dir/wandb, offline unless WANDB_MODE says otherwise; completions as a ``wandb.Table``."""
 
     def __init__(self, output_dir: Path, config: dict[str, Any]):
         import wandb
 
-        self.wandb = wandb
+        self.Table = wandb.Table
         # Offline unless the user chose a mode: a run never needs a login or a network, and `wandb sync` uploads it later.
         mode = None if os.environ.get("WANDB_MODE") else "offline"
         try:
@@ -155,33 +169,19 @@ class WandbTracker(Tracker):
             raise ConfigError(f"report_to: wandb could not start its run ({reason}); log in with `wandb login`, or unset WANDB_MODE "
                               "to log offline") from None
 
-    def log(self, row: Mapping[str, Any], step: int) -> None:
-        self.run.log(scalars(row), step=step)
-
-    def log_completions(self, rows: Sequence[Mapping[str, Any]], step: int) -> None:
-        columns, data = table(rows)
-        self.run.log({"completions": self.wandb.Table(columns=columns, data=data)}, step=step)
-
     def finish(self) -> None:
         self.run.finish()
 
 
-class TrackioTracker(Tracker):
+class TrackioTracker(RunTracker):
     """A trackio run in trackio's local store (TRACKIO_DIR); completions as a ``trackio.Table``."""
 
     def __init__(self, output_dir: Path, config: dict[str, Any], resume_step: int | None):
         import trackio
 
-        self.trackio = trackio
+        self.trackio, self.Table = trackio, trackio.Table
         self.run = trackio.init(project=os.environ.get("TRACKIO_PROJECT") or PROJECT, name=output_dir.name, config=config,
                                 resume="never" if resume_step is None else "allow")
-
-    def log(self, row: Mapping[str, Any], step: int) -> None:
-        self.run.log(scalars(row), step=step)
-
-    def log_completions(self, rows: Sequence[Mapping[str, Any]], step: int) -> None:
-        columns, data = table(rows)
-        self.run.log({"completions": self.trackio.Table(columns=columns, data=data)}, step=step)
 
     def finish(self) -> None:
         self.trackio.finish()  # the module's finish, which also forgets the run: trackio's exit hook would finish it again

@@ -251,11 +251,9 @@ class GRPOTrainer:
         with state.main_process_first():  # the main process builds and caches the built-in model; the others then load it
             model, self.tokenizer, self.model_path = prepare_model(cfg, self.data, data_key, self.log, model=given_model,
                                                                    tokenizer=processing_class)
-        if self.env is not None:
-            check_prompt_lengths(model, self.tokenizer, self.data, cfg.max_prompt_length, cfg.max_transcript_length, cfg.chat_template_kwargs,
-                                 length_option="max_transcript_length")
-        else:
-            check_prompt_lengths(model, self.tokenizer, self.data, cfg.max_prompt_length, cfg.max_completion_length, cfg.chat_template_kwargs)
+        length_option = "max_transcript_length" if self.env is not None else "max_completion_length"  # what follows the prompt
+        check_prompt_lengths(model, self.tokenizer, self.data, cfg.max_prompt_length, getattr(cfg, length_option), cfg.chat_template_kwargs,
+                             length_option=length_option)
         state.wait_for_everyone()  # every process has checked the directory before the main one writes to it
         if self.is_main:
             self._prepare_output_dir()
