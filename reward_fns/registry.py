@@ -51,28 +51,30 @@ def register(name: str, *, factory: bool = False) -> Callable[[Callable[..., Any
     return wrap
 
 
-def _load_from_file(path: Path, attr: str, spec: str) -> Any:
-    if not path.is_file():
-        raise RewardSpecError(f"reward_funcs: '{spec}': no such file '{path}'")
-    module_name = f"grpo_lm_reward_plugin_{abs(hash(str(path.resolve())))}"
-    module_spec = importlib.util.spec_from_file_location(module_name, path)
-    if module_spec is None or module_spec.loader is None:
-        raise RewardSpecError(f"reward_funcs: '{spec}': '{path}' cannot be loaded as a Python module")
-    module = importlib.util.module_from_spec(module_spec)
-    sys.modules[module_name] = module
-    module_spec.loader.exec_module(module)
-    if not hasattr(module, attr):
-        raise RewardSpecError(f"reward_funcs: '{spec}': '{path}' defines no '{attr}'")
-    return getattr(module, attr)
-
-
-def _load_from_module(module_name: str, attr: str, spec: str) -> Any:
+def load_plugin(location: str, attr: str, spec: str, field: str = "reward_funcs", error: type[Exception] = RewardSpecError) -> Any:
+    """``attr`` of the file ``location`` (a path ending in .py, executed as Python code) or of the importable module
+    ``location``; what cannot be loaded is one ``error`` that names ``field`` and ``spec``. Reward and environment plug-ins
+    both load here."""
+    if location.endswith(".py"):
+        path = Path(location)
+        if not path.is_file():
+            raise error(f"{field}: '{spec}': no such file '{path}'")
+        module_name = f"grpo_lm_plugin_{abs(hash(str(path.resolve())))}"
+        module_spec = importlib.util.spec_from_file_location(module_name, path)
+        if module_spec is None or module_spec.loader is None:
+            raise error(f"{field}: '{spec}': '{path}' cannot be loaded as a Python module")
+        module = importlib.util.module_from_spec(module_spec)
+        sys.modules[module_name] = module
+        module_spec.loader.exec_module(module)
+        if not hasattr(module, attr):
+            raise error(f"{field}: '{spec}': '{path}' defines no '{attr}'")
+        return getattr(module, attr)
     try:
-        module = importlib.import_module(module_name)
+        module = importlib.import_module(location)
     except ImportError as exc:
-        raise RewardSpecError(f"reward_funcs: '{spec}': cannot import module '{module_name}' ({exc})") from None
+        raise error(f"{field}: '{spec}': cannot import module '{location}' ({exc})") from None
     if not hasattr(module, attr):
-        raise RewardSpecError(f"reward_funcs: '{spec}': module '{module_name}' has no '{attr}'")
+        raise error(f"{field}: '{spec}': module '{location}' has no '{attr}'")
     return getattr(module, attr)
 
 
@@ -86,7 +88,7 @@ def load_reward_func(spec: str, params: dict[str, Any] | None = None) -> tuple[s
         location, _, attr = spec.rpartition(":")
         if not location or not attr:
             raise RewardSpecError(f"reward_funcs: '{spec}': expected 'module:function' or 'file.py:function'")
-        obj = _load_from_file(Path(location), attr, spec) if location.endswith(".py") else _load_from_module(location, attr, spec)
+        obj = load_plugin(location, attr, spec)
         name, factory = attr, params is not None
     elif spec in REWARD_FUNCS:
         entry = REWARD_FUNCS[spec]

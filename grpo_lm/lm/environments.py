@@ -33,13 +33,10 @@ named as ``file.py:Class`` or ``module:Class``, like a reward function, and is e
 from __future__ import annotations
 
 import ast
-import importlib
-import importlib.util
 import re
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Protocol
 
 import torch
@@ -47,6 +44,7 @@ from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
 from grpo_lm.errors import ConfigError, EnvironmentFailure
 from grpo_lm.lm.generation import Rollout, sample_encoded
+from reward_fns.registry import load_plugin
 
 
 class Environment(Protocol):
@@ -202,23 +200,7 @@ def load_environment(spec: str) -> tuple[str, Callable[[], Environment]]:
     location, _, attr = spec.rpartition(":")
     if not location or not attr:
         raise ConfigError(f"environment: unknown environment '{spec}'; built-in: {', '.join(ENVIRONMENTS)} (or give file.py:Class or module:Class)")
-    if location.endswith(".py"):
-        path = Path(location)
-        if not path.is_file():
-            raise ConfigError(f"environment: '{spec}': no such file '{path}'")
-        module_spec = importlib.util.spec_from_file_location(f"grpo_lm_env_plugin_{abs(hash(str(path.resolve())))}", path)
-        if module_spec is None or module_spec.loader is None:
-            raise ConfigError(f"environment: '{spec}': '{path}' cannot be loaded as a Python module")
-        module = importlib.util.module_from_spec(module_spec)
-        module_spec.loader.exec_module(module)
-    else:
-        try:
-            module = importlib.import_module(location)
-        except ImportError as exc:
-            raise ConfigError(f"environment: '{spec}': cannot import module '{location}' ({exc})") from None
-    cls = getattr(module, attr, None)
-    if cls is None:
-        raise ConfigError(f"environment: '{spec}': '{location}' defines no '{attr}'")
+    cls = load_plugin(location, attr, spec, field="environment", error=ConfigError)
     if not all(callable(getattr(cls, m, None)) for m in ("reset", "step")):
         raise ConfigError(f"environment: '{spec}' has no reset and step methods; see docs/environments.md for the contract")
     return spec, cls
