@@ -241,7 +241,8 @@ def test_scoring_chunks_by_itself_past_the_logits_budget(fast):
 
 
 def test_fast_backward_builds_one_vocabulary_gradient_and_keeps_no_gate_up_copy():
-    """A tied head's and the lookup's gradients land in one [V, D] tensor, and no [2I, D] concatenation waits for the backward."""
+    """A tied head's and the lookup's gradients land in one [V, D] tensor, and no [2I, D] concatenation nor [n, I]
+    activation product waits for the backward."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
     model = ARCHITECTURES["qwen2"]().train()  # tied head
@@ -268,6 +269,9 @@ def test_fast_backward_builds_one_vocabulary_gradient_and_keeps_no_gate_up_copy(
     with torch.autograd.graph.saved_tensors_hooks(lambda t: saved.append(tuple(t.shape)) or t, lambda t: t):
         logp, _ = token_logprobs(model, ids[:, :3], mask[:, :3], ids[:, 3:], mask[:, 3:], fast=True)
     assert gate_up not in saved
+    # SwiGLU keeps only [gate | up] a layer: neither silu(gate) nor the product [n, I] waits for the backward.
+    intermediate = model.config.intermediate_size
+    assert intermediate != width and not [s for s in saved if len(s) == 2 and s[1] == intermediate and s[0] != width]
     with VocabularyBuffers() as backward:
         logp.sum().backward()
     weight = model.model.embed_tokens.weight
@@ -278,3 +282,14 @@ def test_fast_backward_builds_one_vocabulary_gradient_and_keeps_no_gate_up_copy(
     model.zero_grad()
     token_logprobs(model, ids[:, :3], mask[:, :3], ids[:, 3:], mask[:, 3:])[0].sum().backward()  # transformers' forward
     torch.testing.assert_close(grad, weight.grad, atol=1e-5, rtol=1e-4)
+
+
+def test_swiglu_down_backward_is_the_derivative_of_its_forward():
+    """SwiGLUDown's hand-written backward (silu'(g) = sig(g) (1 + g (1 - sig(g))), recomputed from [gate | up]) against
+    finite differences in float64, bias included."""
+    torch.manual_seed(0)
+    gate_up = torch.randn(5, 2 * 3, dtype=torch.float64, requires_grad=True)
+    down = torch.randn(4, 3, dtype=torch.float64, requires_grad=True)
+    bias = torch.randn(4, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(fast_decoder.SwiGLUDown.apply, (gate_up, down, bias))
+    assert torch.autograd.gradcheck(lambda g, d: fast_decoder.SwiGLUDown.apply(g, d, None), (gate_up, down))

@@ -15,6 +15,8 @@ over dozens of operators per layer. This module computes the same function as ``
   ``k_proj`` and ``v_proj``. The same goes for ``gate_proj`` and ``up_proj``, whose concatenation is
   the largest weight of a block ([2 I, D]): under autograd :class:`ConcatLinear` forms it for the
   matmul and again in the backward pass, rather than keeping a copy of it alive between the two.
+* **SwiGLU keeps only [gate | up] for the backward pass** (:class:`SwiGLUDown`): ``silu(gate)`` and
+  the product are recomputed there, rather than saved, two [n, I] tensors a layer less.
 * **The embedding's gradient is added into the weight's own ``.grad``** (:class:`EmbeddingIntoGrad`).
   With a tied head, autograd would hold the head's [V, D] gradient while the lookup's backward
   builds a second dense [V, D] one, then add them: at Qwen's 151,936-entry vocabulary that is
@@ -300,8 +302,7 @@ def forward(w: Weights, segments: list[Segment], project: bool = True) -> tuple[
         normed = F.rms_norm(x, (x.shape[-1],), layer.norm2, w.eps)
         gate_up = (ConcatLinear.apply(normed, *layer.gate_up, layer.gate_up_bias) if isinstance(layer.gate_up, tuple)
                    else F.linear(normed, layer.gate_up, layer.gate_up_bias))
-        gate, up = gate_up.chunk(2, dim=-1)
-        x = x + F.linear(F.silu(gate) * up, layer.down, layer.down_bias)
+        x = x + swiglu_down(gate_up, layer.down, layer.down_bias)
     kept = []
     for seg, pick, rows in zip(segments, picks, x.split(sizes)):
         rows = _unpick(rows, pick, seg.ids.numel()).view(*seg.ids.shape, -1)  # [b, s, D]
@@ -336,6 +337,48 @@ class ConcatLinear(torch.autograd.Function):
         grad_w = (grad.t() @ x.to(dtype)).to(w1.dtype) if ctx.needs_input_grad[1] or ctx.needs_input_grad[2] else None  # [I1 + I2, D]
         gw1, gw2 = grad_w.split([w1.shape[0], w2.shape[0]]) if grad_w is not None else (None, None)
         return grad_x, gw1, gw2, grad.sum(0).to(w1.dtype) if ctx.has_bias and ctx.needs_input_grad[3] else None
+
+
+class SwiGLUDown(torch.autograd.Function):
+    """``F.linear(silu(gate) * up, down, bias)`` for ``gate_up`` = [gate | up], saving only ``gate_up`` for the backward pass.
+
+    Autograd's own ops would keep ``silu(gate)`` (for the product's backward) and the product (for
+    ``down``'s weight gradient), two [n, I] tensors a layer besides ``gate_up``, from the forward to
+    the backward pass. Both are recomputed here from ``gate_up``, one sigmoid and two products, at
+    the point where they are needed; at Qwen2.5-0.5B's width (I = 4,864) that is 39 KB a token a layer.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, gate_up: torch.Tensor, down: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        ctx.save_for_backward(gate_up, down)
+        ctx.has_bias = bias is not None
+        gate, up = gate_up.chunk(2, dim=-1)  # [n, I] each
+        return F.linear(F.silu(gate) * up, down, bias)  # [n, D]
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        gate_up, down = ctx.saved_tensors
+        gate, up = gate_up.chunk(2, dim=-1)
+        dtype = grad.dtype  # under bfloat16 autocast, the forward's matmul ran in it (see ConcatLinear)
+        sig = torch.sigmoid(gate)
+        silu = gate * sig  # [n, I]
+        grad_down = (grad.t() @ (silu * up).to(dtype)).to(down.dtype) if ctx.needs_input_grad[1] else None  # [D, I]
+        grad_act = (grad @ down.to(dtype)).to(gate_up.dtype)  # [n, I]
+        grad_gate_up = torch.empty_like(gate_up)  # [n, 2I]: d/dgate, then d/dup
+        d_gate, d_up = grad_gate_up.chunk(2, dim=-1)
+        torch.mul(grad_act, silu, out=d_up)
+        # silu'(g) = sig(g) (1 + g (1 - sig(g)))
+        torch.mul(grad_act * up, sig * (1 + gate * (1 - sig)), out=d_gate)
+        grad_bias = grad.sum(0).to(down.dtype) if ctx.has_bias and ctx.needs_input_grad[2] else None
+        return grad_gate_up, grad_down, grad_bias
+
+
+def swiglu_down(gate_up: torch.Tensor, down: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """The MLP's output [n, D] from ``gate_up`` [n, 2I]; under autograd through :class:`SwiGLUDown`."""
+    if not (torch.is_grad_enabled() and (gate_up.requires_grad or down.requires_grad)):
+        gate, up = gate_up.chunk(2, dim=-1)
+        return F.linear(F.silu(gate) * up, down, bias)
+    return SwiGLUDown.apply(gate_up, down, bias)
 
 
 class EmbeddingIntoGrad(torch.autograd.Function):
