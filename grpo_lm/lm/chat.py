@@ -13,6 +13,7 @@ through :func:`render_prompts`.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -90,3 +91,79 @@ def reward_completions(prompts: Sequence[Prompt], texts: Sequence[str]) -> list[
     [[{'role': 'assistant', 'content': '4'}], '6']
     """
     return [[{"role": "assistant", "content": text}] if is_conversational(p) else text for p, text in zip(prompts, texts)]
+
+
+# ------------------------------------------------------------------------- chat episodes ----
+def render_conversation(tokenizer: PreTrainedTokenizerBase, messages: Sequence[Mapping[str, Any]], tools: list[dict[str, Any]] | None,
+                        chat_template_kwargs: Mapping[str, Any] | None, add_generation_prompt: bool) -> str:
+    """A conversation's text through the chat template, with the tools' schemas (None renders none: some templates write
+    tool boilerplate for an empty list, as TRL notes)."""
+    return tokenizer.apply_chat_template(_message_dicts(messages), tools=tools or None, tokenize=False,  # type: ignore[return-value]
+                                         add_generation_prompt=add_generation_prompt, **dict(chat_template_kwargs or {}))
+
+
+def with_first_observation(prompt: Sequence[Mapping[str, Any]], text: str) -> list[dict[str, Any]]:
+    """The prompt's messages with ``reset()``'s text appended to the last one, as TRL does (the row is left untouched)."""
+    messages = _message_dicts(prompt)
+    if text:
+        messages[-1] = {**messages[-1], "content": messages[-1]["content"] + text}
+    return messages
+
+
+def turn_delta(tokenizer: PreTrainedTokenizerBase, messages: Sequence[Mapping[str, Any]], new: Sequence[Mapping[str, Any]],
+               tools: list[dict[str, Any]] | None, chat_template_kwargs: Mapping[str, Any] | None, model_name: str) -> str:
+    """The text the chat template writes after the assistant's last turn (``messages[-1]``, which the model ended with EOS)
+    for the ``new`` messages and the next generation prompt.
+
+    The conversation is rendered before and after; the earlier render must be a prefix of the later one, or the template
+    re-renders earlier turns (one that drops past reasoning does), and the transcript's tokens would not be what the
+    template shows the model: that is refused in one line. The earlier render is cut after its EOS, since the model
+    stopped there and the template may write whitespace after it (Qwen writes ``<|im_end|>\\n``).
+    """
+    before = render_conversation(tokenizer, messages, tools, chat_template_kwargs, add_generation_prompt=False)
+    after = render_conversation(tokenizer, [*messages, *new], tools, chat_template_kwargs, add_generation_prompt=True)
+    template = f"model_name_or_path: the chat template of '{model_name}'"
+    if not after.startswith(before):
+        raise ConfigError(f"{template} renders the earlier turns of a conversation differently once a message follows, so a multi-turn "
+                          "transcript cannot be extended token for token; use a prefix-preserving template (set tokenizer.chat_template)")
+    end = before.rstrip()
+    eos = tokenizer.eos_token or ""
+    if not eos or not end.endswith(eos):
+        raise ConfigError(f"{template} does not end the assistant's turn with the EOS token {eos!r}, where the model stops; "
+                          "set eos_token to the template's end-of-turn token")
+    return after[len(end):]
+
+
+def check_chat_tools(tokenizer: PreTrainedTokenizerBase, model_name: str, tools: list[dict[str, Any]] | None,
+                     chat_template_kwargs: Mapping[str, Any] | None) -> str | None:
+    """The tool-call format of a conversational environment run (None without tools), after a probe of the template.
+
+    Refused in one line, before anything is written: a template that renders no tools (their schemas are not in the
+    prompt, so the model is never told of them), one whose tool-call format is not ``<tool_call>`` JSON (the one
+    implemented: Qwen2.5, Qwen3, Hermes), one that drops the tool calls or results of a probe conversation, or one that is
+    not prefix-preserving (:func:`turn_delta`).
+    """
+    probe = [{"role": "user", "content": "probe"}]
+    fix = "use a chat model whose template takes tools= (Qwen2.5, Qwen3, Hermes), set tokenizer.chat_template to one that does, "
+    if not tools:
+        turn_delta(tokenizer, [*probe, {"role": "assistant", "content": "probe_answer"}], [{"role": "user", "content": "probe_reply"}],
+                   None, chat_template_kwargs, model_name)
+        return None
+    with_tools = render_conversation(tokenizer, probe, tools, chat_template_kwargs, add_generation_prompt=True)
+    without = render_conversation(tokenizer, probe, None, chat_template_kwargs, add_generation_prompt=True)
+    names = [t["function"]["name"] for t in tools]
+    if with_tools == without or any(with_tools.count(n) <= without.count(n) for n in names):
+        raise ConfigError(f"model_name_or_path: the chat template of '{model_name}' renders no tools (their schemas are not in the "
+                          f"prompt), so the model would never see {', '.join(names)}; {fix}or give the prompts as plain text")
+    template = tokenizer.chat_template if isinstance(tokenizer.chat_template, str) else json.dumps(tokenizer.chat_template)
+    if "<tool_call>" not in template:
+        raise ConfigError(f"model_name_or_path: the chat template of '{model_name}' calls tools in a format other than <tool_call> "
+                          f"JSON, the only chat tool-call format implemented; {fix}or give the prompts as plain text")
+    call = {"role": "assistant", "content": "", "tool_calls": [{"type": "function", "function": {"name": names[0], "arguments": {}}}]}
+    before = render_conversation(tokenizer, [*probe, call], tools, chat_template_kwargs, add_generation_prompt=False)
+    delta = turn_delta(tokenizer, [*probe, call], [{"role": "tool", "name": names[0], "content": "probe_result"}], tools,
+                       chat_template_kwargs, model_name)
+    if before.count(names[0]) <= with_tools.count(names[0]) or "probe_result" not in delta:
+        raise ConfigError(f"model_name_or_path: the chat template of '{model_name}' drops an assistant's tool_calls or the tool "
+                          f"messages that answer them; {fix}or give the prompts as plain text")
+    return "hermes"

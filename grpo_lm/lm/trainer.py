@@ -4,7 +4,9 @@
 train_dataset=..., eval_dataset=..., processing_class=..., peft_config=...)``, and the CLI's
 ``grpo-lm train`` is this same class given a config alone: there is one trainer. A conversational
 dataset (prompts as message lists) is rendered with the tokenizer's chat template, and rewards
-then get TRL's conversational ``prompts`` and ``completions`` (:mod:`grpo_lm.lm.chat`).
+then get TRL's conversational ``prompts`` and ``completions`` (:mod:`grpo_lm.lm.chat`). With an environment (a named
+one, or TRL's ``tools=`` / ``environment_factory=``) each completion is a multi-turn episode
+(:mod:`grpo_lm.lm.environments`), through the chat template for conversational prompts.
 
 One *step* is one generation round over ``prompts_per_step`` prompts (N*G completions), followed
 by ``num_iterations`` optimizer updates on that batch. The maths lives elsewhere and is shared:
@@ -39,7 +41,7 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -69,8 +71,18 @@ from grpo_lm.errors import ConfigError, EnvironmentFailure, NonFiniteLossError, 
 from grpo_lm.launch import process_state
 from grpo_lm.lm import distributed as dist
 from grpo_lm.lm import fast_decoder, fsdp
-from grpo_lm.lm.chat import check_chat_template, is_conversational, render_prompts, reward_completions
-from grpo_lm.lm.environments import Environment, Episodes, load_environment, run_episodes
+from grpo_lm.lm.chat import check_chat_template, check_chat_tools, is_conversational, render_prompts, reward_completions
+from grpo_lm.lm.environments import (
+    ChatEpisodes,
+    Environment,
+    Episodes,
+    FactoryEnvironment,
+    ToolEnvironment,
+    factory_environment,
+    function_tools,
+    load_environment,
+    run_episodes,
+)
 from grpo_lm.lm.evaluation import evaluate
 from grpo_lm.lm.generation import Rollout, sample, select_rollouts, token_logprobs
 from grpo_lm.lm.models import (
@@ -207,12 +219,18 @@ class GRPOTrainer:
         eval_dataset: the held-out ``Dataset``; without it ``eval_fraction`` of ``train_dataset`` is held out.
         processing_class: the tokenizer; default the model's own.
         peft_config: a ``peft.LoraConfig``: train that adapter instead of every weight (``use_peft``).
+        tools: TRL's ``tools``: typed, docstringed functions the model may call (the chat template's ``<tool_call>`` format for
+            conversational prompts, ``<tool>name(args)</tool>`` for text); the final answer is scored by ``reward_funcs``.
+        environment_factory: TRL's ``environment_factory``: makes one object per episode, whose public methods are its tools,
+            ``reset(**row)`` returns text for the prompt, and an optional ``get_reward()`` scores the episode; rewards get the
+            objects as ``environments`` (:class:`grpo_lm.lm.environments.FactoryEnvironment`).
         log: where progress lines go.
     """
 
     def __init__(self, model: str | PreTrainedModel | None = None, reward_funcs: RewardFuncs | None = None, args: GRPOConfig | None = None,
                  train_dataset: Dataset | None = None, eval_dataset: Dataset | None = None,
-                 processing_class: PreTrainedTokenizerBase | None = None, peft_config: LoraConfig | None = None, log: Any = print):
+                 processing_class: PreTrainedTokenizerBase | None = None, peft_config: LoraConfig | None = None,
+                 tools: Sequence[Callable[..., Any]] | None = None, environment_factory: Callable[[], Any] | None = None, log: Any = print):
         cfg = args if args is not None else GRPOConfig()
         if not isinstance(cfg, GRPOConfig):
             raise ConfigError(f"args: expected a grpo_lm.GRPOConfig, got {type(cfg).__module__}.{type(cfg).__name__}; "
@@ -238,21 +256,30 @@ class GRPOTrainer:
         # Everything that can be checked is checked before the output directory is touched: an error
         # never leaves a half-made run, nor deletes the run that --overwrite would have replaced.
         check_tracker(cfg.report_to)
-        entries = self._reward_entries(reward_funcs)
+        given_env = bool(tools) or environment_factory is not None  # TRL's arguments: the environment owns the reward, as a named one does
+        entries = [] if reward_funcs is None and given_env and not cfg.reward_funcs else self._reward_entries(reward_funcs)
         self.rewards = RewardSet.from_specs(entries, cfg.reward_weights, cfg.reward_kwargs)
         # What summary.json's config records as reward_funcs: the specs that ran (the task's default ones included),
         # and a Python callable by its name.
         self.reward_specs = [e if isinstance(e, str) else name for e, name in zip(entries, self.rewards.names)]
         self.data, data_key = load_data(cfg, train_dataset, eval_dataset)
-        self.env_name, self.env = self._environment()
+        self.env_name, self.env, env_tools = self._environment(tools, environment_factory)
         self.has_answers = has_answers(self.data)
         cfg.resolve_max_steps(len(self.data["train"]))
         self.output_dir = self._check_output_dir()
         with state.main_process_first():  # the main process builds and caches the built-in model; the others then load it
             model, self.tokenizer, self.model_path = prepare_model(cfg, self.data, data_key, self.log, model=given_model,
                                                                    tokenizer=processing_class)
+        self.chat: ChatEpisodes | None = None
+        if self.env is not None and is_conversational(self.data["train"][0]["prompt"]):
+            # The template is probed with the environment's tools before anything is written: it must render them, call them
+            # in a format implemented here, and extend a conversation token for token.
+            tool_format = check_chat_tools(self.tokenizer, self.model_path, env_tools, cfg.chat_template_kwargs)
+            self.chat = ChatEpisodes(self.model_path, env_tools, tool_format, dict(cfg.chat_template_kwargs or {}))
         length_option = "max_transcript_length" if self.env is not None else "max_completion_length"  # what follows the prompt
-        check_prompt_lengths(model, self.tokenizer, self.data, cfg.max_prompt_length, getattr(cfg, length_option), cfg.chat_template_kwargs,
+        # Every prompt is rendered with the tools' schemas, which count towards its length.
+        check_prompt_lengths(model, self.tokenizer, self.data, cfg.max_prompt_length, getattr(cfg, length_option),
+                             {**(cfg.chat_template_kwargs or {}), "tools": env_tools} if self.chat and env_tools else cfg.chat_template_kwargs,
                              length_option=length_option)
         state.wait_for_everyone()  # every process has checked the directory before the main one writes to it
         if self.is_main:
@@ -346,24 +373,44 @@ class GRPOTrainer:
         cfg.lora_target_modules = sorted(targets) if isinstance(targets, (list, set, tuple)) else []
         return peft_config
 
-    def _environment(self) -> tuple[str | None, Callable[[], Environment] | None]:
-        """The episodes' environment (its name and class), or (None, None) for single-turn; what it cannot run with is refused."""
-        spec = environment_spec(self.cfg)
-        if spec is None:
-            return None, None
-        if is_conversational(self.data["train"][0]["prompt"]):
-            raise ConfigError(f"environment: '{spec}' runs on text prompts only here; chat-template tool calls are not implemented, "
-                              "give text prompts")
-        if self.cfg.dynamic_sampling:
+    def _environment(self, tools: Sequence[Callable[..., Any]] | None, environment_factory: Callable[[], Any] | None
+                     ) -> tuple[str | None, Callable[[], Environment] | None, list[dict[str, Any]] | None]:
+        """The episodes' environment (its name and class) and its tools' schemas, or (None, None, None) for single-turn; what it
+        cannot run with is refused. TRL's ``tools=`` and ``environment_factory=`` are wrapped as :class:`ToolEnvironment`\\ s."""
+        cfg = self.cfg
+        spec = environment_spec(cfg)
+        if (tools or environment_factory is not None) and cfg.environment:
+            raise ConfigError(f"environment: '{cfg.environment}' is set, and tools= or environment_factory= is given too; give the "
+                              "environment in one place")
+        if isinstance(environment_factory, Mapping):
+            raise ConfigError("environment_factory: a dict of factories (an environment chosen per row) is not implemented; give one "
+                              "factory, or one environment class that reads the row in reset")
+        if tools is not None and not isinstance(tools, (list, tuple)):
+            raise ConfigError(f"tools: expected a list of functions, got {type(tools).__name__}")
+        if environment_factory is not None:
+            name, cls = getattr(environment_factory, "__name__", type(environment_factory).__name__), factory_environment(
+                environment_factory, tools or (), cfg.tool_timeout)
+        elif tools:
+            if not self.rewards.names:
+                raise ConfigError("tools: the final answer is scored by the reward functions, and none is given; pass reward_funcs")
+            name, cls = "tools", function_tools(tools, cfg.tool_timeout)
+        elif spec is None:
+            return None, None, None
+        else:
+            name, cls = load_environment(spec)
+        if cfg.dynamic_sampling:
             raise ConfigError("dynamic_sampling: not implemented with an environment; switch one of them off")
-        name, cls = load_environment(spec)
         try:  # one instance now, so that a tool that cannot be described is refused before the output directory is touched
-            cls()
+            probe = cls()
         except ConfigError:
             raise
         except Exception as exc:  # noqa: BLE001 - user code; named
             raise EnvironmentFailure(f"environment '{name}' raised {type(exc).__name__} when constructed: {exc}; fix the environment") from None
-        return name, cls
+        if isinstance(probe, FactoryEnvironment) and not self.rewards.names and not callable(getattr(probe.env, "get_reward", None)):
+            raise ConfigError(f"environment_factory: its {type(probe.env).__name__} has no get_reward method and no reward_funcs are "
+                              "given, so nothing scores an episode; add get_reward() or pass reward_funcs")
+        schemas = probe.schemas if isinstance(probe, ToolEnvironment) and probe.schemas else None
+        return name, cls, schemas
 
     def _reward_entries(self, reward_funcs: RewardFuncs | None) -> list[Any]:
         """The reward functions to load: the API's, else the config's names, else the task's default."""
@@ -490,7 +537,7 @@ class GRPOTrainer:
         """One episode per row in the configured environment (sampled, or greedy for evaluation)."""
         cfg = self.cfg
         assert self.env is not None and self.env_name is not None
-        return run_episodes(policy, self.tokenizer, rows, self.env, self.env_name, max_turns=cfg.max_turns,
+        return run_episodes(policy, self.tokenizer, rows, self.env, self.env_name, max_turns=cfg.max_turns, chat=self.chat,
                             max_completion_length=cfg.max_completion_length, max_transcript_length=cfg.max_transcript_length,
                             greedy=greedy, temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k, fast=self.fast,
                             min_new_tokens=cfg.min_completion_length, row_ids=[r.get("prompt") for r in rows])
@@ -502,7 +549,10 @@ class GRPOTrainer:
         per_func: dict[str, list[float | None]] = {"environment": list(episodes.rewards)}
         total = torch.tensor([math.nan if r is None else r for r in episodes.rewards], dtype=torch.float32)
         if self.rewards.names:
-            funcs, values = self.rewards.score(prompts, episodes.transcripts, episodes.rollout.completion_id_lists(), columns, state)
+            # TRL's arguments: a conversation's messages after the prompt as completions, and the environment objects.
+            completions = episodes.messages if episodes.messages is not None else episodes.transcripts
+            funcs, values = self.rewards.score(prompts, completions, episodes.rollout.completion_id_lists(),
+                                               {**columns, "environments": episodes.environments}, state)
             per_func.update(values)
             total = torch.where(total.isnan(), funcs, torch.where(funcs.isnan(), total, total + funcs))
         return total, per_func
