@@ -10,7 +10,8 @@ archived as it is. The page has
 - for classic-control runs, the return curves against environment steps, with the threshold;
 - a completions browser: pick a run and a step and read each logged completion with its prompt,
   answer, rewards, advantage and correctness, optionally only the incorrect ones that got a positive
-  advantage (the cases ``frac_pos_adv_incorrect`` counts).
+  advantage (the cases ``frac_pos_adv_incorrect`` counts); an environment run's completion is its
+  transcript, one turn a line, coloured by who wrote it (the model, the environment, a tool).
 
 Everything that decides what is drawn is gathered here in Python (:func:`gather`); the page's
 script only lays it out.
@@ -206,13 +207,25 @@ def as_text(value: Any) -> Any:
     return json.dumps(value) if isinstance(value, (list, dict)) else value
 
 
+def transcript_turns(turns: Any) -> list[dict[str, Any]]:
+    """An environment run's ``turns`` as the page draws them: each turn's text and who wrote it (``model``,
+    ``environment``, or ``tool`` for an observation that answers tool calls).
+
+    >>> transcript_turns([{"role": "model", "text": "<tool>add(1,2)</tool>"}, {"role": "environment", "text": "[3]", "tool": True}])
+    [{'role': 'model', 'text': '<tool>add(1,2)</tool>'}, {'role': 'tool', 'text': '[3]'}]
+    """
+    return [{"role": "tool" if t.get("tool") else str(t.get("role")), "text": str(t.get("text", ""))} for t in turns or [] if isinstance(t, dict)]
+
+
 def completions_by_step(run: Run) -> dict[str, Any] | None:
     """A run's logged completions grouped by step (keys are strings: JSON's), with the table's columns; None if it logged none."""
     if not run.completions:
         return None
     steps: dict[str, list[dict[str, Any]]] = {}
     for row in run.completions:
-        steps.setdefault(str(row.get("step")), []).append({k: as_text(v) for k, v in row.items() if k != "step"})
+        # An episode's turns stay structured: the page lays its transcript out one turn a line, coloured by who wrote it.
+        steps.setdefault(str(row.get("step")), []).append({k: transcript_turns(v) if k == "turns" else as_text(v)
+                                                           for k, v in row.items() if k != "step"})
     return {"run": run.name, "columns": completion_columns(run.completions), "steps": steps}
 
 

@@ -233,3 +233,42 @@ def test_the_page_draws_every_curve_and_filters_the_completions(browser, runs, p
     assert shown() == expected(only) and 0 < len(only) < len(at_step)
     assert browser.find_element(By.ID, "completions-count").text.startswith(f"{len(only)} of {len(at_step)} completions logged at step {step}")
     assert [e for e in browser.get_log("browser") if e["level"] == "SEVERE"] == []
+
+
+ECHO_TOOLS = '''
+from grpo_lm.lm.environments import ToolEnvironment
+
+
+class Echo(ToolEnvironment):
+    """Every turn is observed as a tool result, 'ok;', until a turn with a 7 in it."""
+
+    def step(self, text):
+        self.tool_calls += 1
+        return "ok;", 0.0, "7" in text
+'''
+
+
+def test_an_environment_runs_transcript_shows_its_turns_marked(browser, tiny_model_dir, sevens_jsonl, tmp_path):
+    env = tmp_path / "echo.py"
+    env.write_text(ECHO_TOOLS)
+    out = tmp_path / "episodes"
+    done = run_cli("train", "--model_name_or_path", str(tiny_model_dir), "--dataset_name", str(sevens_jsonl), "--environment", f"{env}:Echo",
+                   "--output_dir", str(out), "--max_steps", "2", "--num_generations", "4", "--prompts_per_step", "2", "--log_completions_steps", "1",
+                   "--max_completion_length", "4", "--max_turns", "3", "--max_transcript_length", "24", "--num_eval_prompts", "2")
+    assert done.returncode == 0, done.stderr[-3000:]
+    rows = read_jsonl(out / "completions.jsonl")
+    assert any(t.get("tool") for r in rows for t in r["turns"])  # some episode got an observation, marked a tool's
+    rows = [r for r in rows if r["step"] == 2]  # the page opens at the latest step
+    page = render(load_runs([out]))
+    path = tmp_path / "report.html"
+    path.write_text(page)
+    from selenium.webdriver.common.by import By
+
+    browser.get(path.as_uri())
+    cells = browser.find_elements(By.CSS_SELECTOR, "#completions-table td.transcript")
+    assert len(cells) == len(rows)
+    for cell, row in zip(cells, rows):
+        turns = cell.find_elements(By.CSS_SELECTOR, "div.turn")
+        expected = [("turn-tool" if t.get("tool") else f"turn-{t['role']}", t["text"].strip()) for t in row["turns"]]
+        assert [(d.get_attribute("class").split()[1], d.text) for d in turns] == expected
+    assert [e for e in browser.get_log("browser") if e["level"] == "SEVERE"] == []
