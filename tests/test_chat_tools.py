@@ -125,7 +125,8 @@ def test_a_tool_call_turn_runs_the_tool_and_appends_the_templates_tool_message(t
     ids, trained = episodes.rollout.completion_ids[0], episodes.rollout.completion_mask[0]
     real = episodes.rollout.attention_mask[0].bool()
     assert tok.decode(ids[real]) == CALL + "<|im_end|>" + "\n" + RESULT + "5<|im_end|>"
-    model_ids = tok(CALL, add_special_tokens=False)["input_ids"] + [tok.eos_token_id] + tok("5", add_special_tokens=False)["input_ids"] + [tok.eos_token_id]
+    eos = [tok.eos_token_id]
+    model_ids = tok(CALL, add_special_tokens=False)["input_ids"] + eos + tok("5", add_special_tokens=False)["input_ids"] + eos
     assert ids[trained.bool()].tolist() == model_ids  # the model's tokens, exactly, are the trained ones
     assert tok.decode(ids[real & ~trained.bool()]) == "\n" + RESULT  # and the template's are masked out
     assert episodes.turns[0] == [

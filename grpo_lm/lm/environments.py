@@ -21,10 +21,27 @@ is scored in the context it was sampled in.
 
 *Tools* are plain Python functions with type hints and a docstring (TRL's ``tools`` contract: each is
 described by ``transformers.utils.get_json_schema``, and one that cannot be is refused).
-:class:`ToolEnvironment` runs them: a model turn of the form ``<tool>name(arg, ...)</tool>`` (literal
-Python arguments) calls ``name`` in a worker thread with ``tool_timeout`` seconds to answer; the
-result, or the error (an exception, a bad call, a timeout), comes back as the observation
-``[text]``. Any other turn is the final answer.
+:class:`ToolEnvironment` runs them in a worker thread with ``tool_timeout`` seconds to answer. On text
+prompts a model turn of the form ``<tool>name(arg, ...)</tool>`` (literal Python arguments) is a call,
+and its result, or the error (an exception, a bad call, a timeout), is the observation ``[text]``.
+Any other turn is the final answer.
+
+*Conversational prompts* (message lists) make an episode a conversation through the chat template
+(:mod:`grpo_lm.lm.chat`): the first render has the tools' schemas and ``reset()``'s text appended
+to the last message, as TRL's; a model turn is recorded as an assistant message, its ``<tool_call>``
+JSON blocks (the Qwen2.5/Qwen3/Hermes format, one or more a turn) as its ``tool_calls``; an
+observation is appended as ``tool`` messages after a tool-call turn, else a ``user`` one (``step``
+may also return messages), and the transcript gets exactly the tokens the template writes for them
+and the next generation prompt (:func:`grpo_lm.lm.chat.turn_delta`), never a re-tokenized model turn.
+Bad JSON, an unknown tool or a timeout is that call's ``tool`` message.
+
+TRL's ``tools=`` and ``environment_factory=`` map onto :class:`FunctionTools` and
+:class:`FactoryEnvironment`. Departures from TRL: a named environment is a gymnasium-like
+``reset``/``step`` class that owns the episode's end and reward; the only chat tool-call format is
+``<tool_call>`` JSON (TRL reads each template's own with ``parse_response``); a tool's error is
+``error: Type: message``; factories make one object per episode (TRL pools them), and a dict of
+factories is not implemented; a template that re-renders earlier turns is refused (TRL swaps in a
+training template).
 
 Built-in environments (``grpo-lm environments``) are listed in :data:`ENVIRONMENTS`; any other is
 named as ``file.py:Class`` or ``module:Class``, like a reward function, and is executed as Python code.
@@ -49,7 +66,6 @@ from grpo_lm.errors import ConfigError, EnvironmentFailure
 from grpo_lm.lm.chat import render_conversation, turn_delta, with_first_observation
 from grpo_lm.lm.generation import Rollout, sample_encoded
 from reward_fns.registry import load_plugin
-
 
 Observation = str | list[dict[str, Any]] | None
 """What ``step`` returns to the model: text, or (conversational runs) chat messages; None ends the episode."""
