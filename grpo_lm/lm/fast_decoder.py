@@ -344,7 +344,7 @@ class SwiGLUDown(torch.autograd.Function):
 
     Autograd's own ops would keep ``silu(gate)`` (for the product's backward) and the product (for
     ``down``'s weight gradient), two [n, I] tensors a layer besides ``gate_up``, from the forward to
-    the backward pass. Both are recomputed here from ``gate_up``, one sigmoid and two products, at
+    the backward pass. Both are recomputed here from ``gate_up``, a silu and a product, at
     the point where they are needed; at Qwen2.5-0.5B's width (I = 4,864) that is 39 KB a token a layer.
     """
 
@@ -358,17 +358,18 @@ class SwiGLUDown(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         gate_up, down = ctx.saved_tensors
-        gate, up = gate_up.chunk(2, dim=-1)
+        gate, up = gate_up.chunk(2, dim=-1)  # [n, I] each
         dtype = grad.dtype  # under bfloat16 autocast, the forward's matmul ran in it (see ConcatLinear)
-        sig = torch.sigmoid(gate)
-        silu = gate * sig  # [n, I]
+        # Five passes over [n, I], as few as autograd's own backward takes (its four, plus the recomputed silu), each
+        # written where it is used: the gradient of [gate | up] is filled in place, with no concatenation after.
+        silu = F.silu(gate)
         grad_down = (grad.t() @ (silu * up).to(dtype)).to(down.dtype) if ctx.needs_input_grad[1] else None  # [D, I]
         grad_act = (grad @ down.to(dtype)).to(gate_up.dtype)  # [n, I]
         grad_gate_up = torch.empty_like(gate_up)  # [n, 2I]: d/dgate, then d/dup
         d_gate, d_up = grad_gate_up.chunk(2, dim=-1)
         torch.mul(grad_act, silu, out=d_up)
-        # silu'(g) = sig(g) (1 + g (1 - sig(g)))
-        torch.mul(grad_act * up, sig * (1 + gate * (1 - sig)), out=d_gate)
+        torch.mul(grad_act, up, out=d_gate)
+        torch.ops.aten.silu_backward.grad_input(d_gate, gate, grad_input=d_gate)  # times silu'(gate), in place
         grad_bias = grad.sum(0).to(down.dtype) if ctx.has_bias and ctx.needs_input_grad[2] else None
         return grad_gate_up, grad_down, grad_bias
 
