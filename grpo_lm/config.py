@@ -242,7 +242,8 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     max_transcript_length: int = 96
     """Token budget of an episode's whole transcript after the prompt: model turns and observations (each turn is still capped by max_completion_length)."""
     tool_timeout: float = 2.0
-    """Seconds a tool call may run; a slower one returns a timeout error to the model as its observation."""
+    """Seconds a tool call may run, in every tool environment (a plug-in ToolEnvironment's own default included); a slower
+    one returns a timeout error to the model as its observation."""
 
     # --- algorithm: advantages, loss and clipping ---
     corpo_threshold: float | None = None

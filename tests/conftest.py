@@ -64,7 +64,8 @@ CHATML_TOOLS = (
 def build_chat_model(path: Path, template: str, corpus: list[str], vocab_size: int, context: int, eos_bias: float | None = None) -> Path:
     """An untrained 2-layer Qwen2 (q/k/v biases: not a plain Llama) with a byte-level BPE tokenizer trained on ``corpus``, the chat
     ``template``, EOS <|im_end|> and pad <|endoftext|>, as Qwen's chat models have; saved like a hub checkpoint. ``eos_bias`` is
-    added to EOS's logit by ``model.generate`` (its generation config's ``sequence_bias``; grpo_lm's fast_decoder ignores it)."""
+    added to EOS's logit (the generation config's ``sequence_bias``, which only ``model.generate`` applies, so the trainer's
+    fast_decoder check sends such a model down transformers' path by itself)."""
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
     from transformers import PreTrainedTokenizerFast, Qwen2Config, Qwen2ForCausalLM
 
@@ -101,7 +102,7 @@ def tiny_chat_model_dir(tmp_path_factory) -> Path:
 def tiny_tool_chat_model_dir(tmp_path_factory) -> Path:
     """:func:`build_chat_model` with :data:`CHATML_TOOLS`, a BPE that has seen tool schemas, calls and results, a 1024-token
     context (a tool's schema alone is some 100 tokens), and EOS's logit raised by 4 in ``model.generate``, so that the
-    untrained model ends some turns within a few tokens and its episodes go on (run it with ``fast_decoder: false``)."""
+    untrained model ends some turns within a few tokens and its episodes go on."""
     from transformers.utils import get_json_schema
 
     def add(a: int, b: int) -> int:

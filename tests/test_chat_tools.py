@@ -182,8 +182,7 @@ def test_a_conversational_episode_batch_trains_the_models_tokens_only(tiny_tool_
     tokens attended and untrained; the model's tokens decode to its turns."""
     cfg = GRPOConfig(model_name_or_path=str(tiny_tool_chat_model_dir), dataset_name=str(chat_jsonl), environment=f"{env_file}:Env",
                      output_dir=str(tmp_path / "run"), num_generations=4, prompts_per_step=2, max_completion_length=6, max_turns=3,
-                     max_transcript_length=80, max_prompt_length=400, num_eval_prompts=4, max_steps=1,
-                     fast_decoder=False)  # model.generate, which applies the fixture's EOS bias
+                     max_transcript_length=80, max_prompt_length=400, num_eval_prompts=4, max_steps=1)
     trainer = GRPOTrainer(args=cfg, log=lambda *a, **k: None)
     rollout, batch = trainer.generate_and_score()
     tok = trainer.tokenizer
@@ -206,9 +205,10 @@ def test_the_console_script_trains_a_chat_environment_and_logs_marked_transcript
     out = tmp_path / "run"
     done = launch("train", "--model_name_or_path", tiny_tool_chat_model_dir, "--dataset_name", chat_jsonl, "--environment", f"{env_file}:Env",
                   "--output_dir", out, "--max_steps", 2, "--num_generations", 2, "--prompts_per_step", 2, "--max_completion_length", 6,
-                  "--max_turns", 3, "--max_transcript_length", 80, "--max_prompt_length", 400, "--num_eval_prompts", 2, "--eval_steps", 0,
-                  "--fast_decoder", "false")
+                  "--max_turns", 3, "--max_transcript_length", 80, "--max_prompt_length", 400, "--num_eval_prompts", 2, "--eval_steps", 0)
     assert done.returncode == 0 and "Traceback" not in done.stderr, done.stdout + done.stderr[-3000:]
+    # The fixture's EOS bias is a generation_config.sequence_bias: the default fast path steps aside for it by itself.
+    assert "forward: the model's own (generation_config.sequence_bias" in done.stdout + done.stderr
     assert [r["step"] for r in read_jsonl(out / "metrics.jsonl")] == [1, 2]
     logged = read_jsonl(out / "completions.jsonl")
     assert logged and all(r["completion"] == "".join(t["text"] for t in r["turns"]) for r in logged)

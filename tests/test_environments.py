@@ -188,6 +188,38 @@ def test_tool_errors_and_timeouts_become_the_observation():
     assert (env.tool_calls, env.tool_errors) == (2, 1)
 
 
+SLOW_TOOLS = '''
+import time
+from grpo_lm.lm.environments import ToolEnvironment
+
+
+def nap(seconds: float) -> str:
+    """Sleep, then answer.
+
+    Args:
+        seconds: how long to sleep
+    """
+    time.sleep(seconds)
+    return "awake"
+
+
+class Sleepy(ToolEnvironment):
+    tools = (nap,)
+'''
+
+
+def test_the_configs_tool_timeout_applies_to_a_named_tool_environment(tiny_model_dir, sevens_jsonl, tmp_path):
+    """``tool_timeout`` in the config is every ToolEnvironment's limit, a plug-in's (class default 2 s) included."""
+    plugin = tmp_path / "sleepy.py"
+    plugin.write_text(SLOW_TOOLS)
+    cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), environment=f"{plugin}:Sleepy",
+                     output_dir=str(tmp_path / "run"), max_steps=1, tool_timeout=0.25)
+    env = GRPOTrainer(args=cfg, log=lambda *a, **k: None).env()
+    env.reset({"prompt": "7", "answer": "7"})
+    assert env.tool_timeout == 0.25
+    assert env.step("<tool>nap(1.0)</tool>") == ("[error: timeout after 0.25 s]", None, False)
+
+
 def test_a_tool_that_cannot_be_described_is_refused_in_one_line(tiny_model_dir, sevens_jsonl, tmp_path):
     def untyped(x):  # noqa: ANN001, ANN202 - the point of the test
         return x

@@ -398,6 +398,8 @@ class GRPOTrainer:
             return None, None, None
         else:
             name, cls = load_environment(spec)
+            if isinstance(cls, type) and issubclass(cls, ToolEnvironment):  # the config's limit holds for every tool, a plug-in's too
+                cls = type(cls.__name__, (cls,), {"tool_timeout": cfg.tool_timeout, "__module__": cls.__module__})
         if cfg.dynamic_sampling:
             raise ConfigError("dynamic_sampling: not implemented with an environment; switch one of them off")
         try:  # one instance now, so that a tool that cannot be described is refused before the output directory is touched
