@@ -115,9 +115,19 @@ def write_checkpoint(output_dir: Path, step: int, state: dict[str, Any], keep: i
         shutil.rmtree(final)
     os.replace(tmp, final)
     if keep > 0:
-        for old in list_checkpoints(output_dir)[:-keep]:
+        # Only checkpoints up to this step take part: a later one is left from before a resume that fell back past it
+        # (it could not be read), so counting it would delete the checkpoint just written and keep the damaged one.
+        for old in [p for p in list_checkpoints(output_dir) if checkpoint_step(p) <= step][:-keep]:
             shutil.rmtree(old, ignore_errors=True)
     return final
+
+
+def checkpoint_step(path: Path) -> int:
+    """The step of a ``checkpoint-<step>`` directory."""
+    match = CHECKPOINT_RE.match(path.name)
+    if match is None:
+        raise ValueError(f"'{path}' is not a checkpoint-<step> directory")
+    return int(match.group(1))
 
 
 def checkpoint_dirs(output_dir: Path) -> list[Path]:

@@ -170,6 +170,17 @@ def test_a_damaged_lm_checkpoint_falls_back_to_the_one_before(name, damage, prob
     assert [p.name for p in list_checkpoints(out)] == ["checkpoint-4", "checkpoint-6"] and load_trainer_state(out / "checkpoint-4")["step"] == 4
 
 
+def test_rotation_after_a_fallback_keeps_the_new_checkpoint_not_the_damaged_later_one(lm, tmp_path):
+    """With save_total_limit 1, the checkpoint a resumed run writes below a damaged later one survives the rotation."""
+    out = lm_copy(lm, tmp_path)
+    garbage(out / "checkpoint-4" / "model" / "model.safetensors")
+    lines = ok(launch(*lm.args(out, 3), "--resume", "--save_steps", 1, "--save_total_limit", 1))
+    assert any(line.startswith("warning: resume:") and line.endswith(f"falling back to {out}/checkpoint-2") for line in lines)
+    # checkpoint-2 rotated out by checkpoint-3; the damaged checkpoint-4 is left for the user until step 4 is saved again.
+    assert [p.name for p in list_checkpoints(out)] == ["checkpoint-3", "checkpoint-4"]
+    assert load_trainer_state(out / "checkpoint-3")["step"] == 3
+
+
 def test_no_readable_lm_checkpoint_is_one_line_and_exit_2(lm, tmp_path):
     out = lm_copy(lm, tmp_path)
     truncate(out / "checkpoint-4" / "trainer_state.pt")
