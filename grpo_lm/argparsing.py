@@ -4,7 +4,10 @@ A config is a dataclass whose every field has a docstring written under it, Clea
 docstring is the field's ``--help`` text, listed under the section comment (``# --- Title ---``)
 above the field in its class body. Values are resolved in this order, later wins:
 
-    dataclass defaults  <  ``--config FILE.yaml``  <  ``--key value`` flags
+    dataclass defaults  <  the class's ``presets``  <  ``--config FILE.yaml``  <  ``--key value`` flags
+
+where ``presets(values)``, if the class has it, returns option values that depend on the others (a built-in task's
+episode lengths, say).
 
 Every problem (bad YAML, an unknown key, a value of the wrong type or a NaN/inf number) raises :class:`ConfigError`,
 which names the field or file and says what would be valid; the CLI prints it as one line.
@@ -244,7 +247,7 @@ def build_parser(cls: type, prog: str, description: str) -> argparse.ArgumentPar
 
 
 def resolve(cls: type[T], yaml_values: dict[str, Any], flag_values: dict[str, Any], yaml_name: str = "config") -> T:
-    """Defaults < YAML < flags, each value coerced to its field's type; then the dataclass is built."""
+    """Defaults < the class's presets < YAML < flags, each value coerced to its field's type; then the dataclass is built."""
     hints = typing.get_type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls) if f.init]
     values: dict[str, Any] = {}
@@ -256,6 +259,10 @@ def resolve(cls: type[T], yaml_values: dict[str, Any], flag_values: dict[str, An
         values[key] = coerce(key, value, hints[key])
     for key, value in flag_values.items():
         values[key] = coerce(key, value, hints[key])
+    presets = getattr(cls, "presets", None)
+    for key, value in (presets(values) if presets is not None else {}).items():
+        if key in hints:
+            values.setdefault(key, coerce(key, value, hints[key]))
     return cls(**values)
 
 

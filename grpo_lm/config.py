@@ -132,9 +132,18 @@ class ModelConfig:
 class TaskConfig:
     """What the model is asked, and how long its answers may be."""
 
+    @classmethod
+    def presets(cls, values: dict[str, Any]) -> dict[str, Any]:
+        """A built-in task's own settings (``Task.settings``: a multi-turn task's episode lengths), which the command line
+        and config files take unless they set them; none with ``dataset_name`` or an unknown task (refused later)."""
+        from grpo_lm.lm.tasks import TASKS
+
+        task = TASKS.get(values.get("task", cls.task))
+        return {} if task is None or values.get("dataset_name") else dict(task.settings)
+
     # --- data ---
     task: str = "addition"
-    """Built-in toy task (addition, addition_chat, reversal, sorting; multi-turn: tool_addition, guess_number). Its data, correctness check and default rewards are used unless dataset_name is set."""
+    """Built-in toy task (addition, addition_chat, reversal, sorting; multi-turn: tool_addition, guess_number). Its data, correctness check and default rewards are used unless dataset_name is set; a multi-turn task also sets max_turns, max_completion_length and max_transcript_length unless they are given."""
     dataset_name: str | None = None
     """A local .jsonl/.json/.csv/.parquet file, a local dataset directory, or a hub dataset id, with prompt and answer columns. Overrides the built-in task's data."""
     dataset_train_split: str = "train"

@@ -43,6 +43,28 @@ def test_defaults_then_yaml_then_flags(tmp_path):
     assert parse(["--epsilon_high", "null"]).epsilon_high is None
 
 
+def test_a_multi_turn_task_presets_its_episode_lengths_under_yaml_and_flags(tmp_path):
+    """Defaults < the task's settings < YAML < flags: `--task tool_addition` alone gets turns long enough for a tool call."""
+    preset = parse(["--task", "tool_addition"])
+    assert (preset.max_turns, preset.max_completion_length, preset.max_transcript_length) == (3, 32, 96)
+    cfg_file = tmp_path / "c.yaml"
+    cfg_file.write_text("task: guess_number\nmax_turns: 5\n")
+    cfg = parse(["--config", str(cfg_file), "--max_transcript_length", "80"])
+    assert (cfg.max_turns, cfg.max_completion_length, cfg.max_transcript_length) == (5, 4, 80)  # YAML, preset, flag
+    assert parse([]).max_completion_length == 8 == GRPOConfig().max_completion_length  # a single-turn task has none
+    own = parse(["--task", "tool_addition", "--dataset_name", "data.jsonl"])
+    assert own.max_completion_length == 8  # a dataset is not the task's data, so the task's settings do not apply
+    assert parse_args(EvalConfig, ["--task", "tool_addition"], "grpo-lm eval", "").max_completion_length == 32
+
+
+def test_a_python_config_too_short_for_the_tasks_turns_is_refused_in_one_line(tmp_path):
+    from grpo_lm.lm.trainer import GRPOTrainer
+
+    with pytest.raises(ConfigError, match=r"^max_completion_length: 8 is too short for a turn of the tool_addition task, which needs 32 "):
+        GRPOTrainer(args=GRPOConfig(task="tool_addition", output_dir=str(tmp_path / "run")), log=lambda *a, **k: None)
+    assert not (tmp_path / "run").exists()
+
+
 @pytest.mark.parametrize(
     "argv, yaml_text, message",
     [

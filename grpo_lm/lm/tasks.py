@@ -19,6 +19,7 @@ import random
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from datasets import Dataset, DatasetDict
 
@@ -38,6 +39,9 @@ class Task:
     default_rewards: tuple[str, ...]
     environment: str | None = None
     """The environment that plays the task's episodes (:mod:`grpo_lm.lm.environments`); None: single-turn."""
+    settings: tuple[tuple[str, Any], ...] = ()
+    """Options the task's episodes need, taken from the command line and config files unless they set them (the
+    global max_completion_length of 8 cannot hold a tool call): ``(name, value)`` pairs."""
 
 
 def has_answers(data: DatasetDict) -> bool:
@@ -147,9 +151,11 @@ TASKS: dict[str, Task] = {
         Task("reversal", "rev:w= for lowercase words of 3-6 letters, answered reversed", _reversal_rows, ("exact_match",)),
         Task("sorting", "sort:d= for 4-6 digits, answered sorted; graded per-character credit", _sorting_rows, ("char_credit",)),
         Task("tool_addition", "a+b= for 3-4 digit a, b, with an add tool (<tool>add(a,b)</tool>); warm-started on a third of tool-use "
-             "demonstrations", _tool_addition_rows, (), environment="tool_addition"),
+             "demonstrations", _tool_addition_rows, (), environment="tool_addition",
+             settings=(("max_turns", 3), ("max_completion_length", 32), ("max_transcript_length", 96))),
         Task("guess_number", "guess lo-hi: a hidden number in 8-16, told higher; or lower; after each guess; reward falls with the turns",
-             _guess_number_rows, (), environment="guess_number"),
+             _guess_number_rows, (), environment="guess_number",
+             settings=(("max_turns", 6), ("max_completion_length", 4), ("max_transcript_length", 72))),
     )
 }
 

@@ -398,6 +398,11 @@ class GRPOTrainer:
             return None, None, None
         else:
             name, cls = load_environment(spec)
+            needed = dict(get_task(cfg.task).settings).get("max_completion_length", 0) if not (cfg.dataset_name or cfg.environment) else 0
+            if cfg.max_completion_length < needed:  # the CLI presets it; a Python config can leave the global 8
+                raise ConfigError(f"max_completion_length: {cfg.max_completion_length} is too short for a turn of the {cfg.task} task, "
+                                  f"which needs {needed} (a tool call is longer than its answer); set max_completion_length={needed}, "
+                                  f"or train with --config configs/{cfg.task}.yaml")
             if isinstance(cls, type) and issubclass(cls, ToolEnvironment):  # the config's limit holds for every tool, a plug-in's too
                 cls = type(cls.__name__, (cls,), {"tool_timeout": cfg.tool_timeout, "__module__": cls.__module__})
         if cfg.dynamic_sampling:
