@@ -19,7 +19,7 @@ from grpo_lm.checkpoints import list_checkpoints
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError
 from grpo_lm.lm.environments import ToolEnvironment, call_tool, describe_tool, load_environment, run_episodes
-from grpo_lm.lm.generation import token_logprobs
+from grpo_lm.lm.generation import position_ids_from_mask, token_logprobs
 from grpo_lm.lm.models import load_model_and_tokenizer
 from grpo_lm.lm.trainer import GRPOTrainer
 from grpo_lm.losses import policy_loss
@@ -245,6 +245,50 @@ def test_the_builtin_tool_addition_environment_calls_its_calculator():
     g.reset({"prompt": "guess 1-15:", "answer": "9"})
     assert [g.step("--5"), g.step("8"), g.step("12"), g.step("9")] == [("number?;", 0.0, False), ("higher;", 0.0, False),
                                                                         ("lower;", 0.0, False), (None, 1 - 3 / 6, True)]
+
+@pytest.mark.parametrize("fast", [False, True])
+def test_every_turn_is_scored_as_it_was_sampled(tiny_model_dir, fast):
+    """Greedy episodes of several turns, ragged and left-padded, observations in between: every model token is the
+    argmax of one plain forward pass over prompt + whole transcript, and the trainer's scoring gives that pass's
+    log-probs. A position or mask off by one between the decode loop and scoring would break both."""
+
+    class Chatty:
+        def reset(self, row):
+            return ""
+
+        def step(self, text):
+            return "ok;" if len(text) % 2 else "go on;", 0.0, False
+
+    model, tok = load_model_and_tokenizer(str(tiny_model_dir))
+    # A few supervised steps teach the random model to end a turn after two random digits, after a prompt or an observation;
+    # which digits stays close to uniform, so the greedy choice hangs on small differences in the context.
+    gen = torch.Generator().manual_seed(0)
+    digits, eos = [tok.convert_tokens_to_ids(c) for c in "0123456789"], tok.eos_token_id
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    for _ in range(40):
+        d = torch.tensor(digits)[torch.randint(10, (16, 4), generator=gen)]  # [16, 4]
+        q, ok = (torch.tensor([[tok.convert_tokens_to_ids(c) for c in s]] * 16) for s in ("q:", "ok;"))
+        e = torch.full((16, 1), eos)
+        seq = torch.cat([q, d[:, :2], e, ok, d[:, 2:], e], dim=1)
+        opt.zero_grad()
+        model(input_ids=seq, labels=seq).loss.backward()
+        opt.step()
+    model.eval()
+    rows = [{"prompt": p} for p in ("q:", "q1:", "qq22:", "q:")]
+    with torch.no_grad():
+        rollout = run_episodes(model, tok, rows, Chatty, "chatty", max_turns=4, max_completion_length=4, max_transcript_length=40,
+                               greedy=True, fast=fast).rollout
+        trained = rollout.completion_mask.bool()
+        assert int((rollout.attention_mask.bool() & ~trained).sum()) >= 3 * 4  # observations between the turns
+        ids = torch.cat([rollout.prompt_ids, rollout.completion_ids], dim=1)
+        mask = torch.cat([rollout.prompt_mask, rollout.attention_mask], dim=1)
+        logits = model(input_ids=ids, attention_mask=mask, position_ids=position_ids_from_mask(mask)).logits
+        logits = logits[:, rollout.prompt_ids.shape[1] - 1:-1].float()  # [B, T, V]: position i predicts completion token i
+        assert (logits.argmax(-1) == rollout.completion_ids)[trained].all()
+        expected = torch.log_softmax(logits, dim=-1).gather(-1, rollout.completion_ids.unsqueeze(-1)).squeeze(-1)
+        logp, _ = token_logprobs(model, rollout.prompt_ids, rollout.prompt_mask, rollout.completion_ids, rollout.attend_mask, fast=fast)
+    assert torch.allclose(logp[trained], expected[trained], atol=1e-5)
+
 
 
 # --------------------------------------------------------------------------------- max_turns ----
