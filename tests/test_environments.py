@@ -1,6 +1,7 @@
 """Multi-turn environments and tool calls in LM mode (grpo_lm.lm.environments): the loss mask over environment tokens,
 episode groups through the shared advantage core, tool errors and timeouts, max_turns, a plug-in environment from a file,
-one-line refusals, and a run resumed mid-way after an environment failure matching the straight run step for step."""
+one-line refusals, a run resumed mid-way after an environment failure matching the straight run step for step, and two
+processes under torchrun making the update of one."""
 
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from safetensors.torch import load_file
+from support import free_port
 
 from grpo_lm.advantages import group_advantages
 from grpo_lm.checkpoints import list_checkpoints
@@ -290,7 +293,6 @@ def test_every_turn_is_scored_as_it_was_sampled(tiny_model_dir, fast):
     assert torch.allclose(logp[trained], expected[trained], atol=1e-5)
 
 
-
 # --------------------------------------------------------------------------------- max_turns ----
 def test_max_turns_caps_every_episode(tiny_model_dir):
     class Never:
@@ -364,3 +366,26 @@ def test_an_environment_failure_is_one_line_and_resume_matches_the_straight_run(
     for ra, rb in zip(a, b):
         for key in ("reward", "rewards/environment/mean", "turns/mean", "loss"):
             assert ra[key] == pytest.approx(rb[key], rel=1e-5, abs=1e-6), (ra["step"], key)
+
+
+# ------------------------------------------------------------------------------ two processes ----
+def test_two_processes_play_the_episodes_of_one_with_accumulation(tiny_model_dir, sevens_jsonl, echo_env, tmp_path):
+    """``torchrun --nproc_per_node 2 grpo-lm train`` with a plug-in environment, on the default device: one run whose
+    per-step episode rewards, turns and loss, and final weights, are those of one process with 2 accumulation steps."""
+    one, two = tmp_path / "one", tmp_path / "two"
+    ok(launch(*train_args(tiny_model_dir, sevens_jsonl, echo_env, one, 2, "--gradient_accumulation_steps", 2)))
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", str(GRPO_LM)]
+    done = subprocess.run([*torchrun, *map(str, train_args(tiny_model_dir, sevens_jsonl, echo_env, two, 2))], capture_output=True,
+                          text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1", "PET_MASTER_PORT": free_port()})
+    ok(done)
+    assert done.stdout.count("on 2 process(es)") == 1 and done.stdout.count("Held-out accuracy: initial") == 1
+    a, b = read_jsonl(one / "metrics.jsonl"), read_jsonl(two / "metrics.jsonl")
+    assert [r["step"] for r in b] == [1, 2]
+    for ra, rb in zip(a, b):
+        assert ra["completions_sampled"] == rb["completions_sampled"] == ra["step"] * 8  # both processes' episodes counted
+        for key in ("reward", "rewards/environment/mean", "turns/mean", "loss", "grad_norm"):
+            assert ra[key] == pytest.approx(rb[key], rel=1e-5, abs=1e-6), (ra["step"], key)
+    wa, wb = (load_file(d / "final" / "model.safetensors") for d in (one, two))
+    assert max(float((wa[k] - wb[k]).abs().max()) for k in wa) < 1e-6
+    logged = read_jsonl(two / "completions.jsonl")
+    assert logged and all(r["completion"] == "".join(t["text"] for t in r["turns"]) for r in logged)
