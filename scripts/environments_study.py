@@ -1,8 +1,9 @@
 """Multi-turn environments over seeds: tool_addition with and without its tool, and guess_number, before and after RL.
 
-    GRPO_LM_CACHE=... OMP_NUM_THREADS=1 .venv/bin/python scripts/environments_study.py --seeds 0 1 2 [--max_steps 40] [--reuse]
+    GRPO_LM_CACHE=... OMP_NUM_THREADS=1 .venv/bin/python scripts/environments_study.py --seeds 0 1 2 [--max_steps 40]
+        [--guess_steps 200] [--reuse]
 
-Arms (configs/tool_addition.yaml and configs/guess_number.yaml, at --max_steps):
+Arms (configs/tool_addition.yaml at --max_steps, configs/guess_number.yaml at --guess_steps):
 - ``tool``: tool_addition with its ``add`` tool;
 - ``no_tool``: the same task, data and warm-started model, in :class:`NoToolAddition`, whose tool list is empty, so a
   tool call observes ``[error: no tool 'add'; ...]`` and only a direct answer can be right;
@@ -39,7 +40,8 @@ def run_arm(arm: str, seed: int, args: argparse.Namespace) -> dict:
     from run_utils import train_run
 
     run_dir = Path(args.runs) / f"{arm}-seed{seed}"
-    flags = [*ARMS[arm], "--seed", str(seed), "--max_steps", str(args.max_steps), "--eval_steps", str(args.max_steps // 2),
+    steps = args.guess_steps if arm == "guess" else args.max_steps
+    flags = [*ARMS[arm], "--seed", str(seed), "--max_steps", str(steps), "--eval_steps", str(steps // 2),
              "--num_eval_prompts", str(args.num_eval_prompts)]
     summary, rows = train_run(flags, run_dir, reuse=args.reuse)
     before, after = summary["initial_eval"], summary["final_eval"]
@@ -82,7 +84,8 @@ def main() -> None:
 
     p = argparse.ArgumentParser()
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--max_steps", type=int, default=40)
+    p.add_argument("--max_steps", type=int, default=40, help="steps of the two tool_addition arms")
+    p.add_argument("--guess_steps", type=int, default=200, help="steps of guess_number, which needs more to move")
     p.add_argument("--num_eval_prompts", type=int, default=200)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--runs", default="runs/environments_study")
@@ -105,7 +108,8 @@ def main() -> None:
         lines.append(f"| {r['arm']} | {r['seed']} | {b['accuracy']:.3f} → {a['accuracy']:.3f} | {b['tool_calls/mean']:.2f} → "
                      f"{a['tool_calls/mean']:.2f} | {b['turns/mean']:.2f} → {a['turns/mean']:.2f} | {r['sampled_tool_calls'][0]:.2f} → "
                      f"{r['sampled_tool_calls'][-1]:.2f} | {r['wall_seconds']:.0f} |")
-    print(save_results(out, lines, {"max_steps": args.max_steps, "num_eval_prompts": args.num_eval_prompts, "results": results}))
+    payload = {"max_steps": args.max_steps, "guess_steps": args.guess_steps, "num_eval_prompts": args.num_eval_prompts, "results": results}
+    print(save_results(out, lines, payload))
     plot(results, out / "environments.png")
 
 

@@ -51,6 +51,8 @@ def test_a_multi_turn_task_presets_its_episode_lengths_under_yaml_and_flags(tmp_
     cfg_file.write_text("task: guess_number\nmax_turns: 5\n")
     cfg = parse(["--config", str(cfg_file), "--max_transcript_length", "80"])
     assert (cfg.max_turns, cfg.max_completion_length, cfg.max_transcript_length) == (5, 4, 80)  # YAML, preset, flag
+    assert (cfg.beta, cfg.warmstart_target_accuracy) == (0.04, 0.45)  # guess_number's KL term and warm start
+    assert parse(["--task", "guess_number", "--beta", "0"]).beta == 0.0 and parse(["--task", "tool_addition"]).beta == 0.0
     assert parse([]).max_completion_length == 8 == GRPOConfig().max_completion_length  # a single-turn task has none
     own = parse(["--task", "tool_addition", "--dataset_name", "data.jsonl"])
     assert own.max_completion_length == 8  # a dataset is not the task's data, so the task's settings do not apply

@@ -41,7 +41,7 @@ class Task:
     """The environment that plays the task's episodes (:mod:`grpo_lm.lm.environments`); None: single-turn."""
     settings: tuple[tuple[str, Any], ...] = ()
     """Options the task's episodes need, taken from the command line and config files unless they set them (the
-    global max_completion_length of 8 cannot hold a tool call): ``(name, value)`` pairs."""
+    global max_completion_length of 8 cannot hold a tool call; guess_number needs a KL term): ``(name, value)`` pairs."""
 
 
 def has_answers(data: DatasetDict) -> bool:
@@ -155,7 +155,10 @@ TASKS: dict[str, Task] = {
              settings=(("max_turns", 3), ("max_completion_length", 32), ("max_transcript_length", 96))),
         Task("guess_number", "guess lo-hi: a hidden number in 8-16, told higher; or lower; after each guess; reward falls with the turns",
              _guess_number_rows, (), environment="guess_number",
-             settings=(("max_turns", 6), ("max_completion_length", 4), ("max_transcript_length", 72))),
+             # A warm start that keeps its guesses inside the range, and a KL term: without them the entropy and the solved
+             # rate collapsed within 200 steps (docs/environments.md).
+             settings=(("max_turns", 6), ("max_completion_length", 4), ("max_transcript_length", 72),
+                       ("warmstart_target_accuracy", 0.45), ("beta", 0.04))),
     )
 }
 
