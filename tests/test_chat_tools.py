@@ -251,8 +251,9 @@ def test_tools_argument_calls_the_functions_and_the_reward_functions_score_the_a
         return [float(c[-1]["content"] == "6") for c in completions]
 
     script(monkeypatch, ['<tool_call>\n{"name": "mul", "arguments": {"a": 2, "b": 3}}\n</tool_call>', "6"])
-    trainer = GRPOTrainer(model=str(tiny_tool_chat_model_dir), reward_funcs=is_six, args=api_config(tmp_path / "run"),
+    trainer = GRPOTrainer(model=str(tiny_tool_chat_model_dir), reward_funcs=is_six, args=api_config(tmp_path / "run", tool_timeout=0.5),
                           train_dataset=Dataset.from_list(chat_rows(8)), tools=[mul], log=lambda *a, **k: None)
+    assert trainer.env().tool_timeout == 0.5  # the config's limit
     rollout, batch = trainer.generate_and_score()
     assert calls and set(calls) == {(2, 3)}
     assert batch["per_func"]["environment"] == [None] * 4 and batch["rewards"].tolist() == [1.0] * 4  # the reward function's alone
@@ -295,8 +296,10 @@ def test_environment_factory_objects_are_the_tools_the_reward_and_what_rewards_r
 
     script(monkeypatch, ['<tool_call>\n{"name": "increment", "arguments": {"step": 3}}\n</tool_call>', "done"])
     rows = [{"prompt": [{"role": "user", "content": "Target?"}], "answer": str(a)} for a in (3, 4, 3, 4)]
-    trainer = GRPOTrainer(model=str(tiny_tool_chat_model_dir), reward_funcs=total_seen, args=api_config(tmp_path / "run", eval_fraction=0.5),
-                          train_dataset=Dataset.from_list(rows), environment_factory=Counter, log=lambda *a, **k: None)
+    trainer = GRPOTrainer(model=str(tiny_tool_chat_model_dir), reward_funcs=total_seen,
+                          args=api_config(tmp_path / "run", eval_fraction=0.5, tool_timeout=0.5), train_dataset=Dataset.from_list(rows),
+                          environment_factory=Counter, log=lambda *a, **k: None)
+    assert trainer.env().tool_timeout == 0.5  # the config's limit
     rollout, batch = trainer.generate_and_score()
     assert "Target? Count up to it." in trainer.tokenizer.decode(rollout.prompt_ids[0])  # reset's text on the last message
     targets = [int(a) for a in batch["columns"]["answer"]]

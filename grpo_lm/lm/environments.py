@@ -290,18 +290,17 @@ class FactoryEnvironment(ToolEnvironment):
         return self.env.get_reward() if callable(getattr(self.env, "get_reward", None)) else None
 
 
-def function_tools(tools: Sequence[Callable[..., Any]], timeout: float) -> type[FunctionTools]:
+def function_tools(tools: Sequence[Callable[..., Any]]) -> type[FunctionTools]:
     """The environment class of the trainer's ``tools=``."""
-    return type("FunctionTools", (FunctionTools,), {"tools": tuple(tools), "tool_timeout": timeout})
+    return type("FunctionTools", (FunctionTools,), {"tools": tuple(tools)})
 
 
-def factory_environment(factory: Callable[[], Any], tools: Sequence[Callable[..., Any]], timeout: float) -> type[FactoryEnvironment]:
+def factory_environment(factory: Callable[[], Any], tools: Sequence[Callable[..., Any]]) -> type[FactoryEnvironment]:
     """The environment class of the trainer's ``environment_factory=`` (with its ``tools=``, if any)."""
     if not callable(factory):
         raise ConfigError(f"environment_factory: a {type(factory).__name__} is not callable; give a class or function that makes "
                           "the environment object")
-    return type("FactoryEnvironment", (FactoryEnvironment,), {"factory": staticmethod(factory), "extra_tools": tuple(tools),
-                                                               "tool_timeout": timeout})
+    return type("FactoryEnvironment", (FactoryEnvironment,), {"factory": staticmethod(factory), "extra_tools": tuple(tools)})
 
 
 def add(a: int, b: int) -> int:

@@ -389,11 +389,11 @@ class GRPOTrainer:
             raise ConfigError(f"tools: expected a list of functions, got {type(tools).__name__}")
         if environment_factory is not None:
             name, cls = getattr(environment_factory, "__name__", type(environment_factory).__name__), factory_environment(
-                environment_factory, tools or (), cfg.tool_timeout)
+                environment_factory, tools or ())
         elif tools:
             if not self.rewards.names:
                 raise ConfigError("tools: the final answer is scored by the reward functions, and none is given; pass reward_funcs")
-            name, cls = "tools", function_tools(tools, cfg.tool_timeout)
+            name, cls = "tools", function_tools(tools)
         elif spec is None:
             return None, None, None
         else:
@@ -403,8 +403,8 @@ class GRPOTrainer:
                 raise ConfigError(f"max_completion_length: {cfg.max_completion_length} is too short for a turn of the {cfg.task} task, "
                                   f"which needs {needed} (a tool call is longer than its answer); set max_completion_length={needed}, "
                                   f"or train with --config configs/{cfg.task}.yaml")
-            if isinstance(cls, type) and issubclass(cls, ToolEnvironment):  # the config's limit holds for every tool, a plug-in's too
-                cls = type(cls.__name__, (cls,), {"tool_timeout": cfg.tool_timeout, "__module__": cls.__module__})
+        if isinstance(cls, type) and issubclass(cls, ToolEnvironment):  # the config's limit holds for every tool, a plug-in's too
+            cls = type(cls.__name__, (cls,), {"tool_timeout": cfg.tool_timeout, "__module__": cls.__module__})
         if cfg.dynamic_sampling:
             raise ConfigError("dynamic_sampling: not implemented with an environment; switch one of them off")
         try:  # one instance now, so that a tool that cannot be described is refused before the output directory is touched
