@@ -134,8 +134,9 @@ class TaskConfig:
 
     @classmethod
     def presets(cls, values: dict[str, Any]) -> dict[str, Any]:
-        """A built-in task's own settings (``Task.settings``: a multi-turn task's episode lengths), which the command line
-        and config files take unless they set them; none with ``dataset_name`` or an unknown task (refused later)."""
+        """A built-in task's own settings (``Task.settings``: a multi-turn task's episode lengths, and guess_number's warm start
+        and KL term), which the command line and config files take unless they set them; none with ``dataset_name`` or an
+        unknown task (refused later)."""
         from grpo_lm.lm.tasks import TASKS
 
         task = TASKS.get(values.get("task", cls.task))

@@ -27,17 +27,7 @@ from grpo_lm.outputs import read_jsonl
 
 GRPO_LM = Path(sys.executable).with_name("grpo-lm")
 ENV_FILE = '''
-from grpo_lm.lm.environments import ToolEnvironment
-
-
-def add(a: int, b: int) -> int:
-    """Add two integers.
-
-    Args:
-        a: the first addend
-        b: the second addend
-    """
-    return a + b
+from grpo_lm.lm.environments import ToolEnvironment, add
 
 
 class Env(ToolEnvironment):

@@ -258,11 +258,12 @@ class FunctionTools(ToolEnvironment):
         return None
 
 
-class FactoryEnvironment(ToolEnvironment):
+class FactoryEnvironment(FunctionTools):
     """TRL's ``environment_factory``: ``factory()`` makes the object, whose public methods (all but ``reset`` and
     ``get_reward``) are its tools, beside the trainer's ``tools=``; ``reset(**row)`` returns text for the prompt (or None);
     and an optional ``get_reward()`` is the episode's reward, read once when the episode is over (TRL calls it once per
-    rollout). The object itself is :attr:`env`, what reward functions get as ``environments``."""
+    rollout), beside the reward functions' score of the final answer. The object itself is :attr:`env`, what reward
+    functions get as ``environments``."""
 
     factory: Callable[[], Any]
     extra_tools: Sequence[Callable[..., Any]] = ()
@@ -281,9 +282,6 @@ class FactoryEnvironment(ToolEnvironment):
     def reset(self, row: dict[str, Any]) -> str:
         self.row = row
         return self.env.reset(**row) or ""
-
-    def score(self, answer: str) -> float | None:
-        return None
 
     def episode_reward(self) -> float | None:
         """``get_reward()``, where the object has one."""
