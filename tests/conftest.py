@@ -105,14 +105,7 @@ def tiny_tool_chat_model_dir(tmp_path_factory) -> Path:
     untrained model ends some turns within a few tokens and its episodes go on."""
     from transformers.utils import get_json_schema
 
-    def add(a: int, b: int) -> int:
-        """Add two integers.
-
-        Args:
-            a: the first addend
-            b: the second addend
-        """
-        return a + b
+    from grpo_lm.lm.environments import add
 
     schema = json.dumps(get_json_schema(add))
     corpus = [f"system\n# Tools\n<tools>\n{schema}\n</tools>\nCall a tool as <tool_call>\n{{\"name\": <name>, \"arguments\": <object>}}\n"
