@@ -249,6 +249,7 @@ def test_the_builtin_tool_addition_environment_calls_its_calculator():
     assert [g.step("--5"), g.step("8"), g.step("12"), g.step("9")] == [("number?;", 0.0, False), ("higher;", 0.0, False),
                                                                         ("lower;", 0.0, False), (None, 1 - 3 / 6, True)]
 
+
 @pytest.mark.parametrize("fast", [False, True])
 def test_every_turn_is_scored_as_it_was_sampled(tiny_model_dir, fast):
     """Greedy episodes of several turns, ragged and left-padded, observations in between: every model token is the

@@ -398,7 +398,8 @@ class GRPOTrainer:
             return None, None, None
         else:
             name, cls = load_environment(spec)
-            needed = dict(get_task(cfg.task).settings).get("max_completion_length", 0) if not (cfg.dataset_name or cfg.environment) else 0
+            # The CLI's rule for a task's settings (none with dataset_name), asked of this config; a named environment brings none.
+            needed = 0 if cfg.environment else cfg.presets({"task": cfg.task, "dataset_name": cfg.dataset_name}).get("max_completion_length", 0)
             if cfg.max_completion_length < needed:  # the CLI presets it; a Python config can leave the global 8
                 raise ConfigError(f"max_completion_length: {cfg.max_completion_length} is too short for a turn of the {cfg.task} task, "
                                   f"which needs {needed} (a tool call is longer than its answer); set max_completion_length={needed}, "
