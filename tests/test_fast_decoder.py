@@ -82,11 +82,12 @@ def model_and_tokenizer(request, tiny_model_dir):
     return model.eval(), tok
 
 
+@pytest.mark.parametrize("length", [1, 6])  # 1: the scoring pass has no completion token as input at all
 @pytest.mark.parametrize("group_size", [1, 4])
-def test_log_probs_entropies_and_gradients_are_transformers(model_and_tokenizer, group_size):
+def test_log_probs_entropies_and_gradients_are_transformers(model_and_tokenizer, group_size, length):
     model, tok = model_and_tokenizer
     torch.manual_seed(0)
-    r = sample(model, tok, PROMPTS, max_completion_length=6)
+    r = sample(model, tok, PROMPTS, max_completion_length=length)
     ref = scores_and_grads(model, r, group_size=group_size)
     assert_same_scores(ref, scores_and_grads(model, r, group_size=group_size, fast=True), r.completion_mask)
     ref_grads = ref[2]
@@ -293,3 +294,17 @@ def test_swiglu_down_backward_is_the_derivative_of_its_forward():
     bias = torch.randn(4, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(fast_decoder.SwiGLUDown.apply, (gate_up, down, bias))
     assert torch.autograd.gradcheck(lambda g, d: fast_decoder.SwiGLUDown.apply(g, d, None), (gate_up, down))
+
+
+@pytest.mark.parametrize("keys", [1, 7, 15, 16, 40])  # both sides of SHORT_KEYS, where torch's own kernel takes over
+def test_key_softmax_is_torchs_softmax_in_value_and_gradient(keys):
+    """The written-out softmax and its hand-written backward, p (g - sum(g p)), against torch's, a masked key included."""
+    torch.manual_seed(0)
+    scores = torch.randn(6, 2, 3, keys)
+    scores[..., 0] = float("-inf") if keys > 1 else 0.0
+    weights = torch.randn(6, 2, 3, keys)
+    ours, theirs = scores.clone().requires_grad_(), scores.clone().requires_grad_()
+    (fast_decoder.key_softmax(ours) * weights).sum().backward()
+    (torch.softmax(theirs, dim=-1, dtype=torch.float32) * weights).sum().backward()
+    torch.testing.assert_close(fast_decoder.key_softmax(scores), torch.softmax(scores, dim=-1), atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(ours.grad, theirs.grad, atol=1e-6, rtol=1e-5)

@@ -28,6 +28,8 @@ over dozens of operators per layer. This module computes the same function as ``
 * **The 1/sqrt(d) scale sits in the q weights** (and bias), or, where q is normalised per head
   (Qwen3), in the q norm's weight, which comes after the projection. Attention is written out: two
   matmuls and a float32 softmax. At a few dozen keys, torch's fused CPU kernel took 300-580 us a call.
+  Over fewer than 16 keys the softmax is written out too (:func:`key_softmax`): there torch's CPU
+  kernel took 477 us on [128, 4, 8, 14], forward and backward 701 us, against 83 and 171 here.
   Biases (Qwen2's q/k/v, or ``attention_bias`` / ``mlp_bias`` elsewhere) are concatenated and paired
   like their weights.
 * **Several segments share one pass** (:class:`Segment`): a group's prompt, run once, and its G
@@ -296,7 +298,7 @@ def forward(w: Weights, segments: list[Segment], project: bool = True) -> tuple[
             elif seg.kv is not None:
                 k, v = seg.kv.extend(i, k, v)  # [b, KV, K, hd]
             scores = torch.matmul(q.reshape(b, kvh, g * s, hd), k.transpose(-1, -2)) + bias  # [b, KV, g*s, K]
-            out = torch.matmul(torch.softmax(scores, dim=-1, dtype=torch.float32).to(v.dtype), v)  # [b, KV, g*s, hd]
+            out = torch.matmul(key_softmax(scores).to(v.dtype), v)  # [b, KV, g*s, hd]
             outs.append(_pick(out.view(b, h, s, hd).transpose(1, 2).reshape(b * s, h * hd), pick))
         x = x + F.linear(_flat(outs), layer.o, layer.o_bias)
         normed = F.rms_norm(x, (x.shape[-1],), layer.norm2, w.eps)
@@ -311,6 +313,49 @@ def forward(w: Weights, segments: list[Segment], project: bool = True) -> tuple[
     if project:
         out = F.linear(out, w.head)
     return [part.view(*r.shape[:2], -1) for part, r in zip(out.split([r.shape[0] * r.shape[1] for r in kept]), kept)], new_kv
+
+
+def _softmax_last(scores: torch.Tensor) -> torch.Tensor:
+    """softmax(scores, dim=-1) in float32, as four operators: exp(s - max), then divided by its sum in place."""
+    x = scores.float()
+    p = x - x.amax(dim=-1, keepdim=True)  # a new tensor, whatever the input's dtype
+    p.exp_()
+    return p.div_(p.sum(dim=-1, keepdim=True))
+
+
+class KeySoftmax(torch.autograd.Function):
+    """:func:`_softmax_last` under autograd, saving only its output: d/ds = p * (g - sum(g * p)), three operators."""
+
+    @staticmethod
+    def forward(ctx: Any, scores: torch.Tensor) -> torch.Tensor:
+        p = _softmax_last(scores)
+        ctx.save_for_backward(p)
+        ctx.dtype = scores.dtype
+        return p
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+        (p,) = ctx.saved_tensors
+        gp = grad * p  # [..., K]
+        return torch.addcmul(gp, p, gp.sum(dim=-1, keepdim=True), value=-1).to(ctx.dtype)
+
+
+SHORT_KEYS = 16
+"""Below this many keys, :func:`key_softmax` on a CPU is written out rather than torch's kernel."""
+
+
+def key_softmax(scores: torch.Tensor) -> torch.Tensor:
+    """Attention weights [..., K] in float32 from scores over K keys (every row has a finite score: a query sees itself).
+
+    torch's CPU softmax runs a scalar loop over rows shorter than one 16-float vector, so below
+    :data:`SHORT_KEYS` keys four vectorised operators are faster (measured on [128, 4, 8, K], 2
+    threads: 296 against 97 us at K = 8, 477 against 83 at 14); from 16 keys on, torch's kernel is
+    (39 against 77 us at 16, 172 against 208 at 128). A short prompt and completion, as in the
+    benchmarks, stay below it.
+    """
+    if scores.device.type != "cpu" or scores.shape[-1] >= SHORT_KEYS:
+        return torch.softmax(scores, dim=-1, dtype=torch.float32)
+    return KeySoftmax.apply(scores) if torch.is_grad_enabled() and scores.requires_grad else _softmax_last(scores)
 
 
 class ConcatLinear(torch.autograd.Function):
@@ -452,25 +497,28 @@ def shared_prompt_logits(
     """The [B, T, V] logits that predict the completion tokens, each group's prompt run once (as ``generation.shared_prompt_logits``).
     With ``project`` False, the final-normed hidden states [B, T, D] instead, for a head applied in chunks.
 
-    ``positions`` [B, P + T] are the rows' position ids. The N distinct prompts and the B
+    ``positions`` [B, P + T - 1] are the position ids of the pass's inputs. The N distinct prompts and the B
     completions are two segments of one pass; the completions attend to their prompt's keys and
     values repeated G times. With ``group_size`` 1 it is one plain forward over prompt + completion.
+    The last completion token is not an input: its logits would predict nothing and no later
+    token attends to it, so the pass takes P + T - 1 positions (at T = 8, 1/8 of the completions' work).
     """
     w = weights(model)
     p, t = prompt_ids.shape[1], completion_ids.shape[1]
-    key_mask = torch.cat([prompt_mask, completion_mask], dim=1)  # [B, P+T]
+    key_mask = torch.cat([prompt_mask, completion_mask[:, :-1]], dim=1)  # [B, P+T-1]: the keys any query sees
+    inputs, input_mask = completion_ids[:, :-1], completion_mask[:, :-1]  # [B, T-1]: the completion tokens that predict a next one
     dtype = w.embed.dtype
     if group_size == 1:
-        whole = Segment(torch.cat([prompt_ids, completion_ids], dim=1), positions, attention_bias(key_mask, p + t, dtype), keep=slice(p - 1, -1),
+        whole = Segment(torch.cat([prompt_ids, inputs], dim=1), positions, attention_bias(key_mask, p + t - 1, dtype), keep=slice(p - 1, None),
                         real=_padded(key_mask))
         return forward(w, [whole], project)[0][0]
     first = slice(None, None, group_size)
-    prompts = Segment(prompt_ids[first], positions[first, :p], attention_bias(prompt_mask[first], p, dtype), keep=slice(-1, None),
-                      real=_padded(prompt_mask[first]))
-    completions = Segment(completion_ids, positions[:, p:], attention_bias(key_mask, t, dtype), kv=group_size, keep=slice(None, -1),
-                          real=_padded(completion_mask))
-    (head, tail), _ = forward(w, [prompts, completions], project)
-    return torch.cat([head.repeat_interleave(group_size, dim=0), tail], dim=1)
+    segments = [Segment(prompt_ids[first], positions[first, :p], attention_bias(prompt_mask[first], p, dtype), keep=slice(-1, None),
+                        real=_padded(prompt_mask[first]))]
+    if t > 1:
+        segments.append(Segment(inputs, positions[:, p:], attention_bias(key_mask, t - 1, dtype), kv=group_size, real=_padded(input_mask)))
+    outs, _ = forward(w, segments, project)
+    return torch.cat([outs[0].repeat_interleave(group_size, dim=0), *outs[1:]], dim=1)
 
 
 @torch.no_grad()

@@ -229,7 +229,8 @@ def token_logprobs(
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Log-probs [B, T] of the completion tokens (and their entropies [B, T] if asked).
 
-    The forward pass sees prompt + completion, [B, P + T]; only the T logits that predict
+    The forward pass sees prompt + completion but its last token, [B, P + T - 1] (the last token's
+    logits would predict nothing, and no later token attends to it); the T logits that predict
     completion tokens are kept, so the [B, T, V] float tensor is the largest one made. With
     ``chunk_size`` > 0 even that is avoided: see :func:`chunked_scores`. ``chunk_size`` None
     (the default) chunks by itself once those logits would pass :data:`LOGITS_BUDGET_BYTES`
@@ -239,8 +240,8 @@ def token_logprobs(
     cache off in training, so the completion pass would lose its prompt. With ``fast`` the logits
     come from :func:`fast_decoder.shared_prompt_logits` (prompts shared the same way).
     """
-    input_ids = torch.cat([prompt_ids, completion_ids], dim=1)  # [B, P+T]
-    attention_mask = torch.cat([prompt_mask, completion_mask], dim=1)
+    input_ids = torch.cat([prompt_ids, completion_ids[:, :-1]], dim=1)  # [B, P+T-1]
+    attention_mask = torch.cat([prompt_mask, completion_mask[:, :-1]], dim=1)
     b, t = completion_ids.shape
     if chunk_size is None:
         chunk_size = auto_chunk_size(b, t, model.config.vocab_size)
@@ -265,7 +266,7 @@ def token_logprobs(
             attention_mask=attention_mask,
             position_ids=position_ids_from_mask(attention_mask),
             use_cache=False,
-        ).logits[:, -t - 1:-1, :]  # [B, T, V]: position i predicts token i+1
+        ).logits[:, -t:, :]  # [B, T, V]: position i predicts token i+1
     logits = logits.float() / temperature
     logp_all = torch.log_softmax(logits, dim=-1)
     logp = logp_all.gather(-1, completion_ids.unsqueeze(-1)).squeeze(-1)  # [B, T]
@@ -342,18 +343,21 @@ def shared_prompt_logits(
 
     The N = B / G distinct prompts [N, P] go through the model with its KV cache on; the cache
     (keys and values, still in the autograd graph) is repeated G times along the batch, and the
-    completions [B, T] run on top of it. Logit 0 of each completion is the prompt's last logit,
-    repeated; logits 1..T-1 are the completion pass's first T - 1. Gradients reach the shared
+    completions but their last token, [B, T - 1], run on top of it. Logit 0 of each completion is the
+    prompt's last logit, repeated; logits 1..T-1 are the completion pass's. Gradients reach the shared
     prompt activations from all G completions, so the update is the plain path's.
     """
     g = group_size
     first = slice(None, None, g)
     head, cache = _prefill_groups(model, prompt_ids[first], prompt_mask[first], g)  # prompts [N, P], cache for [B, P]
-    attention_mask = torch.cat([prompt_mask, completion_mask], dim=1)  # [B, P+T]
+    first_logits = head.logits[:, -1:, :].repeat_interleave(g, dim=0)  # [B, 1, V]
+    if completion_ids.shape[1] == 1:
+        return first_logits
+    attention_mask = torch.cat([prompt_mask, completion_mask[:, :-1]], dim=1)  # [B, P+T-1]
     p = prompt_ids.shape[1]
-    tail = model(input_ids=completion_ids, attention_mask=attention_mask, position_ids=position_ids_from_mask(attention_mask)[:, p:],
+    tail = model(input_ids=completion_ids[:, :-1], attention_mask=attention_mask, position_ids=position_ids_from_mask(attention_mask)[:, p:],
                  use_cache=True, **{_cache_argument(model): cache})
-    return torch.cat([head.logits[:, -1:, :].repeat_interleave(g, dim=0), tail.logits[:, :-1, :]], dim=1)
+    return torch.cat([first_logits, tail.logits], dim=1)
 
 
 def _checkpointing(model: PreTrainedModel) -> bool:
@@ -387,8 +391,8 @@ def chunked_token_logprobs(
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """What :func:`token_logprobs` returns for a model's own forward, its output head applied in chunks (:func:`chunked_scores`).
 
-    The decoder runs once over prompt + completion and gives hidden states [B, P+T, H]; the T that
-    predict completion tokens go to :func:`chunked_scores` with the model's output head.
+    The decoder runs once over ``input_ids``, prompt + completion but its last token, and gives hidden
+    states [B, P+T-1, H]; the T that predict completion tokens go to :func:`chunked_scores` with the model's output head.
     """
     if _logits_postprocessed(model):
         raise ConfigError(f"logprob_chunk_size: {type(model).__name__} post-processes its logits after the output head, "
@@ -396,7 +400,7 @@ def chunked_token_logprobs(
     t = completion_ids.shape[1]
     hidden = model.get_decoder()(
         input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids_from_mask(attention_mask), use_cache=False,
-    ).last_hidden_state[:, -t - 1:-1, :]  # [B, T, H]: position i predicts token i+1
+    ).last_hidden_state[:, -t:, :]  # [B, T, H]: position i predicts token i+1
     return chunked_scores(hidden, model.get_output_embeddings(), completion_ids, temperature=temperature, with_entropy=with_entropy,
                           chunk_size=chunk_size)
 
@@ -460,6 +464,7 @@ class ChunkedHeadLogprobs(torch.autograd.Function):
             logp[s:s + chunk] = logp_all.gather(-1, ids[s:s + chunk].unsqueeze(-1)).squeeze(-1)
             if with_entropy:
                 entropy[s:s + chunk] = -(logp_all.exp() * logp_all).sum(dim=-1)
+            del logp_all  # before the next chunk's logits exist, not after: one [c, V] tensor fewer at a time
         ctx.save_for_backward(hidden, weight, ids)
         ctx.temperature, ctx.chunk = temperature, chunk
         ctx.mark_non_differentiable(entropy)
@@ -482,4 +487,5 @@ class ChunkedHeadLogprobs(torch.autograd.Function):
                 grad_hidden[s:s + ctx.chunk] = dz @ weight
             if grad_weight is not None:
                 grad_weight.addmm_(dz.t(), h)
+            del dz  # freed before the next chunk's logits are made: at Qwen's vocabulary, 56 MiB less at the backward's peak
         return grad_hidden, grad_weight, None, None, None, None
