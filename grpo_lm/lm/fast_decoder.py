@@ -349,8 +349,8 @@ def key_softmax(scores: torch.Tensor) -> torch.Tensor:
 
     torch's CPU softmax runs a scalar loop over rows shorter than one 16-float vector, so below
     :data:`SHORT_KEYS` keys four vectorised operators are faster (measured on [128, 4, 8, K], 2
-    threads: 296 against 97 us at K = 8, 477 against 83 at 14); from 16 keys on, torch's kernel is
-    (39 against 77 us at 16, 172 against 208 at 128). A short prompt and completion, as in the
+    threads: 296 against 97 us at K = 8, 477 against 83 at 14); from 16 keys on, torch's kernel is the
+    faster (39 against 77 us at 16, 172 against 208 at 128). A short prompt and completion, as in the
     benchmarks, stay below it.
     """
     if scores.device.type != "cpu" or scores.shape[-1] >= SHORT_KEYS:

@@ -487,5 +487,5 @@ class ChunkedHeadLogprobs(torch.autograd.Function):
                 grad_hidden[s:s + ctx.chunk] = dz @ weight
             if grad_weight is not None:
                 grad_weight.addmm_(dz.t(), h)
-            del dz  # freed before the next chunk's logits are made: at Qwen's vocabulary, 56 MiB less at the backward's peak
+            del dz  # freed before the next chunk's logits are made: at Qwen's vocabulary, 56 MiB less while the head's backward runs
         return grad_hidden, grad_weight, None, None, None, None
