@@ -6,8 +6,9 @@ above the field in its class body. Values are resolved in this order, later wins
 
     dataclass defaults  <  the class's ``presets``  <  ``--config FILE.yaml``  <  ``--key value`` flags
 
-where ``presets(values)``, if the class has it, returns option values that depend on the others (a built-in task's
-episode lengths, say).
+where ``presets(values)``, if the class has it, returns values for the options not in ``values`` (the ones YAML and flags
+gave) that depend on them: the built-in task's preset, none with ``dataset_name`` (:mod:`grpo_lm.config`). The dataclass
+defaults are TRL's.
 
 Every problem (bad YAML, an unknown key, a value of the wrong type or a NaN/inf number) raises :class:`ConfigError`,
 which names the field or file and says what would be valid; the CLI prints it as one line.

@@ -14,14 +14,45 @@ TRL's default (see :mod:`grpo_lm.trl_options`); an unknown name is refused with 
 Configs built in Python are checked like YAML and flags: every value is coerced to its field's
 type or refused with a :class:`ConfigError`.
 
-The defaults are the project's offline preset, not TRL's: the built-in tiny model on two-digit
-addition, which finishes in a few minutes on two CPU cores. The algorithmic defaults are the
-overview's GRPO (group-std scaling, per-sequence token mean, symmetric clip 0.2, no KL); the
-variants are opt-in.
+**Defaults.** Every option that TRL 1.20's ``GRPOConfig`` also has defaults to TRL's value, so a
+TRL script that leans on its defaults trains the same thing here (``learning_rate`` 1e-6,
+``loss_type`` dapo, ``lr_scheduler_type`` linear, ``seed`` 42, 3 epochs, ``max_completion_length``
+512, ``logging_steps`` 10, ...). The few exceptions are :data:`TRL_DEFAULT_EXCEPTIONS`, each with its
+reason; ``tests/test_trl_defaults.py`` compares every shared field with ``trl.GRPOConfig``'s.
+There is no prompt-length cap unless ``max_prompt_length`` is given: the model's context is the limit.
+
+**The built-in tasks' preset.** The built-in tasks (``task``, used when neither ``dataset_name`` nor
+the API's ``train_dataset`` gives the data) keep the values they were tuned with:
+:data:`grpo_lm.lm.tasks.BUILTIN_PRESET` (learning rate 1e-4, 8 tokens, the overview's ``grpo`` loss,
+constant schedule after 10 warm-up updates, seed 0, 800 steps of 16 prompts, held-out evaluation
+every 100 steps, a metrics row every step, ...) plus each task's own ``Task.settings``. They apply
+to every option the user did not set, in the same order on both paths:
+
+    dataclass defaults (TRL's)  <  the built-in task's preset  <  YAML  <  flags / keyword arguments
+
+- the command line and YAML files: :func:`grpo_lm.argparsing.resolve` asks :meth:`TaskConfig.presets`;
+- Python: ``GRPOConfig(...)`` itself holds TRL's defaults (the data is not known yet); it remembers
+  which options were passed by name, and :class:`grpo_lm.GRPOTrainer` applies the preset to the
+  others (:meth:`GRPOConfig.apply_presets`) when the data is a built-in task, never with
+  ``train_dataset`` or ``dataset_name``. A preset value is also skipped where the user gave the TRL
+  option it would contradict (``per_device_train_batch_size`` for ``prompts_per_step``,
+  ``num_train_epochs`` for ``max_steps``, ``warmup_ratio`` for ``warmup_steps``).
+
+So ``grpo-lm train`` with no arguments, ``GRPOTrainer().train()`` and ``configs/addition.yaml`` are
+the same toy run, while ``GRPOTrainer(model, rewards, args=GRPOConfig(...), train_dataset=ds)``
+trains with TRL's defaults. The algorithmic variants (Dr. GRPO, GSPO, CoRPO, Reg-GRPO, ...) are opt-in.
+
+**Evaluation.** ``eval_strategy`` (``no`` | ``steps`` | ``epoch``) and ``eval_steps`` have TRL's
+meaning; grpo-lm's evaluation is greedy on ``num_eval_prompts`` held-out prompts (500 by default),
+before the first step and after the last as well as at each ``eval_strategy`` point. It runs when
+``eval_strategy`` is not ``no`` or ``num_eval_prompts`` is given (then before and after only), and
+the built-in preset turns it on (every 100 steps). A run with no evaluation writes ``initial_eval``
+and ``final_eval`` as null and says so in its last line.
 """
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 import os
@@ -37,15 +68,29 @@ from grpo_lm.trl_options import is_trl_default
 
 LORA_FIELDS = ("lora_r", "lora_alpha", "lora_dropout", "lora_target_modules", "merge_adapter_on_save")
 """GRPOConfig options that only mean something with use_peft; setting one without it is refused rather than ignored."""
-DEFAULT_PROMPTS_PER_STEP = 16
-DEFAULT_MAX_STEPS = 800
-DEFAULT_WARMUP_STEPS = 10
-TRL_DEFAULT_EPOCHS = 3.0  # TRL's num_train_epochs, taken when max_steps is -1 and no epochs are given
+DEFAULT_NUM_EVAL_PROMPTS = 500
+"""Held-out prompts scored at each evaluation when num_eval_prompts is not given."""
+
+TRL_DEFAULT_EXCEPTIONS: dict[str, str] = {
+    "bf16": "TRL's None means bfloat16 autocast unless fp16 is set, even on a CPU (a TRL user there writes bf16=False); grpo-lm "
+            "is a CPU-first project where bfloat16 autocast is slower and less exact, so it is off unless asked for",
+    "gradient_checkpointing": "TRL's None turns activation checkpointing on; here it is off (False), since it costs a forward "
+                              "pass per backward and sends the model off fast_decoder, and the models this project trains fit without it",
+}
+"""GRPOConfig options whose default is not TRL 1.20's, each with the reason (tests/test_trl_defaults.py allows only these)."""
+
+PRESET_ALIASES: dict[str, tuple[str, ...]] = {
+    "prompts_per_step": ("per_device_train_batch_size",),
+    "max_steps": ("num_train_epochs",),
+    "warmup_steps": ("warmup_ratio",),
+}
+"""A preset value for the key is skipped where the user gave one of these TRL options, which would contradict it."""
 
 
 def checked_options(cls: type) -> type:
     """Wrap a config dataclass's ``__init__``: options by keyword only; a TRL-only option at TRL's default is dropped, and
-    any other unknown name (or a TRL-only option set to something else) raises :func:`unknown_option`'s ConfigError."""
+    any other unknown name (or a TRL-only option set to something else) raises :func:`unknown_option`'s ConfigError.
+    The names passed are kept as ``_given`` (not a field), for the built-in preset."""
     init = cls.__init__
     names = [f.name for f in fields(cls) if f.init]
 
@@ -58,6 +103,8 @@ def checked_options(cls: type) -> type:
                 del kwargs[key]
             else:
                 raise unknown_option(key, names, cls.__name__)
+        # The options passed by name: the built-in task's preset (GRPOConfig.apply_presets) fills in only the others.
+        object.__setattr__(self, "_given", frozenset(kwargs))
         init(self, **kwargs)
 
     cls.__init__ = __init__  # type: ignore[method-assign]
@@ -86,11 +133,13 @@ class ModelConfig:
     """Where to run: `auto` takes a GPU when one is visible, else the CPU."""
     use_cpu: bool = False
     """TRL's name for device: cpu."""
-    model_init_kwargs: dict = field(default_factory=dict)
-    """TRL's from_pretrained keywords: dtype (or torch_dtype) and trust_remote_code are taken and set those options; other keys are refused."""
+    gguf_file: str | None = None
+    """A GGUF file inside the model_name_or_path directory (TRL's model_init_kwargs gguf_file); model_name_or_path may also name a .gguf file itself. Needs the gguf extra."""
+    model_init_kwargs: dict | None = None
+    """TRL's from_pretrained keywords: dtype (or torch_dtype), trust_remote_code and gguf_file are taken and set those options; other keys are refused."""
 
-    seed: int = 0
-    """Seed for data order, sampling and initialisation; the same seed gives the same run on CPU."""
+    seed: int = 42
+    """Seed for data order, sampling and initialisation; the same seed gives the same run on CPU (TRL's default 42; the built-in tasks' preset 0)."""
 
     # --- built-in model (builtin:tiny) ---
     warmstart_target_accuracy: float = 0.2
@@ -114,7 +163,7 @@ class ModelConfig:
 
     def _take_model_init_kwargs(self) -> None:
         """Move model_init_kwargs' dtype (a torch.dtype or its name) and trust_remote_code into their fields."""
-        kwargs = dict(self.model_init_kwargs)
+        kwargs = dict(self.model_init_kwargs or {})
         for key in ("dtype", "torch_dtype"):
             if key in kwargs:
                 name = str(kwargs.pop(key)).removeprefix("torch.")
@@ -123,8 +172,11 @@ class ModelConfig:
                 self.dtype = name  # type: ignore[assignment]
         if "trust_remote_code" in kwargs:
             self.trust_remote_code = bool(kwargs.pop("trust_remote_code"))
+        if "gguf_file" in kwargs:
+            self.gguf_file = str(kwargs.pop("gguf_file"))
         if kwargs:
-            raise ConfigError(f"model_init_kwargs: {', '.join(map(repr, kwargs))} not taken here (only dtype and trust_remote_code); remove it")
+            raise ConfigError(f"model_init_kwargs: {', '.join(map(repr, kwargs))} not taken here (only dtype, trust_remote_code and "
+                              "gguf_file); remove it")
         self.model_init_kwargs = {}  # taken: the values now live in their own fields
 
 
@@ -134,13 +186,19 @@ class TaskConfig:
 
     @classmethod
     def presets(cls, values: dict[str, Any]) -> dict[str, Any]:
-        """A built-in task's own settings (``Task.settings``: a multi-turn task's episode lengths, and guess_number's warm start
-        and KL term), which the command line and config files take unless they set them; none with ``dataset_name`` or an
-        unknown task (refused later)."""
-        from grpo_lm.lm.tasks import TASKS
+        """The built-in task's preset for the options not in ``values`` (those the user gave): the values the built-in tasks
+        were tuned with (:data:`grpo_lm.lm.tasks.BUILTIN_PRESET`) and the task's own ``Task.settings`` (a multi-turn task's
+        episode lengths, guess_number's warm start and KL term). None with ``dataset_name`` or an unknown task (refused
+        later); a key whose TRL alias was given (:data:`PRESET_ALIASES`) is left out. The API's ``train_dataset`` is the
+        trainer's to check: it applies no preset then."""
+        from grpo_lm.lm.tasks import BUILTIN_PRESET, TASKS
 
         task = TASKS.get(values.get("task", cls.task))
-        return {} if task is None or values.get("dataset_name") else dict(task.settings)
+        if task is None or values.get("dataset_name"):
+            return {}
+        preset = {**dict(BUILTIN_PRESET), **dict(task.settings)}
+        return {k: v for k, v in preset.items()
+                if k not in values and not any(alias in values for alias in PRESET_ALIASES.get(k, ()))}
 
     # --- data ---
     task: str = "addition"
@@ -157,28 +215,29 @@ class TaskConfig:
     """Column of the dataset holding the prompt: text, or a conversation (a list of {"role", "content"} messages, rendered with the tokenizer's chat template)."""
     answer_column: str = "answer"
     """Column holding the reference answer that the correctness check (accuracy) compares against; a dataset without it trains on its rewards alone, with no accuracy."""
-    chat_template_kwargs: dict = field(default_factory=dict)
+    chat_template_kwargs: dict | None = None
     """Extra keywords for the chat template when conversational prompts are rendered, e.g. {"enable_thinking": false} (JSON on the command line)."""
 
     # --- completion and prompt lengths ---
-    max_completion_length: int = 8
-    """Most new tokens sampled per completion; a completion that hits it without EOS counts as clipped."""
+    max_completion_length: int = 512
+    """Most new tokens sampled per completion; a completion that hits it without EOS counts as clipped (TRL's 512; the built-in tasks' preset 8)."""
     min_completion_length: int = 1
     """EOS is forbidden before this many new tokens, in training, evaluation and generate (generate's min_new_tokens). Equal to max_completion_length, every completion has that length, as benchmarks want."""
-    generation_kwargs: dict = field(default_factory=dict)
+    generation_kwargs: dict | None = None
     """TRL's extra generate() keywords: only {"min_new_tokens": N} is taken (it sets min_completion_length); other keys are refused."""
-    max_prompt_length: int = 64
-    """Prompts longer than this many tokens (after the chat template) are refused before training starts."""
+    max_prompt_length: int | None = None
+    """Prompts longer than this many tokens (after the chat template) are refused before training starts; default none (TRL has no such cap): only the model's context limits a prompt and its completion."""
 
     def __post_init__(self) -> None:
-        kwargs = dict(self.generation_kwargs)
+        self.chat_template_kwargs = dict(self.chat_template_kwargs or {})  # TRL's None: no extra keywords
+        kwargs = dict(self.generation_kwargs or {})
         if "min_new_tokens" in kwargs:
             self.min_completion_length = coerce("generation_kwargs", kwargs.pop("min_new_tokens"), int)
         if kwargs:
             raise ConfigError(f"generation_kwargs: {', '.join(map(repr, kwargs))} not taken here (only min_new_tokens); remove it")
         self.generation_kwargs = {}  # taken: the value now lives in min_completion_length
         for name in ("max_completion_length", "max_prompt_length", "min_completion_length"):
-            if getattr(self, name) < 1:
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
         if self.min_completion_length > self.max_completion_length:
             raise ConfigError(f"min_completion_length: {self.min_completion_length} is more than max_completion_length "
@@ -198,12 +257,10 @@ class RewardConfig:
     """One weight per reward function for their weighted sum; default all 1."""
     reward_kwargs: dict = field(default_factory=dict)
     """Factory parameters per reward_funcs entry, e.g. {"numeric_match": {"tolerance": 0.5}} (JSON on the command line)."""
-    num_eval_prompts: int = 500
-    """Held-out prompts scored, greedily, at each evaluation (the first N of the held-out split)."""
 
     def __post_init__(self) -> None:
-        if self.num_eval_prompts < 1:
-            raise ConfigError(f"num_eval_prompts: must be >= 1, got {self.num_eval_prompts}")
+        if getattr(self, "num_eval_prompts", None) is not None and self.num_eval_prompts < 1:  # type: ignore[attr-defined]
+            raise ConfigError(f"num_eval_prompts: must be >= 1, got {self.num_eval_prompts}")  # type: ignore[attr-defined]
         if self.reward_weights is not None and self.reward_funcs and len(self.reward_weights) != len(self.reward_funcs):
             raise ConfigError(
                 f"reward_weights: {len(self.reward_weights)} weights for {len(self.reward_funcs)} reward_funcs; give one per function"
@@ -239,10 +296,10 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     # --- groups and batch ---
     num_generations: int = 8
     """G: completions sampled per prompt, the group whose rewards are normalised together."""
-    prompts_per_step: int = DEFAULT_PROMPTS_PER_STEP
-    """Distinct prompts per generation step; the step's batch is prompts_per_step * num_generations completions."""
-    per_device_train_batch_size: int | None = None
-    """TRL's batch size: completions per process per accumulation step. When set, each step samples per_device_train_batch_size x processes x gradient_accumulation_steps / num_generations prompts (it sets prompts_per_step)."""
+    prompts_per_step: int | None = None
+    """Distinct prompts per generation step; the step's batch is prompts_per_step * num_generations completions. Default: from per_device_train_batch_size (the built-in tasks' preset: 16)."""
+    per_device_train_batch_size: int = 8
+    """TRL's batch size: completions per process per accumulation step. Each step samples per_device_train_batch_size x processes x gradient_accumulation_steps / num_generations prompts (it sets prompts_per_step, unless prompts_per_step is given and this is not; TRL's default 8 is one prompt of 8 generations)."""
 
     # --- multi-turn environments ---
     environment: str | None = None
@@ -262,8 +319,8 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     """Divide centred rewards by the std of each group (GRPO), of the whole batch, or not at all (Dr. GRPO)."""
     unbiased_std: bool = False
     """Use the sample std (1/(G-1), as TRL) instead of the population std (1/G, as the overview)."""
-    loss_type: Literal["grpo", "dapo", "dr_grpo", "reg_grpo"] = "grpo"
-    """grpo = clipped surrogate, mean of per-sequence token means; dapo = token mean over the batch; dr_grpo = token sum / (sequences * max_completion_length); reg_grpo = Reg-GRPO's squared error between group-standardised sequence log-ratios and advantages, no clip."""
+    loss_type: Literal["grpo", "dapo", "dr_grpo", "reg_grpo"] = "dapo"
+    """TRL's default dapo = clipped surrogate, token mean over the batch; grpo = mean of per-sequence token means (the built-in tasks' preset); dr_grpo = token sum / (sequences * max_completion_length); reg_grpo = Reg-GRPO's squared error between group-standardised sequence log-ratios and advantages, no clip."""
     importance_sampling_level: Literal["token", "sequence"] = "token"
     """token = per-token ratios (GRPO); sequence = GSPO's sequence ratio exp(mean token log-ratio), clipped per sequence."""
     baseline: Literal["group_mean", "ema", "gaussian", "none"] = "group_mean"
@@ -282,6 +339,8 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     """Upper clip 1 + epsilon_high (DAPO's clip-higher uses 0.28); default epsilon."""
     beta: float = 0.0
     """Weight of the k3 KL to a frozen copy of the starting model (DeepSeekMath used 0.04). 0 loads no reference model."""
+    use_bias_correction_kl: bool = True
+    """TRL's bias-corrected KL (DeepSeek-V3.2): each token's k3 term is multiplied by its ratio exp(logp - old_logp), gradient included, so its gradient is the unbiased reverse-KL gradient; it changes the gradient whenever beta > 0, on-policy too. The built-in tasks' preset turns it off (their KL recipes were tuned without it)."""
     num_iterations: int = 1
     """mu: optimizer updates on each generated batch. Above 1 the old log-probs are computed once before the first update."""
 
@@ -321,11 +380,11 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     """With use_peft, write final/ as a full model with the adapter merged in, loadable by from_pretrained without peft; false writes only the adapter there. Checkpoints always hold only the adapter."""
 
     # --- optimisation ---
-    learning_rate: float = 1e-4
-    """AdamW peak learning rate."""
-    lr_scheduler_type: Literal["constant", "constant_with_warmup", "linear", "cosine"] = "constant_with_warmup"
-    """Learning-rate schedule over max_steps * num_iterations optimizer updates."""
-    warmup_steps: float = DEFAULT_WARMUP_STEPS
+    learning_rate: float = 1e-6
+    """AdamW peak learning rate (TRL's 1e-6; the built-in tasks' preset 1e-4)."""
+    lr_scheduler_type: Literal["constant", "constant_with_warmup", "linear", "cosine"] = "linear"
+    """Learning-rate schedule over max_steps * num_iterations optimizer updates (TRL's linear decay; the built-in tasks' preset constant_with_warmup)."""
+    warmup_steps: float = 0
     """Optimizer updates of linear warm-up from 0 to learning_rate; a value in (0, 1) is a fraction of all updates, as in transformers 5."""
     warmup_ratio: float | None = None
     """Warm-up as a fraction of all optimizer updates (TRL's older name); replaces warmup_steps."""
@@ -343,24 +402,28 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     """Optimizer updates in a row with a NaN or inf loss or gradient before the run stops (its last checkpoint intact). Each such update is skipped, leaving the parameters unchanged, and counted in the nonfinite_skipped metric."""
 
     # --- training length ---
-    max_steps: int = DEFAULT_MAX_STEPS
-    """Generation steps to train for (with num_iterations 1, also TRL's optimizer steps); -1 trains for num_train_epochs (TRL's default 3)."""
-    num_train_epochs: float | None = None
-    """Passes over the train prompts: max_steps becomes ceil(epochs x train prompts / prompts_per_step). Applies when max_steps is -1 or left at its default; a max_steps you set overrides it, as in TRL."""
+    max_steps: int = -1
+    """Generation steps to train for (with num_iterations 1, also TRL's optimizer steps); -1 (TRL's default) trains for num_train_epochs. The built-in tasks' preset: 800."""
+    num_train_epochs: float = 3.0
+    """Passes over the train prompts when max_steps is -1: max_steps becomes ceil(epochs x train prompts / prompts_per_step). A max_steps you set overrides it, as in TRL."""
     max_completions: int = 0
     """Also stop after the step in which this many completions have been sampled, dropped ones included; 0 = no limit. With dynamic_sampling it puts arms on the same budget of completions."""
 
     # --- outputs, evaluation and logging ---
     output_dir: str | None = None
     """Where the run writes metrics, plots, checkpoints and the final model; default runs/<task>-<date>-<time>."""
-    eval_steps: int = 100
-    """Evaluate on the held-out split every N steps (and always before the first and after the last)."""
-    save_steps: int = 200
+    eval_strategy: Literal["no", "steps", "epoch"] = "no"
+    """TRL's: when to run the held-out evaluation during training: no (TRL's default), every eval_steps steps, or at each epoch's end. With steps or epoch it also runs before the first step and after the last. The built-in tasks' preset: steps."""
+    eval_steps: int | float | None = None
+    """With eval_strategy steps, evaluate every N steps; a value in (0, 1) is a fraction of max_steps; unset or 0 takes logging_steps, as in TRL. Ignored with eval_strategy no. The built-in tasks' preset: 100."""
+    num_eval_prompts: int | None = None
+    """Held-out prompts scored, greedily, at each evaluation (the first N of the held-out split); default 500. Given with eval_strategy no, it turns on the evaluation before the first step and after the last."""
+    save_steps: int = 500
     """Save a checkpoint every N steps; 0 saves only the final model."""
-    save_total_limit: int = 2
-    """Checkpoints kept; older ones are deleted."""
-    logging_steps: int = 1
-    """Write a row to metrics.jsonl (and the tracker) every N steps, with each metric's mean over those steps; evaluation, checkpoint and last steps always write one."""
+    save_total_limit: int | None = None
+    """Checkpoints kept; older ones are deleted. Null (TRL's default) keeps them all; the built-in tasks' preset keeps 2."""
+    logging_steps: int = 10
+    """Write a row to metrics.jsonl (and the tracker) every N steps, with each metric's mean over those steps; evaluation, checkpoint and last steps always write one (TRL's 10; the built-in tasks' preset 1)."""
     log_completions_steps: int = 100
     """Every N steps, append a sample of prompts, completions, rewards and advantages to completions.jsonl."""
     num_completions_to_log: int = 8
@@ -390,7 +453,7 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
                 raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
         for name in ("max_completions", "eval_steps", "save_steps", "log_completions_steps", "warmup_steps", "micro_batch_size",
                      "save_total_limit", "num_completions_to_log"):
-            if getattr(self, name) < 0:
+            if getattr(self, name) is not None and getattr(self, name) < 0:
                 raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
         if self.max_turns < 1:
             raise ConfigError(f"max_turns: must be >= 1 (model turns per episode), got {self.max_turns}")
@@ -398,6 +461,8 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
             raise ConfigError(f"max_transcript_length: must be >= 1, got {self.max_transcript_length}")
         if not self.tool_timeout > 0:
             raise ConfigError(f"tool_timeout: must be > 0 seconds, got {self.tool_timeout}")
+        if self.eval_steps is not None and self.eval_steps >= 1 and not float(self.eval_steps).is_integer():
+            raise ConfigError(f"eval_steps: a count of steps (>= 1) must be whole, or a fraction in (0, 1); got {self.eval_steps}")
         if self.max_steps < 1 and self.max_steps != -1:
             raise ConfigError(f"max_steps: must be >= 1, or -1 to train for num_train_epochs; got {self.max_steps}")
         if self.warmup_steps >= 1 and not float(self.warmup_steps).is_integer():
@@ -455,6 +520,7 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
         if self.resume and self.overwrite:
             raise ConfigError("resume and overwrite: choose one")
         self._check_fsdp()
+        object.__setattr__(self, "_resolved", {f.name: copy.deepcopy(getattr(self, f.name)) for f in fields(self)})  # see apply_presets
         assert self.scale_rewards in SCALES and self.loss_type in LOSS_TYPES and self.baseline in BASELINES
 
     def _check_fsdp(self) -> None:
@@ -487,34 +553,74 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
         if self.warmup_ratio is not None:
             if not 0 <= self.warmup_ratio < 1:
                 raise ConfigError(f"warmup_ratio: must be in [0, 1), got {self.warmup_ratio}")
-            if self.warmup_steps not in (DEFAULT_WARMUP_STEPS, self.warmup_ratio):
+            if self.warmup_steps not in (0, self.warmup_ratio):
                 raise ConfigError("warmup_ratio: set warmup_ratio or warmup_steps, not both")
             self.warmup_steps = self.warmup_ratio
         if self.num_train_epochs is not None and self.num_train_epochs <= 0:
             raise ConfigError(f"num_train_epochs: must be > 0, got {self.num_train_epochs}")
-        if self.per_device_train_batch_size is not None:
+        given = getattr(self, "_given", None)
+        processes = self.world_size * self.gradient_accumulation_steps
+        if self.prompts_per_step is None or given is None or "per_device_train_batch_size" in given:
             # prompts per step = completions per process and accumulation step x processes x steps / G, as TRL's generation batch
-            completions = self.per_device_train_batch_size * self.world_size * self.gradient_accumulation_steps
+            completions = self.per_device_train_batch_size * processes
             if self.per_device_train_batch_size < 1 or completions % self.num_generations:
                 raise ConfigError(f"per_device_train_batch_size: {self.per_device_train_batch_size} completions x {self.world_size} process(es) "
                                   f"x {self.gradient_accumulation_steps} accumulation step(s) is not a multiple of num_generations "
                                   f"({self.num_generations}); make it one")
             prompts = completions // self.num_generations
-            if self.prompts_per_step not in (DEFAULT_PROMPTS_PER_STEP, prompts):
+            if self.prompts_per_step not in (None, prompts) and (given is None or "prompts_per_step" in given):
                 raise ConfigError(f"per_device_train_batch_size: it makes {prompts} prompts per step, but prompts_per_step is "
                                   f"{self.prompts_per_step}; set one of them")
             self.prompts_per_step = prompts
+        elif (self.prompts_per_step * self.num_generations) % processes == 0:
+            # prompts_per_step given, the batch size not: the batch size it makes, so that the config reads consistently
+            self.per_device_train_batch_size = self.prompts_per_step * self.num_generations // processes
 
     @property
     def world_size(self) -> int:
         """Processes of the launch (torchrun's and accelerate's WORLD_SIZE), which TRL's per-device batch size multiplies."""
         return int(os.environ.get("WORLD_SIZE", "1"))
 
+    def apply_presets(self) -> None:
+        """The API's half of the preset rule (module docstring): give every option not passed by name its built-in task
+        preset value, then check the config again. The trainer calls it when the data is a built-in task."""
+        given = getattr(self, "_given", None)
+        if given is None:  # not built through __init__ (copy.copy and the like keep _given): every value counts as given
+            return
+        hints = typing.get_type_hints(type(self))
+        # An option set on the object after it was built (cfg.max_steps = 10) counts as given too.
+        resolved = getattr(self, "_resolved", {})
+        given = given | {name for name, value in resolved.items() if getattr(self, name) != value}
+        preset = self.presets({name: getattr(self, name) for name in given})
+        for key, value in preset.items():
+            if key in hints:
+                setattr(self, key, coerce(key, value, hints[key]))
+        object.__setattr__(self, "_given", frozenset(given))
+        self.__post_init__()
+
+    @property
+    def evaluates(self) -> bool:
+        """Whether the run has held-out evaluations: eval_strategy asks for them, or num_eval_prompts is given (before and after)."""
+        return self.eval_strategy != "no" or self.num_eval_prompts is not None
+
+    @property
+    def eval_size(self) -> int:
+        """Held-out prompts scored at each evaluation."""
+        return self.num_eval_prompts if self.num_eval_prompts is not None else DEFAULT_NUM_EVAL_PROMPTS
+
+    def eval_interval(self) -> int:
+        """eval_strategy steps' interval in steps: eval_steps, its fraction of max_steps, or logging_steps when unset or 0 (TRL's)."""
+        if not self.eval_steps:
+            return self.logging_steps
+        if self.eval_steps < 1:
+            return max(1, math.ceil(self.eval_steps * self.max_steps))
+        return int(self.eval_steps)
+
     def resolve_max_steps(self, num_train_prompts: int) -> None:
-        """max_steps from num_train_epochs, once the train split's size is known (TRL's rule: a max_steps you set wins)."""
-        if self.max_steps == -1 or (self.num_train_epochs is not None and self.max_steps == DEFAULT_MAX_STEPS):
-            epochs = self.num_train_epochs if self.num_train_epochs is not None else TRL_DEFAULT_EPOCHS
-            self.max_steps = max(1, math.ceil(epochs * num_train_prompts / self.prompts_per_step))
+        """max_steps from num_train_epochs when it is -1, once the train split's size is known (TRL's rule: a max_steps you set wins)."""
+        assert self.prompts_per_step is not None
+        if self.max_steps == -1:
+            self.max_steps = max(1, math.ceil(self.num_train_epochs * num_train_prompts / self.prompts_per_step))
 
     def num_warmup_updates(self) -> int:
         """Warm-up in optimizer updates: warmup_steps, or its fraction of all max_steps * num_iterations updates."""
@@ -525,6 +631,7 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     @property
     def batch_size(self) -> int:
         """Completions per generation step, N * G."""
+        assert self.prompts_per_step is not None
         return self.prompts_per_step * self.num_generations
 
 
@@ -534,6 +641,8 @@ class EvalConfig(RewardConfig, TaskConfig, ModelConfig):
     """Options of ``grpo-lm eval``: greedy accuracy of a model on a task's held-out split."""
 
     # --- output ---
+    num_eval_prompts: int = DEFAULT_NUM_EVAL_PROMPTS
+    """Held-out prompts scored, greedily (the first N of the held-out split)."""
     output_json: str | None = None
     """Also write the results to this JSON file."""
 

@@ -6,6 +6,10 @@ Per token t of sample i (a completion token in LM mode, an environment step in c
     l_t     = -min(ratio_t * A_i, clip(ratio_t, 1 - epsilon, 1 + epsilon_high) * A_i)
     l_t    += beta * KL_t                              (optional, KL to a frozen reference)
 
+With ``bias_correction_kl`` (TRL's ``use_bias_correction_kl``, DeepSeek-V3.2, arXiv 2512.02556) the KL term is
+``ratio_t * KL_t`` with the token ratio exp(logp_t - old_logp_t) not detached, as TRL 1.20's ``_compute_loss`` does: on-policy
+its value is KL_t, but its gradient gains KL_t * grad(logp_t), which makes it the unbiased gradient of the reverse KL.
+
 ``epsilon_high`` defaults to ``epsilon`` (the symmetric PPO clip of the overview); setting it
 higher is DAPO's clip-higher (arXiv 2503.14476, 0.2 / 0.28). KL_t is the k3 estimator of
 DeepSeekMath (arXiv 2402.03300), ``exp(ref - logp) - (ref - logp) - 1``, which is >= 0 and is 0
@@ -205,12 +209,15 @@ def policy_loss(
     max_completion_length: int | None = None,
     num_sequences: int | None = None,
     num_tokens: int | float | None = None,
+    bias_correction_kl: bool = False,
 ) -> PolicyLossOutput:
     """The policy loss of ``loss_type`` (+ beta * k3 KL), with its logged statistics.
 
     Shapes: ``logp``, ``old_logp``, ``ref_logp`` and ``mask`` are [B, T]; ``advantages`` is [B].
     ``group_size`` is needed by ``reg_grpo`` only. ``approx_kl`` is the estimate of KL(old || new)
-    used by CleanRL, the token mean of (ratio - 1) - log ratio.
+    used by CleanRL, the token mean of (ratio - 1) - log ratio. ``bias_correction_kl`` multiplies each
+    token's k3 term by its ratio exp(logp - old_logp), with its gradient, whatever ``importance_sampling_level``
+    is (TRL's ``use_bias_correction_kl``); the logged ``kl`` is then that corrected term's mean, as TRL logs it.
     """
     if beta != 0.0 and ref_logp is None:
         raise ValueError("beta != 0 needs ref_logp from the reference model")
@@ -218,6 +225,8 @@ def policy_loss(
     n = m.sum().clamp(min=1.0)
     n_seq = logp.shape[0] if num_sequences is None else num_sequences
     kl = k3_kl(logp, ref_logp) if beta != 0.0 and ref_logp is not None else None
+    if kl is not None and bias_correction_kl:
+        kl = kl * torch.exp(logp - old_logp)  # the token ratio, not detached (TRL 1.20)
     if loss_type == "reg_grpo":
         if group_size is None:
             raise ValueError("loss_type='reg_grpo' needs group_size")

@@ -98,9 +98,14 @@ def moving_average(values: list[float], window: int = 20) -> list[float]:
 
 
 def plot_training_curves(
-    rows: Iterable[dict[str, Any]], path: str | Path, *, initial_eval: dict[str, float] | None = None, title: str = ""
+    rows: Iterable[dict[str, Any]], path: str | Path, *, initial_eval: dict[str, float] | None = None, title: str = "",
+    rewards_first: bool = False,
 ) -> None:
-    """Two panels against step: batch reward (smoothed mean) and the held-out scores: accuracy, and each reward function's mean."""
+    """Two panels against step: batch reward (smoothed mean) and the held-out scores: accuracy, and each reward function's mean.
+
+    The held-out panel leads with what the run optimises: accuracy first (a built-in task, the default reward), or with
+    ``rewards_first`` each of the user's reward functions first and accuracy after. A run without held-out evaluation
+    shows each reward function's batch mean there instead."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -119,11 +124,18 @@ def plot_training_curves(
     ax_r.set_xlabel("step")
     ax_r.set_title("training batch")
     ax_r.legend(loc="lower right", fontsize=8)
-    keys = ["accuracy"] + sorted({k[len("eval/"):] for r in rows for k in r if k.startswith("eval/rewards/")})
+    rewards = sorted({k[len("eval/"):] for r in rows for k in r if k.startswith("eval/rewards/")})
+    keys = [*rewards, "accuracy"] if rewards_first else ["accuracy", *rewards]
+    held_out = any(k.startswith("eval/") for r in rows for k in r)
+    prefix = "eval/" if held_out else ""
+    if not held_out:  # no held-out evaluation ran: the training batch's reward means, smoothed
+        keys = sorted({k for r in rows for k in r if k.startswith("rewards/") and k.endswith("/mean")})
     within_unit = True
     for key, style in zip(keys, ["-", "--", ":", "-.", "--", ":"] * len(keys)):
-        points = [(0, initial_eval[key])] if initial_eval and initial_eval.get(key) is not None else []
-        points += [(r["step"], r[f"eval/{key}"]) for r in rows if r.get(f"eval/{key}") is not None]
+        points = [(0, initial_eval[key])] if held_out and initial_eval and initial_eval.get(key) is not None else []
+        points += [(r["step"], r[f"{prefix}{key}"]) for r in rows if r.get(f"{prefix}{key}") is not None]
+        if points and not held_out:
+            points = list(zip([p[0] for p in points], moving_average([p[1] for p in points])))
         if points:
             label = key if key == "accuracy" else key[len("rewards/"):-len("/mean")]
             ax_a.plot(*zip(*points), marker="o", ms=3, ls=style, label=label)
@@ -131,7 +143,8 @@ def plot_training_curves(
     if within_unit:
         ax_a.set_ylim(0, 1)
     ax_a.set_xlabel("step")
-    ax_a.set_title("held-out (greedy): accuracy and each reward's mean")
+    ax_a.set_title(("held-out (greedy): " + ("each reward's mean and accuracy" if rewards_first else "accuracy and each reward's mean"))
+                   if held_out else "no held-out evaluation: each reward's batch mean (smoothed)")
     if ax_a.lines:
         ax_a.legend(loc="best", fontsize=8)
     ax_a.grid(alpha=0.3)

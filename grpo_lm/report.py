@@ -248,10 +248,13 @@ def run_summary(run: Run) -> dict[str, Any]:
     if not s:
         return {**row, "what": "", "result": "running (no summary.json yet)"}
     before, after = s.get("initial_eval") or {}, s.get("final_eval") or {}
-    metric = "accuracy" if "accuracy" in after else "reward_mean"  # the headline metric of the run's own last line
+    # the headline metric of the run's own last line (older summaries have no "headline")
+    metric = s.get("headline") or ("accuracy" if "accuracy" in after else "reward_mean")
     config = s.get("config") or {}
-    return {**row, "what": f"{', '.join(s.get('rewards') or [])} on {config.get('dataset_name') or config.get('task')}",
-            "result": f"held-out {metric} {_fmt(before.get(metric))} -> {_fmt(after.get(metric))}"}
+    data = s.get("data") or config.get("dataset_name") or config.get("task")
+    result = (f"held-out {metric} {_fmt(before.get(metric))} -> {_fmt(after.get(metric))}" if s.get("final_eval") is not None
+              else "no held-out evaluation")
+    return {**row, "what": f"{', '.join(s.get('rewards') or [])} on {data}", "result": result}
 
 
 def gather(runs: list[Run]) -> dict[str, Any]:

@@ -44,7 +44,7 @@ def run_arm(name: str, steps: int, out: Path) -> float:
     """One fresh run of arm ``name``; its steps/s."""
     launcher, extra, threads = ARMS[name]
     cmd = [*launcher, "-m", "grpo_lm.cli", "train", "--config", "configs/addition.yaml", "--max_steps", str(steps),
-           "--eval_steps", "0", "--save_steps", "0", "--num_eval_prompts", "16", "--log_completions_steps", "0",
+           "--eval_strategy", "no", "--save_steps", "0", "--num_eval_prompts", "16", "--log_completions_steps", "0",
            "--device", "cpu", "--output_dir", str(out), "--overwrite", *extra]
     env = {**os.environ, "PYTHONPATH": "."}
     env.pop("OMP_NUM_THREADS", None)

@@ -220,7 +220,7 @@ def ours_config(args: BenchArgs, seed: int, model_path: str, run_dir: Path, max_
         max_steps=max_steps or args.steps, output_dir=str(run_dir), overwrite=True,
         # The trainer's own evaluations run outside the timed steps; one prompt keeps them short, the
         # real held-out score is taken after training with the same function on both sides.
-        num_eval_prompts=1, eval_steps=0, save_steps=0, log_completions_steps=0,
+        num_eval_prompts=1, eval_strategy="no", save_steps=0, log_completions_steps=0,
     )
 
 

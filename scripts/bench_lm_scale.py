@@ -153,7 +153,7 @@ def run_ours(spec: dict[str, Any]) -> dict[str, Any]:
                       num_generations=size.generations, max_completion_length=size.completion_tokens,
                       generation_kwargs={"min_new_tokens": size.completion_tokens}, max_prompt_length=128, max_steps=size.steps,
                       loss_type="grpo", beta=0.0, learning_rate=1e-5, warmup_steps=0, lr_scheduler_type="constant", logging_steps=1,
-                      report_to="none", eval_steps=0, num_eval_prompts=1, save_steps=0, log_completions_steps=0)
+                      report_to="none", eval_strategy="no", num_eval_prompts=1, save_steps=0, log_completions_steps=0)
     rows = json.loads(Path(spec["prompts_file"]).read_text())
     trainer = GRPOTrainer(model=spec["model_path"], reward_funcs=spread_reward, args=args, train_dataset=Dataset.from_list(rows),
                           log=lambda *_: None)

@@ -28,7 +28,7 @@ What is run, and how:
   whose probabilities lie within bfloat16 rounding of each other may swap on one path, and the
   row then goes its own way.
 * **The default preset** (the built-in model, the addition task, every option at its default but
-  ``max_steps``, ``num_eval_prompts``, ``eval_steps: 0`` and ``device``), launched through the
+  ``max_steps``, ``num_eval_prompts``, ``eval_strategy: no`` and ``device``), launched through the
   console script as users launch it, three times: ``dtype: float32``, ``dtype: bfloat16`` (the
   weights and AdamW state in bfloat16) and ``bf16: true`` (TRL's autocast, weights in float32).
   Each reports held-out accuracy before and after (greedy, the first ``num_eval_prompts`` held-out
@@ -259,7 +259,7 @@ def train_run(name: str, flags: list[str], args: CheckArgs, clock: Clock, launch
     """One ``grpo-lm train`` run of the default preset through the console script (under ``launcher`` if given); its figures."""
     work = Path(args.work_dir).resolve()
     run_dir, log = work / name, work / "logs" / f"{name}.log"
-    cmd = [*(launcher or []), str(GRPO_LM), "train", "--device", args.device, "--eval_steps", "0", "--output_dir", str(run_dir),
+    cmd = [*(launcher or []), str(GRPO_LM), "train", "--device", args.device, "--eval_strategy", "no", "--output_dir", str(run_dir),
            "--overwrite", *flags]
     started = time.perf_counter()
     code = run_logged(cmd, log, clock)
@@ -518,6 +518,7 @@ def main(argv: list[str]) -> int:
     from grpo_lm.lm.tasks import builtin_task_data
 
     started, defaults = time.perf_counter(), GRPOConfig()
+    defaults.apply_presets()  # the built-in task's values (max_completion_length 8), as `grpo-lm train` takes them
     model_path = resolve_model_path("builtin:tiny", train=builtin_task_data(TASK)["train"], data_key=f"task:{TASK}",
                                     warmstart_target_accuracy=defaults.warmstart_target_accuracy,
                                     warmstart_max_steps=defaults.warmstart_max_steps, max_completion_length=defaults.max_completion_length)

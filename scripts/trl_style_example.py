@@ -22,6 +22,14 @@ args = GRPOConfig(
     num_generations=8,
     max_completion_length=8,
     max_steps=300,
+    # TRL's defaults suit a large pretrained model; the 1M-parameter built-in one trains with the built-in tasks' values.
+    learning_rate=1e-4,
+    lr_scheduler_type="constant_with_warmup",
+    warmup_steps=10,
+    loss_type="grpo",
+    seed=0,
+    eval_strategy="steps",  # greedy held-out scores every eval_steps steps, and before the first and after the last
+    eval_steps=100,
     logging_steps=10,
     report_to="none",
     use_cpu=True,

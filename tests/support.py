@@ -130,3 +130,14 @@ def assert_same_scores(a: tuple, b: tuple, mask: torch.Tensor) -> None:
     assert torch.allclose(logp_a[m], logp_b[m], atol=1e-5) and torch.allclose(entropy_a[m], entropy_b[m], atol=1e-5)
     for name, grad in grads_a.items():
         assert torch.allclose(grad, grads_b[name], atol=1e-5, rtol=1e-4), name
+
+
+OLD_DEFAULTS: dict[str, Any] = dict(loss_type="grpo", lr_scheduler_type="constant_with_warmup", logging_steps=1, save_total_limit=2,
+                                    use_bias_correction_kl=False, max_completion_length=8, seed=0)
+"""The project's defaults before they became TRL's (the built-in tasks' preset now keeps them), for the tests written against them
+on their own data; a test's own values go on top."""
+
+
+def old_default_flags() -> list[str]:
+    """:data:`OLD_DEFAULTS` as command-line flags, for a ``grpo-lm train`` on a dataset (which takes no preset)."""
+    return [token for key, value in OLD_DEFAULTS.items() for token in (f"--{key}", str(value).lower() if isinstance(value, bool) else str(value))]

@@ -43,7 +43,7 @@ def chat_rows(n: int) -> list[dict]:
 def trl_config(out: Path, **overrides) -> GRPOConfig:
     """A config as TRL's docs write one, with the CPU settings a TRL user passes on a machine without a GPU."""
     kw = dict(output_dir=str(out), per_device_train_batch_size=8, num_generations=4, max_completion_length=6, max_steps=3,
-              logging_steps=1, report_to="none", use_cpu=True, bf16=False, learning_rate=1e-3, eval_steps=0, num_eval_prompts=4)
+              logging_steps=1, report_to="none", use_cpu=True, bf16=False, learning_rate=1e-3, eval_strategy="no", num_eval_prompts=4)
     return GRPOConfig(**{**kw, **overrides})
 
 
@@ -114,7 +114,7 @@ def test_trl_names_mean_what_they_mean_in_trl(monkeypatch):
     explicit = GRPOConfig(max_steps=7, num_train_epochs=2.0)
     explicit.resolve_max_steps(100)
     assert explicit.max_steps == 7  # a max_steps you set wins, as in TRL
-    assert GRPOConfig(use_vllm=False, logging_first_step=False).max_steps == 800  # TRL options at TRL's default change nothing
+    assert GRPOConfig(use_vllm=False, logging_first_step=False) == GRPOConfig()  # TRL options at TRL's default change nothing
 
 
 def test_logging_steps_writes_the_mean_of_the_steps_since_the_last_row(tmp_path, tiny_chat_model_dir):
@@ -283,7 +283,7 @@ def test_min_new_tokens_fixes_the_completion_length(tmp_path, tiny_model_dir):
     with pytest.raises(ConfigError, match="generation_kwargs: 'repetition_penalty' not taken here"):
         GRPOConfig(generation_kwargs={"repetition_penalty": 1.1})
     with pytest.raises(ConfigError, match="min_completion_length: 9 is more than max_completion_length"):
-        GRPOConfig(min_completion_length=9)
+        GRPOConfig(min_completion_length=9, max_completion_length=8)
     cfg = trl_config(tmp_path / "run", generation_kwargs={"min_new_tokens": 6})
     assert (cfg.min_completion_length, cfg.generation_kwargs) == (6, {})
     rows = [{"prompt": f"{i}+1=", "answer": str(i + 1)} for i in range(40)]

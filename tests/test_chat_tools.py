@@ -15,6 +15,7 @@ from typing import Any
 import pytest
 import torch
 from datasets import Dataset
+from support import OLD_DEFAULTS
 
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError
@@ -170,9 +171,10 @@ def test_bad_json_unknown_tools_timeouts_and_several_calls_become_tool_messages(
 def test_a_conversational_episode_batch_trains_the_models_tokens_only(tiny_tool_chat_model_dir, chat_jsonl, env_file, tmp_path):
     """The trainer's batch from the sampling model: each observation is the template's user turn after the model's EOS, its
     tokens attended and untrained; the model's tokens decode to its turns."""
-    cfg = GRPOConfig(model_name_or_path=str(tiny_tool_chat_model_dir), dataset_name=str(chat_jsonl), environment=f"{env_file}:Env",
+    cfg = GRPOConfig(**{**OLD_DEFAULTS, **dict(
+            model_name_or_path=str(tiny_tool_chat_model_dir), dataset_name=str(chat_jsonl), environment=f"{env_file}:Env",
                      output_dir=str(tmp_path / "run"), num_generations=4, prompts_per_step=2, max_completion_length=6, max_turns=3,
-                     max_transcript_length=80, max_prompt_length=400, num_eval_prompts=4, max_steps=1)
+                     max_transcript_length=80, max_prompt_length=400, num_eval_prompts=4, max_steps=1)})
     trainer = GRPOTrainer(args=cfg, log=lambda *a, **k: None)
     rollout, batch = trainer.generate_and_score()
     tok = trainer.tokenizer
@@ -195,7 +197,7 @@ def test_the_console_script_trains_a_chat_environment_and_logs_marked_transcript
     out = tmp_path / "run"
     done = launch("train", "--model_name_or_path", tiny_tool_chat_model_dir, "--dataset_name", chat_jsonl, "--environment", f"{env_file}:Env",
                   "--output_dir", out, "--max_steps", 2, "--num_generations", 2, "--prompts_per_step", 2, "--max_completion_length", 6,
-                  "--max_turns", 3, "--max_transcript_length", 80, "--max_prompt_length", 400, "--num_eval_prompts", 2, "--eval_steps", 0)
+                  "--max_turns", 3, "--max_transcript_length", 80, "--max_prompt_length", 400, "--num_eval_prompts", 2, "--eval_strategy", "no")
     assert done.returncode == 0 and "Traceback" not in done.stderr, done.stdout + done.stderr[-3000:]
     # The fixture's EOS bias is a generation_config.sequence_bias: the default fast path steps aside for it by itself.
     assert "forward: the model's own (generation_config.sequence_bias" in done.stdout + done.stderr

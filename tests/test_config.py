@@ -38,7 +38,7 @@ def test_defaults_then_yaml_then_flags(tmp_path):
     assert cfg.num_generations == 6  # flag beats YAML
     assert cfg.unbiased_std is True and cfg.epsilon_high == 0.28
     assert cfg.reward_funcs == ["exact_match", "char_credit"]
-    assert cfg.max_steps == GRPOConfig().max_steps  # default kept
+    assert cfg.max_steps == 800 and GRPOConfig().max_steps == -1  # the built-in task's preset kept; TRL's default in Python
     assert parse(["--reward_funcs", "exact_match,char_credit", "--reward_weights", "1,0.5"]).reward_weights == [1.0, 0.5]
     assert parse(["--epsilon_high", "null"]).epsilon_high is None
 
@@ -53,9 +53,9 @@ def test_a_multi_turn_task_presets_its_episode_lengths_under_yaml_and_flags(tmp_
     assert (cfg.max_turns, cfg.max_completion_length, cfg.max_transcript_length) == (5, 4, 80)  # YAML, preset, flag
     assert (cfg.beta, cfg.warmstart_target_accuracy) == (0.04, 0.45)  # guess_number's KL term and warm start
     assert parse(["--task", "guess_number", "--beta", "0"]).beta == 0.0 and parse(["--task", "tool_addition"]).beta == 0.0
-    assert parse([]).max_completion_length == 8 == GRPOConfig().max_completion_length  # a single-turn task has none
+    assert parse([]).max_completion_length == 8 and GRPOConfig().max_completion_length == 512  # the built-in preset's; TRL's
     own = parse(["--task", "tool_addition", "--dataset_name", "data.jsonl"])
-    assert own.max_completion_length == 8  # a dataset is not the task's data, so the task's settings do not apply
+    assert own.max_completion_length == 512  # a dataset is not the task's data, so the task's preset does not apply: TRL's default
     assert parse_args(EvalConfig, ["--task", "tool_addition"], "grpo-lm eval", "").max_completion_length == 32
 
 
@@ -63,8 +63,11 @@ def test_a_python_config_too_short_for_the_tasks_turns_is_refused_in_one_line(tm
     from grpo_lm.lm.trainer import GRPOTrainer
 
     with pytest.raises(ConfigError, match=r"^max_completion_length: 8 is too short for a turn of the tool_addition task, which needs 32 "):
-        GRPOTrainer(args=GRPOConfig(task="tool_addition", output_dir=str(tmp_path / "run")), log=lambda *a, **k: None)
+        GRPOTrainer(args=GRPOConfig(task="tool_addition", max_completion_length=8, output_dir=str(tmp_path / "run")), log=lambda *a, **k: None)
     assert not (tmp_path / "run").exists()
+    cfg = GRPOConfig(task="tool_addition")
+    cfg.apply_presets()  # as the trainer does for a built-in task: a Python config left alone gets the task's lengths
+    assert (cfg.max_completion_length, cfg.max_turns, cfg.learning_rate) == (32, 3, 1e-4)
 
 
 @pytest.mark.parametrize(
@@ -129,7 +132,7 @@ def test_committed_presets_parse_and_addition_is_the_default():
     assert presets
     for path in presets:
         parse(["--config", str(path)])
-    assert parse(["--config", str(presets[0].parent / "addition.yaml")]) == GRPOConfig()
+    assert parse(["--config", str(presets[0].parent / "addition.yaml")]) == parse([])  # the default preset, written out
 
 
 # ---------------------------------------------------------------- property: never a traceback ----

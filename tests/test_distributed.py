@@ -19,7 +19,7 @@ from grpo_lm.lm.distributed import local_shards, seeded_sampling, shard_seed
 
 STEPS = 2
 ARGS = ["--reward_funcs", "char_credit", "--prompts_per_step", "4", "--num_generations", "4", "--max_steps", str(STEPS),
-        "--max_completion_length", "4", "--learning_rate", "1e-3", "--warmup_steps", "0", "--eval_steps", "0",
+        "--max_completion_length", "4", "--learning_rate", "1e-3", "--warmup_steps", "0", "--eval_strategy", "no",
         "--num_eval_prompts", "4", "--save_steps", "0", "--device", "cpu", "--log_completions_steps", "1"]
 
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 from safetensors.torch import load_file
-from support import free_port
+from support import OLD_DEFAULTS, free_port
 
 from grpo_lm.advantages import group_advantages
 from grpo_lm.checkpoints import list_checkpoints
@@ -89,7 +89,7 @@ def echo_env(tmp_path_factory) -> Path:
 def train_args(model: Path, data: Path, env: Path, out: Path, max_steps: int, *extra: object) -> list[object]:
     return ["train", "--model_name_or_path", model, "--dataset_name", data, "--environment", f"{env}:Echo", "--output_dir", out,
             "--num_generations", 4, "--prompts_per_step", 2, "--max_completion_length", 4, "--max_turns", 3,
-            "--max_transcript_length", 24, "--num_eval_prompts", 4, "--eval_steps", 0, "--learning_rate", 3e-3,
+            "--max_transcript_length", 24, "--num_eval_prompts", 4, "--eval_strategy", "no", "--learning_rate", 3e-3,
             "--max_steps", max_steps, *extra]
 
 
@@ -124,9 +124,9 @@ def test_environment_tokens_carry_no_loss_kl_or_gradient(tiny_model_dir):
 def test_an_episode_batch_masks_observations_and_groups_through_the_shared_core(tiny_model_dir, sevens_jsonl, echo_env, tmp_path):
     """The trainer's step: model tokens trained, 'ok;' observations attended only; advantages are group_advantages of the
     episode rewards; the entropy metric is the mean over the model's tokens alone."""
-    cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), environment=f"{echo_env}:Echo",
+    cfg = GRPOConfig(**{**OLD_DEFAULTS, **dict(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), environment=f"{echo_env}:Echo",
                      output_dir=str(tmp_path / "run"), num_generations=4, prompts_per_step=2, max_completion_length=4, max_turns=3,
-                     max_transcript_length=24, num_eval_prompts=4, max_steps=1)
+                     max_transcript_length=24, num_eval_prompts=4, max_steps=1)})
     trainer = GRPOTrainer(args=cfg, log=lambda *a, **k: None)
     rollout, batch = trainer.generate_and_score()
     tok = trainer.tokenizer
@@ -215,8 +215,8 @@ def test_the_configs_tool_timeout_applies_to_a_named_tool_environment(tiny_model
     """``tool_timeout`` in the config is every ToolEnvironment's limit, a plug-in's (class default 2 s) included."""
     plugin = tmp_path / "sleepy.py"
     plugin.write_text(SLOW_TOOLS)
-    cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), environment=f"{plugin}:Sleepy",
-                     output_dir=str(tmp_path / "run"), max_steps=1, tool_timeout=0.25)
+    cfg = GRPOConfig(**{**OLD_DEFAULTS, **dict(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), environment=f"{plugin}:Sleepy",
+                     output_dir=str(tmp_path / "run"), max_steps=1, tool_timeout=0.25)})
     env = GRPOTrainer(args=cfg, log=lambda *a, **k: None).env()
     env.reset({"prompt": "7", "answer": "7"})
     assert env.tool_timeout == 0.25

@@ -19,7 +19,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
-from support import broken_policy_loss, quiet, snapshot, write
+from support import OLD_DEFAULTS, broken_policy_loss, quiet, snapshot, write
 from transformers import AutoModelForCausalLM, AutoTokenizer
 
 import grpo_lm.lm.trainer as trainer_module
@@ -154,9 +154,9 @@ def test_tokenizer_without_pad_token_pads_with_eos(tiny_model_dir, sevens_jsonl,
 # ------------------------------------------------------------------------------ runtime faults ----
 def fault_config(model_dir: Path, data: Path, out: Path, **overrides: object) -> GRPOConfig:
     """A short run whose rewards vary within groups (length_penalty), so a real update moves the weights."""
-    base = dict(model_name_or_path=str(model_dir), dataset_name=str(data), output_dir=str(out), reward_funcs=["length_penalty"],
-                num_generations=4, prompts_per_step=4, max_completion_length=4, max_steps=4, num_eval_prompts=4, eval_steps=0,
-                save_steps=2, log_completions_steps=0, learning_rate=3e-3, warmup_steps=0, seed=0)
+    base = {**OLD_DEFAULTS, **dict(model_name_or_path=str(model_dir), dataset_name=str(data), output_dir=str(out), reward_funcs=["length_penalty"],
+                num_generations=4, prompts_per_step=4, max_completion_length=4, max_steps=4, num_eval_prompts=4, eval_strategy="no",
+                save_steps=2, log_completions_steps=0, learning_rate=3e-3, warmup_steps=0, seed=0)}
     base.update(overrides)
     return GRPOConfig(**base)
 
@@ -184,7 +184,7 @@ def test_nonfinite_streak_stops_the_run_with_its_checkpoint(tiny_model_dir, seve
     out = tmp_path / "run"
     args = ["train", "--model_name_or_path", str(tiny_model_dir), "--dataset_name", str(sevens_jsonl), "--output_dir", str(out),
             "--reward_funcs", "length_penalty", "--num_generations", "4", "--prompts_per_step", "4", "--max_completion_length", "4",
-            "--max_steps", "8", "--num_eval_prompts", "4", "--eval_steps", "0", "--save_steps", "2", "--max_nonfinite_steps", "2"]
+            "--max_steps", "8", "--num_eval_prompts", "4", "--eval_strategy", "no", "--save_steps", "2", "--max_nonfinite_steps", "2"]
     with monkeypatch.context() as m:
         m.setattr(trainer_module, "policy_loss", broken_policy_loss(trainer_module.policy_loss, "loss", from_call=3))  # steps 3 and 4 are NaN
         assert main(args) == 2

@@ -6,7 +6,7 @@ import json
 import pytest
 import torch
 from peft import LoraConfig, get_peft_model
-from support import assert_same_scores, largest_saved, scores_and_grads
+from support import OLD_DEFAULTS, assert_same_scores, largest_saved, scores_and_grads
 from transformers import (
     AutoModelForCausalLM,
     AutoTokenizer,
@@ -173,9 +173,10 @@ def test_the_trainer_takes_the_fast_path_and_learns_the_same(which, request, sev
     runs = []
     for fast in (True, False):
         lines: list[str] = []
-        cfg = GRPOConfig(model_name_or_path=str(model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / str(fast)),
+        cfg = GRPOConfig(**{**OLD_DEFAULTS, **dict(
+                model_name_or_path=str(model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / str(fast)),
                          num_generations=4, prompts_per_step=4, max_completion_length=4, max_steps=3,
-                         num_eval_prompts=4, eval_steps=0, save_steps=0, learning_rate=3e-3, warmup_steps=0, seed=0, fast_decoder=fast)
+                         num_eval_prompts=4, eval_strategy="no", save_steps=0, learning_rate=3e-3, warmup_steps=0, seed=0, fast_decoder=fast)})
         GRPOTrainer(reward_funcs=token_sum_mod_7, args=cfg, log=kept_in(lines)).train()
         runs.append([json.loads(row) for row in (tmp_path / str(fast) / "metrics.jsonl").read_text().splitlines()])
         assert ("forward: grpo_lm fast_decoder" if fast else "forward: the model's own (fast_decoder is off)") in lines
@@ -192,9 +193,10 @@ def test_the_trainer_takes_the_fast_path_and_learns_the_same(which, request, sev
 
 def test_the_trainer_falls_back_under_lora(tiny_model_dir, sevens_jsonl, tmp_path):
     lines: list[str] = []
-    cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / "run"),
+    cfg = GRPOConfig(**{**OLD_DEFAULTS, **dict(
+                     model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / "run"),
                      reward_funcs=["char_credit"], num_generations=2, prompts_per_step=2, max_completion_length=3, max_steps=1,
-                     num_eval_prompts=2, eval_steps=0, save_steps=0, use_peft=True, lora_r=2, seed=0)
+                     num_eval_prompts=2, eval_strategy="no", save_steps=0, use_peft=True, lora_r=2, seed=0)})
     GRPOTrainer(args=cfg, log=kept_in(lines)).train()
     assert any(line.startswith("forward: the model's own (PeftModel") for line in lines)
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import psutil
 import pytest
 import torch
-from support import free_port, quiet, wait_until, write
+from support import OLD_DEFAULTS, free_port, quiet, wait_until, write
 from transformers import AutoModelForCausalLM
 
 from grpo_lm.checkpoints import list_checkpoints
@@ -36,7 +36,7 @@ def dense(completions, **kwargs):
 def train_args(model_dir: Path, data: Path, plugin: Path, out: Path, *extra: str) -> list[str]:
     return ["train", "--model_name_or_path", str(model_dir), "--dataset_name", str(data), "--reward_funcs", f"{plugin}:dense",
             "--prompts_per_step", "4", "--num_generations", "4", "--max_completion_length", "4", "--learning_rate", "1e-3",
-            "--warmup_steps", "0", "--eval_steps", "0", "--num_eval_prompts", "4", "--save_steps", "0", "--log_completions_steps", "0",
+            "--warmup_steps", "0", "--eval_strategy", "no", "--num_eval_prompts", "4", "--save_steps", "0", "--log_completions_steps", "0",
             "--output_dir", str(out), *extra]
 
 
@@ -165,15 +165,16 @@ def test_refused_engine_settings_are_one_line_before_anything_is_written(env, fs
                                                                           monkeypatch):
     for key, value in env.items():
         monkeypatch.setenv(key, value)
-    cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / "out"), fsdp=fsdp)
+    cfg = GRPOConfig(**{**OLD_DEFAULTS, **dict(
+            model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / "out"), fsdp=fsdp)})
     with pytest.raises(ConfigError, match=message):
         GRPOTrainer(args=cfg, log=quiet)
     assert not (tmp_path / "out").exists()
 
 
 def test_lora_under_fsdp_and_a_checkpoint_of_the_other_engine_are_refused(tiny_model_dir, sevens_jsonl, tmp_path):
-    base = dict(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), prompts_per_step=4, num_generations=4,
-                max_completion_length=4, num_eval_prompts=4, eval_steps=0, log_completions_steps=0)
+    base = {**OLD_DEFAULTS, **dict(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), prompts_per_step=4, num_generations=4,
+                max_completion_length=4, num_eval_prompts=4, eval_strategy="no", log_completions_steps=0)}
     with pytest.raises(ConfigError, match="^use_peft: LoRA under fsdp is not implemented"):
         GRPOTrainer(args=GRPOConfig(**base, output_dir=str(tmp_path / "lora"), fsdp="full_shard", use_peft=True), log=quiet)
     GRPOTrainer(args=GRPOConfig(**base, output_dir=str(tmp_path / "out"), max_steps=1, save_steps=1), log=quiet)._checkpoint()

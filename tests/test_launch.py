@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from support import free_port, quiet
+from support import OLD_DEFAULTS, free_port, quiet
 
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError
@@ -25,7 +25,7 @@ GRPO_LM = str(Path(sys.executable).with_name("grpo-lm"))
 TORCHRUN = [sys.executable, "-m", "torch.distributed.run"]
 ACCELERATE = str(Path(sys.executable).with_name("accelerate"))
 SMALL = ["--prompts_per_step", "4", "--num_generations", "4", "--max_steps", "2", "--max_completion_length", "4",
-         "--num_eval_prompts", "4", "--eval_steps", "0", "--save_steps", "0"]
+         "--num_eval_prompts", "4", "--eval_strategy", "no", "--save_steps", "0"]
 
 
 def launch(cmd: list[str], cwd: Path, **env: str) -> subprocess.CompletedProcess:
@@ -91,7 +91,8 @@ def test_a_group_that_cannot_form_is_one_line(tiny_model_dir, sevens_jsonl, tmp_
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
 def test_device_cuda_without_a_gpu_is_one_line(tiny_model_dir, sevens_jsonl, tmp_path):
-    cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), device="cuda", output_dir=str(tmp_path / "out"))
+    cfg = GRPOConfig(**{**OLD_DEFAULTS, **dict(
+            model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), device="cuda", output_dir=str(tmp_path / "out"))})
     with pytest.raises(ConfigError, match="^device: cuda, but torch sees no CUDA GPU on this machine; set device auto or cpu$"):
         GRPOTrainer(args=cfg, log=quiet)
     assert not (tmp_path / "out").exists()

@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 from peft import PeftModel
-from support import crash_at_step_3_then_resume, quiet
+from support import OLD_DEFAULTS, crash_at_step_3_then_resume, quiet
 from transformers import AutoModelForCausalLM
 
 from grpo_lm.checkpoints import list_checkpoints
@@ -18,10 +18,10 @@ LLAMA_LINEAR = ["down_proj", "gate_proj", "k_proj", "o_proj", "q_proj", "up_proj
 
 def lora_config(model_dir, data, out, **overrides):
     """A LoRA run whose rewards differ within every group (completion length), so each update moves the adapter."""
-    base = dict(model_name_or_path=str(model_dir), dataset_name=str(data), output_dir=str(out), reward_funcs=["length_penalty"],
+    base = {**OLD_DEFAULTS, **dict(model_name_or_path=str(model_dir), dataset_name=str(data), output_dir=str(out), reward_funcs=["length_penalty"],
                 reward_kwargs={"length_penalty": {"target": 2}}, num_generations=4, prompts_per_step=4, max_completion_length=4,
-                max_steps=4, num_eval_prompts=4, eval_steps=2, save_steps=2, log_completions_steps=0, learning_rate=1e-2,
-                warmup_steps=0, seed=0, use_peft=True, lora_r=4, lora_alpha=8, beta=0.04)
+                max_steps=4, num_eval_prompts=4, eval_strategy="steps", eval_steps=2, save_steps=2, log_completions_steps=0, learning_rate=1e-2,
+                warmup_steps=0, seed=0, use_peft=True, lora_r=4, lora_alpha=8, beta=0.04)}
     base.update(overrides)
     return GRPOConfig(**base)
 
@@ -114,7 +114,7 @@ def test_builtin_tiny_trains_with_lora(tmp_path, monkeypatch):
     # A cache of its own: test_trainer checks that the first use of builtin:tiny builds it.
     monkeypatch.setenv("GRPO_LM_CACHE", str(tmp_path / "cache"))
     cfg = GRPOConfig(task="addition", warmstart_max_steps=10, output_dir=str(tmp_path / "run"), use_peft=True, max_steps=2,
-                     prompts_per_step=4, num_generations=4, num_eval_prompts=8, eval_steps=0, save_steps=0, log_completions_steps=0)
+                     prompts_per_step=4, num_generations=4, num_eval_prompts=8, eval_strategy="no", save_steps=0, log_completions_steps=0)
     trainer = GRPOTrainer(args=cfg, log=quiet)
     assert lora_targets(trainer.model) == LLAMA_LINEAR
     trainer.train()

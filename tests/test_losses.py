@@ -98,3 +98,35 @@ def test_beta_adds_the_kl_and_requires_a_reference():
     assert out.loss.item() == pytest.approx(base + 0.1 * math.exp(-1))
     with pytest.raises(ValueError, match="ref_logp"):
         policy_loss(logp, logp, ADV, MASK, beta=0.1)
+
+
+def test_bias_corrected_kl_is_k3_times_the_token_ratio_with_its_gradient():
+    """TRL's use_bias_correction_kl by hand: with advantage 0 the loss is beta x the token mean of k3 x exp(logp - old), and
+    the ratio is not detached, so d/dlogp = beta / n x exp(logp - old) x (1 - exp(ref - logp) + k3)."""
+    lp, old, ref, beta = [-1.0, -2.0], [-1.2, -1.5], [-0.5, -2.5], 0.1
+    logp = torch.tensor([lp], requires_grad=True)
+    out = policy_loss(logp, torch.tensor([old]), torch.zeros(1), torch.ones(1, 2), loss_type="dapo", beta=beta,
+                      ref_logp=torch.tensor([ref]), bias_correction_kl=True)
+    k3 = [math.exp(r - lo) - (r - lo) - 1 for lo, r in zip(lp, ref)]
+    ratio = [math.exp(lo - o) for lo, o in zip(lp, old)]
+    assert out.loss.item() == pytest.approx(beta * (k3[0] * ratio[0] + k3[1] * ratio[1]) / 2, rel=1e-6)
+    assert out.kl == pytest.approx((k3[0] * ratio[0] + k3[1] * ratio[1]) / 2, rel=1e-6)  # logged as TRL logs it
+    out.loss.backward()
+    expected = [beta / 2 * q * (1 - math.exp(r - lo) + k) for lo, r, q, k in zip(lp, ref, ratio, k3)]
+    assert logp.grad[0].tolist() == pytest.approx(expected, rel=1e-5)
+
+
+def test_bias_corrected_kl_on_policy_keeps_the_value_and_changes_the_gradient():
+    """On-policy (old = logp.detached) the ratio is 1, so the loss is the plain k3's, but its gradient gains k3 x grad logp."""
+    ref = torch.tensor([[-0.5, -2.5, 0.0]])
+    grads, losses = [], []
+    for corrected in (False, True):
+        logp = torch.tensor([[-1.0, -2.0, -3.0]], requires_grad=True)
+        out = policy_loss(logp, logp.detach(), torch.zeros(1), torch.tensor([[1.0, 1.0, 0.0]]), loss_type="grpo", beta=0.5,
+                          ref_logp=ref, bias_correction_kl=corrected)
+        out.loss.backward()
+        losses.append(out.loss.item())
+        grads.append(logp.grad[0])
+    assert losses[0] == pytest.approx(losses[1])
+    k3 = k3_kl(torch.tensor([-1.0, -2.0]), ref[0, :2])
+    assert torch.allclose(grads[1][:2] - grads[0][:2], 0.5 / 2 * k3) and grads[1][2] == grads[0][2] == 0

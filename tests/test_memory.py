@@ -4,7 +4,7 @@ import json
 
 import pytest
 import torch
-from support import largest_saved
+from support import OLD_DEFAULTS, largest_saved
 from transformers import AutoModelForCausalLM
 
 from grpo_lm.config import GRPOConfig
@@ -86,11 +86,12 @@ def test_gradient_checkpointing_gives_the_same_gradients(tiny_model_dir, lora):
 def test_memory_options_leave_the_run_unchanged_and_peak_memory_is_logged(tiny_model_dir, sevens_jsonl, tmp_path):
     rows = {}
     for name, kw in {"plain": {}, "slim": dict(gradient_checkpointing=True, logprob_chunk_size=3)}.items():
-        cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / name),
+        cfg = GRPOConfig(**{**OLD_DEFAULTS, **dict(
+                model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / name),
                          reward_funcs=["length_penalty"], reward_kwargs={"length_penalty": {"target": 2}}, num_generations=4,
-                         prompts_per_step=4, max_completion_length=4, max_steps=3, num_eval_prompts=4, eval_steps=0, save_steps=0,
+                         prompts_per_step=4, max_completion_length=4, max_steps=3, num_eval_prompts=4, eval_strategy="no", save_steps=0,
                          log_completions_steps=0, learning_rate=1e-3, warmup_steps=0, beta=0.04, num_iterations=2,
-                         fast_decoder=False, **kw)  # the slim options take the model's own forward; so does plain here, for like with like
+                         fast_decoder=False, **kw)})  # the slim options take the model's own forward; so does plain here, for like with like
         GRPOTrainer(args=cfg, log=lambda *_: None).train()
         rows[name] = [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()]
     for a, b in zip(rows["plain"], rows["slim"]):

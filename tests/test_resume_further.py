@@ -24,7 +24,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
-from support import snapshot
+from support import old_default_flags, snapshot
 from transformers import get_scheduler
 
 from grpo_lm.checkpoints import list_checkpoints, load_scheduler_state, load_trainer_state
@@ -79,7 +79,8 @@ def lm(tiny_model_dir, sevens_jsonl, tmp_path_factory) -> SimpleNamespace:
     plugin.write_text(LENGTH_REWARD)
 
     def args(out: Path, max_steps: int) -> list[object]:
-        return ["train", "--model_name_or_path", tiny_model_dir, "--dataset_name", sevens_jsonl, "--output_dir", out,
+        return ["train", *old_default_flags(), "--eval_strategy", "steps",
+                "--model_name_or_path", tiny_model_dir, "--dataset_name", sevens_jsonl, "--output_dir", out,
                 "--reward_funcs", f"{plugin}:near_two", "--num_generations", 4, "--prompts_per_step", 4, "--max_completion_length", 4,
                 "--num_eval_prompts", 8, "--eval_steps", 2, "--save_steps", 2, "--learning_rate", 3e-3, "--max_steps", max_steps]
 

@@ -7,6 +7,7 @@ import time
 
 import pytest
 import torch
+from support import OLD_DEFAULTS
 
 from grpo_lm.advantages import group_advantages
 from grpo_lm.cli import main
@@ -144,8 +145,8 @@ def test_all_abstaining_sample_gets_zero_advantage(tiny_model_dir, sevens_jsonl,
             """Scores even samples by length, abstains on odd ones."""
             return [float(len(c)) if i % 2 == 0 else None for i, c in enumerate(completions)]
 
-    cfg = GRPOConfig(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / "r"),
-                     reward_funcs=["test_abstain_odd"], num_generations=4, prompts_per_step=2, max_steps=1, num_eval_prompts=4)
+    cfg = GRPOConfig(**{**OLD_DEFAULTS, **dict(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / "r"),
+                     reward_funcs=["test_abstain_odd"], num_generations=4, prompts_per_step=2, max_steps=1, num_eval_prompts=4)})
     trainer = GRPOTrainer(args=cfg, log=lambda *_: None)
     _, batch = trainer.generate_and_score()
     assert (batch["advantages"][1::2] == 0).all()

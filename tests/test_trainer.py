@@ -8,7 +8,7 @@ import sys
 
 import pytest
 import torch
-from support import crash_at_step_3_then_resume, quiet, wait_until
+from support import OLD_DEFAULTS, crash_at_step_3_then_resume, old_default_flags, quiet, wait_until
 from transformers import AutoModelForCausalLM
 
 from grpo_lm.checkpoints import list_checkpoints, load_trainer_state
@@ -26,15 +26,15 @@ if "test_sevens" not in REWARD_FUNCS:
 
 
 def small_config(model_dir, data, out, **overrides):
-    base = dict(model_name_or_path=str(model_dir), dataset_name=str(data), output_dir=str(out), reward_funcs=["test_sevens"],
+    base = {**OLD_DEFAULTS, **dict(model_name_or_path=str(model_dir), dataset_name=str(data), output_dir=str(out), reward_funcs=["test_sevens"],
                 num_generations=4, prompts_per_step=4, max_completion_length=4, max_steps=4, num_eval_prompts=8,
-                eval_steps=2, save_steps=2, log_completions_steps=2, learning_rate=3e-3, warmup_steps=0, seed=0)
+                eval_strategy="steps", eval_steps=2, save_steps=2, log_completions_steps=2, learning_rate=3e-3, warmup_steps=0, seed=0)}
     base.update(overrides)
     return GRPOConfig(**base)
 
 
 def test_reward_rises_so_the_loss_has_the_right_sign(tiny_model_dir, sevens_jsonl, tmp_path):
-    cfg = small_config(tiny_model_dir, sevens_jsonl, tmp_path / "run", max_steps=40, prompts_per_step=8, eval_steps=0,
+    cfg = small_config(tiny_model_dir, sevens_jsonl, tmp_path / "run", max_steps=40, prompts_per_step=8, eval_strategy="no",
                        save_steps=0, lr_scheduler_type="constant")
     GRPOTrainer(args=cfg, log=quiet).train()
     rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
@@ -142,8 +142,8 @@ def paced_length(completions, **kwargs):
 
 def paced_args(model_dir, data, plugin, out):
     """Six steps, checkpoints every 2, rewards that vary within groups so every update moves the weights."""
-    return ["train", "--model_name_or_path", str(model_dir), "--dataset_name", str(data), "--output_dir", str(out),
-            "--reward_funcs", f"{plugin}:paced_length", "--num_generations", "4", "--prompts_per_step", "4",
+    return ["train", *old_default_flags(), "--model_name_or_path", str(model_dir), "--dataset_name", str(data), "--output_dir", str(out),
+            "--reward_funcs", f"{plugin}:paced_length", "--eval_strategy", "steps", "--num_generations", "4", "--prompts_per_step", "4",
             "--max_completion_length", "4", "--max_steps", "6", "--num_eval_prompts", "4", "--eval_steps", "3", "--save_steps", "2",
             "--learning_rate", "3e-3", "--warmup_steps", "0", "--log_completions_steps", "0"]
 

@@ -4,6 +4,7 @@ import json
 
 import pytest
 import torch
+from support import OLD_DEFAULTS
 
 from grpo_lm.advantages import EMABaseline, baseline_advantages, group_advantages, informative_groups
 from grpo_lm.config import GRPOConfig
@@ -118,9 +119,9 @@ def test_variant_cross_field_rules(overrides, message):
 
 
 def run(tiny_model_dir, sevens_jsonl, out, **overrides):
-    options = dict(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(out),
+    options = dict(**OLD_DEFAULTS, model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(out),
                    num_generations=4, prompts_per_step=4, max_completion_length=4, max_steps=3, num_eval_prompts=4,
-                   eval_steps=0, save_steps=0, learning_rate=1e-3, reward_funcs=["test_half_constant"])
+                   eval_strategy="no", save_steps=0, learning_rate=1e-3, reward_funcs=["test_half_constant"])
     cfg = GRPOConfig(**{**options, **overrides})
     trainer = GRPOTrainer(args=cfg, log=lambda *_: None)
     trainer.train()

@@ -14,7 +14,9 @@ from transformers import AutoModelForCausalLM, AutoTokenizer, PreTrainedModel, P
 
 from grpo_lm.checkpoints import list_checkpoints
 from grpo_lm.errors import ConfigError
-from grpo_lm.lm.tiny_model import BUILTIN_TINY, builtin_tiny
+from grpo_lm.lm.fetch import FETCHABLE, resolve_fetched
+from grpo_lm.lm.gguf import check_gguf_file, convert_gguf, converted_dir, is_gguf_name
+from grpo_lm.lm.tiny_model import BUILTIN_TINY, builtin_tiny, cache_root
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
@@ -57,14 +59,29 @@ def resolve_model_path(
     warmstart_target_accuracy: float,
     warmstart_max_steps: int,
     max_completion_length: int,
+    gguf_file: str | None = None,
     progress: Callable[[int, float], None] | None = None,
     log: Callable[[str], None] | None = None,
 ) -> str:
-    """A local directory or hub id for ``from_pretrained``; ``builtin:tiny`` is built (or found in the cache), ``log`` told of a build."""
+    """A local directory or hub id for ``from_pretrained``: ``builtin:tiny`` is built (or found in the cache), a fetched
+    model's name (``grpo-lm fetch``) is its cached directory, and a GGUF file (a ``.gguf`` path, or ``gguf_file`` inside
+    the directory) is dequantized once into the cache; ``log`` is told of a build or a conversion."""
     if model_name_or_path == BUILTIN_TINY:
         return str(builtin_tiny(train, data_key, target_accuracy=warmstart_target_accuracy, max_steps=warmstart_max_steps,
                                 max_completion_length=max_completion_length, progress=progress, log=log))
     path = Path(model_name_or_path).expanduser()
+    if model_name_or_path in FETCHABLE and not path.exists():
+        if gguf_file:
+            raise ConfigError(f"gguf_file: '{model_name_or_path}' is a fetched model, already converted; leave gguf_file out")
+        return str(resolve_fetched(model_name_or_path))
+    if gguf_file or is_gguf_name(model_name_or_path):
+        if gguf_file:
+            if not path.is_dir():
+                raise ConfigError(f"gguf_file: '{model_name_or_path}' is not a local directory; GGUF files load from a local path "
+                                  "(download the file first)")
+            path = path / gguf_file
+        check_gguf_file(path, "gguf_file" if gguf_file else "model_name_or_path")
+        return str(convert_gguf(path, converted_dir(path, cache_root()), log=log, option="gguf_file" if gguf_file else "model_name_or_path"))
     looks_local = path.exists() or model_name_or_path.startswith((".", "/", "~")) or model_name_or_path.count("/") > 1
     if looks_local and not (path / "config.json").is_file():
         raise ConfigError(f"model_name_or_path: '{model_name_or_path}' is not a model directory (no config.json there)"

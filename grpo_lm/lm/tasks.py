@@ -27,6 +27,17 @@ from grpo_lm.errors import ConfigError
 from grpo_lm.lm.chat import check_prompt, is_conversational
 from reward_fns.correctness import normalize
 
+BUILTIN_PRESET: tuple[tuple[str, Any], ...] = (
+    ("learning_rate", 1e-4), ("lr_scheduler_type", "constant_with_warmup"), ("warmup_steps", 10), ("loss_type", "grpo"),
+    ("max_completion_length", 8), ("prompts_per_step", 16), ("max_steps", 800), ("seed", 0),
+    ("eval_strategy", "steps"), ("eval_steps", 100), ("logging_steps", 1), ("save_steps", 200), ("save_total_limit", 2),
+    ("use_bias_correction_kl", False),
+)
+"""What every built-in task trains with unless the user sets it (before its own ``Task.settings``): the values the project's
+figures were measured with, where the defaults are now TRL's. Held-out evaluation is cheap here (500 prompts of 8 tokens on a
+1M-parameter model), so it is on, every 100 steps; the KL recipes (reversal, guess_number) were tuned without TRL's
+bias-corrected KL. How it applies, from the command line and from Python: :mod:`grpo_lm.config`."""
+
 
 @dataclass(frozen=True)
 class Task:
@@ -40,8 +51,8 @@ class Task:
     environment: str | None = None
     """The environment that plays the task's episodes (:mod:`grpo_lm.lm.environments`); None: single-turn."""
     settings: tuple[tuple[str, Any], ...] = ()
-    """Options the task's episodes need, taken from the command line and config files unless they set them (the
-    global max_completion_length of 8 cannot hold a tool call; guess_number needs a KL term): ``(name, value)`` pairs."""
+    """Options the task needs beyond :data:`BUILTIN_PRESET`, taken unless the user sets them (the preset's max_completion_length
+    of 8 cannot hold a tool call; guess_number needs a KL term): ``(name, value)`` pairs."""
 
 
 def has_answers(data: DatasetDict) -> bool:

@@ -161,16 +161,16 @@ def prepare_model(cfg: Any, data: DatasetDict, data_key: str, log: Any = print, 
         path = resolve_model_path(cfg.model_name_or_path, train=data["train"], data_key=data_key,
                                   warmstart_target_accuracy=cfg.warmstart_target_accuracy,
                                   warmstart_max_steps=cfg.warmstart_max_steps,
-                                  max_completion_length=cfg.max_completion_length, progress=progress, log=log)
+                                  max_completion_length=cfg.max_completion_length, gguf_file=cfg.gguf_file, progress=progress, log=log)
         model, tokenizer = load_model_and_tokenizer(path, dtype=cfg.dtype, trust_remote_code=cfg.trust_remote_code, tokenizer=tokenizer)
     if is_conversational(data["train"][0]["prompt"]):
         check_chat_template(tokenizer, path)
     return model, tokenizer, path
 
 
-def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prompt_length: int, max_completion_length: int,
+def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prompt_length: int | None, max_completion_length: int,
                          chat_template_kwargs: Mapping[str, Any] | None = None, length_option: str = "max_completion_length") -> None:
-    """Refuse, before any training, a prompt longer than max_prompt_length tokens (after the chat template),
+    """Refuse, before any training, a prompt longer than max_prompt_length tokens (after the chat template; None: no cap),
     or one whose completion would run past the model's context (positions it was never trained on, or an
     index error in a model with learned position embeddings). ``length_option`` names what ``max_completion_length`` is
     (an episode's is its transcript's, ``max_transcript_length``)."""
@@ -181,7 +181,7 @@ def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prom
         lengths = [len(ids) for ids in tokenizer(prompts, add_special_tokens=False, verbose=False)["input_ids"]]
         longest = max(lengths)
         i = lengths.index(longest)
-        if longest > max_prompt_length:
+        if max_prompt_length is not None and longest > max_prompt_length:
             raise ConfigError(f"max_prompt_length: {split} row {i} has a {longest}-token prompt; raise max_prompt_length or shorten it")
         if context is not None and longest + max_completion_length > context:
             raise ConfigError(f"{length_option}: {split} row {i} has a {longest}-token prompt, which with {max_completion_length} "
@@ -236,6 +236,10 @@ class GRPOTrainer:
             raise ConfigError(f"args: expected a grpo_lm.GRPOConfig, got {type(cfg).__module__}.{type(cfg).__name__}; "
                               "build grpo_lm.GRPOConfig, which takes TRL's option names")
         self.cfg = cfg
+        # The data is a built-in task: the options not given take the task's preset, as on the command line (grpo_lm.config).
+        self.builtin_data = train_dataset is None and eval_dataset is None and not cfg.dataset_name
+        if self.builtin_data:
+            cfg.apply_presets()
         given_model = self._model_argument(model)
         self.peft_config = self._peft_argument(peft_config)
         # The process group comes first: the processes agree on the output directory, and only the main one talks.
@@ -262,6 +266,10 @@ class GRPOTrainer:
         # What summary.json's config records as reward_funcs: the specs that ran (the task's default ones included),
         # and a Python callable by its name.
         self.reward_specs = [e if isinstance(e, str) else name for e, name in zip(entries, self.rewards.names)]
+        # The held-out line and plot lead with exact-match accuracy for a built-in task or the default reward (itself an exact
+        # match), and with the rewards the user chose otherwise: those are what the run optimises.
+        self.own_rewards = not self.builtin_data and (reward_funcs is not None or bool(cfg.reward_funcs))
+        self.data_name = cfg.task if self.builtin_data else cfg.dataset_name if cfg.dataset_name else "train_dataset"
         self.data, data_key = load_data(cfg, train_dataset, eval_dataset)
         self.env_name, self.env, env_tools = self._environment(tools, environment_factory)
         self.has_answers = has_answers(self.data)
@@ -327,7 +335,7 @@ class GRPOTrainer:
         # Data parallel without a DDP wrapper: gradients are summed by dist.all_reduce_gradients, or by FSDP2's reduce-scatter.
         self.model, self.optimizer = model.to(self.accelerator.device), optimizer
         self.train_rows = self.data["train"]
-        self.eval_rows = self.data["test"].select(range(min(cfg.num_eval_prompts, len(self.data["test"])))).to_list()
+        self.eval_rows = (self.data["test"].select(range(min(cfg.eval_size, len(self.data["test"])))).to_list() if cfg.evaluates else [])
         overlap = overlapping_prompts(self.data)
         if overlap:
             self.log(f"warning: {overlap} of the {len(self.data['test'])} held-out prompts also appear in the train split, so held-out "
@@ -451,12 +459,25 @@ class GRPOTrainer:
         """The output directory, refused (untouched) if it holds a run and neither --resume nor --overwrite is given."""
         cfg = self.cfg
         if cfg.output_dir is None:
-            name = Path(cfg.dataset_name).stem if cfg.dataset_name else cfg.task
-            cfg.output_dir = str(Path("runs") / f"{name}-{datetime.now():%Y%m%d-%H%M%S}")
+            cfg.output_dir = str(Path("runs") / f"{self.run_name()}-{datetime.now():%Y%m%d-%H%M%S}")
         out = Path(dist.from_main_process(PartialState(), cfg.output_dir))  # one name, though the clocks may differ by a second
         cfg.output_dir = str(out)
         check_run_dir(out, markers=RUN_MARKERS, resume=cfg.resume, overwrite=cfg.overwrite)
         return out
+
+    def run_name(self) -> str:
+        """The default output directory's name: the built-in task's, else the data's and the rewards' (or the environment's)."""
+        if self.builtin_data:
+            return self.cfg.task
+        data = Path(self.cfg.dataset_name).stem if self.cfg.dataset_name else "train_dataset"
+        scored = "+".join(self.rewards.names) or (self.env_name or "")
+        name = f"{data}-{scored}" if scored else data
+        return "".join(c if c.isalnum() or c in "+-_." else "_" for c in name)[:80]
+
+    def run_config(self) -> dict[str, Any]:
+        """The config as summary.json and the tracker record it: the reward functions that ran, and no built-in task where
+        the data came from elsewhere (``data`` names it then)."""
+        return {**dataclasses.asdict(self.cfg), "reward_funcs": self.reward_specs, "task": self.cfg.task if self.builtin_data else None}
 
     def _prepare_output_dir(self) -> None:
         prepare_run_dir(self.output_dir, own=(*RUN_MARKERS, "completions.jsonl", "training_curves.png", *TRACKER_DIRS), overwrite=self.cfg.overwrite)
@@ -486,12 +507,12 @@ class GRPOTrainer:
                  "completions_sampled": self.completions_sampled, "num_tokens": self.num_tokens,
                  "nonfinite_streak": self.nonfinite_streak, "initial_eval": self.initial_eval}
         if self.sharded:
-            return fsdp.save_checkpoint(self.output_dir, self.step, self.model, self.optimizer, state, self.cfg.save_total_limit, self.is_main)
+            return fsdp.save_checkpoint(self.output_dir, self.step, self.model, self.optimizer, state, self.cfg.save_total_limit or 0, self.is_main)
         state["optimizer"] = self.optimizer.state_dict()
         path = self.output_dir / f"checkpoint-{self.step}"
         if self.is_main:
             path = save_checkpoint(self.output_dir, self.step, self.accelerator.unwrap_model(self.model), self.tokenizer, state,
-                                   keep=self.cfg.save_total_limit)
+                                   keep=self.cfg.save_total_limit or 0)
         self.accelerator.wait_for_everyone()
         return path
 
@@ -715,7 +736,7 @@ class GRPOTrainer:
                     loss_type=cfg.loss_type, epsilon=cfg.epsilon, epsilon_high=cfg.epsilon_high, beta=cfg.beta,
                     importance_sampling_level=cfg.importance_sampling_level, group_size=cfg.num_generations,
                     ref_logp=ref[sl] if ref is not None else None, max_completion_length=cfg.max_completion_length,
-                    num_sequences=b, num_tokens=n_tokens,
+                    num_sequences=b, num_tokens=n_tokens, bias_correction_kl=cfg.use_bias_correction_kl,
                 )
                 finite_loss = finite_loss and bool(torch.isfinite(out.loss.detach()))
                 acc.backward(out.loss)
@@ -904,16 +925,17 @@ class GRPOTrainer:
                 self.completions_log.truncate_after(self.step)
             # initial_eval, from the checkpoint, is what the run measured before its first step: it is not measured again.
             self.log(f"Resumed from {self.resume_from}: continuing from step {self.step} to step {cfg.max_steps}, {plan}")
-        else:
+        elif cfg.evaluates:
             self.initial_eval = self.evaluate()
             if self.is_main:  # the others' evaluate() is empty
-                metric = self.headline_metric
-                self.log(f"Initial held-out {metric.removesuffix('_mean')} {self.initial_eval[metric]:.3f} on {len(self.eval_rows)} prompts; "
+                self.log(f"Initial held-out {self.scores_text(self.initial_eval)} on {len(self.eval_rows)} prompts; "
                          f"training {cfg.max_steps} steps of {plan}")
+        else:
+            self.log(f"No held-out evaluation (eval_strategy no); training {cfg.max_steps} steps of {plan}")
         if self.is_main:
-            self.tracker = start_tracker(cfg.report_to, self.output_dir, dataclasses.asdict(cfg),
+            self.tracker = start_tracker(cfg.report_to, self.output_dir, self.run_config(),
                                          resume_step=self.step if self.resume_from is not None else None)
-        last_eval = dict(self.initial_eval)
+        last_eval = dict(self.initial_eval or {})
         bar = tqdm(total=cfg.max_steps, initial=self.step, desc="grpo", unit="step", dynamic_ncols=True, disable=not self.is_main)
         try:
             with StopSignals() as stop:
@@ -943,12 +965,13 @@ class GRPOTrainer:
         t0 = time.time()
         if self.accelerator.device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(self.accelerator.device)  # so memory/peak_mb is this step's
+        epoch_before = self.prompts_consumed // len(self.train_rows)
         rollout, batch = self.generate_and_score()
         losses = self.optimize(rollout, batch["advantages"][batch["local"]].to(rollout.completion_ids.device), batch["shards"])
         self.step += 1
         self.num_tokens += int(batch["num_tokens"])
         row = self.step_metrics(rollout, batch, losses, time.time() - t0)
-        evaluated = bool(cfg.eval_steps and self.step % cfg.eval_steps == 0) or self.finished
+        evaluated = cfg.evaluates and (self.finished or self._eval_point(epoch_before))
         if evaluated:
             last_eval = self.evaluate()
             row.update({f"eval/{k}": v for k, v in last_eval.items()})
@@ -967,11 +990,21 @@ class GRPOTrainer:
                 f"loss or gradient and were skipped, so the run stopped; {where}. Lower learning_rate, use dtype float32, "
                 "or raise max_nonfinite_steps")
         bar.update(1)
-        if self.has_answers:
+        if not cfg.evaluates:
+            bar.set_postfix(reward=f"{row['reward']:.3f}")
+        elif self.has_answers:
             bar.set_postfix(reward=f"{row['reward']:.3f}", acc=f"{row['accuracy']:.2f}", eval_acc=f"{last_eval.get('accuracy', 0.0):.2f}")
         else:
             bar.set_postfix(reward=f"{row['reward']:.3f}", eval_reward=f"{last_eval.get('reward_mean', 0.0):.3f}")
         return last_eval
+
+    def _eval_point(self, epoch_before: int) -> bool:
+        """Whether eval_strategy evaluates after this step: every eval_interval() steps, or when the step finished an epoch."""
+        if self.cfg.eval_strategy == "steps":
+            return self.step % self.cfg.eval_interval() == 0
+        if self.cfg.eval_strategy == "epoch":
+            return self.prompts_consumed // len(self.train_rows) > epoch_before
+        return False
 
     def write_metrics(self) -> None:
         """Write the steps since the last row as one row of metrics.jsonl (and the tracker): each metric's mean over them,
@@ -990,8 +1023,17 @@ class GRPOTrainer:
 
     @property
     def headline_metric(self) -> str:
-        """The held-out score the logs lead with: accuracy where the data has answers, else the mean reward."""
-        return "accuracy" if self.has_answers else "reward_mean"
+        """The held-out score the logs lead with: the user's own rewards' weighted sum (``reward_mean``) where the run optimises
+        reward functions the user chose, else exact-match accuracy where the data has answers, else the mean reward."""
+        return "accuracy" if self.has_answers and not self.own_rewards else "reward_mean"
+
+    def scores_text(self, scores: Mapping[str, Any]) -> str:
+        """Held-out scores as the first log line gives them, what the run optimises first: the headline metric for a built-in
+        task or the default reward; each of the user's rewards, then exact-match accuracy, otherwise."""
+        if not self.own_rewards:
+            return f"{self.headline_metric.removesuffix('_mean')} {_fmt(scores.get(self.headline_metric))}"
+        text = "rewards " + ", ".join(f"{name} {_fmt(scores.get(f'rewards/{name}/mean'))}" for name in self.rewards.names)
+        return text + (f"; accuracy (exact match) {_fmt(scores.get('accuracy'))}" if self.has_answers else "")
 
     def _finish(self, wall_seconds: float) -> dict[str, Any]:
         """Save final/, summary.json and the plot, and end the tracker's run (main process; the others return {})."""
@@ -1007,7 +1049,7 @@ class GRPOTrainer:
         rows = read_jsonl(self.output_dir / "metrics.jsonl")
         final_eval = next((
             {k[len("eval/"):]: v for k, v in r.items() if k.startswith("eval/")} for r in reversed(rows) if any(k.startswith("eval/") for k in r)
-        ), None) or self.evaluate()
+        ), None) or (self.evaluate() if cfg.evaluates else None)
         policy = self.accelerator.unwrap_model(self.model)
         if cfg.use_peft and cfg.merge_adapter_on_save:
             # Training is over, so the adapter can be folded into the base weights in place (no copy):
@@ -1019,13 +1061,36 @@ class GRPOTrainer:
             "initial_eval": self.initial_eval, "final_eval": final_eval, "steps": self.step,
             "completions_sampled": self.completions_sampled, "num_tokens": self.num_tokens,
             "wall_seconds": round(wall_seconds, 2), "num_eval_prompts": len(self.eval_rows),
-            "model": self.model_path, "rewards": self.rewards.names,
-            "config": {**dataclasses.asdict(cfg), "reward_funcs": self.reward_specs},
+            "model": self.model_path, "rewards": self.rewards.names, "data": self.data_name, "headline": self.headline_metric,
+            "config": self.run_config(),
         }
         write_json(self.output_dir / "summary.json", summary)
         plot_training_curves(rows, self.output_dir / "training_curves.png", initial_eval=self.initial_eval,
-                             title=f"GRPO on {cfg.dataset_name or cfg.task}, seed {cfg.seed}")
-        assert self.initial_eval is not None
+                             title=f"GRPO on {self.data_name}, seed {cfg.seed}", rewards_first=self.own_rewards)
+        done = f"{self.step} steps, {self.completions_sampled} completions, {wall_seconds:.0f} s. Outputs in {self.output_dir}/"
+        if self.initial_eval is None or final_eval is None:
+            first, last = (rows[0], rows[-1]) if rows else ({}, {})
+            batch = ", ".join(f"{name} {_fmt(first.get(f'rewards/{name}/mean'))} -> {_fmt(last.get(f'rewards/{name}/mean'))}"
+                              for name in self.rewards.names) or f"reward {_fmt(first.get('reward'))} -> {_fmt(last.get('reward'))}"
+            self.log(f"No held-out evaluation (eval_strategy no; set eval_strategy or num_eval_prompts for one); training batch "
+                     f"{batch} (first -> last metrics row); {done}")
+            return summary
+        n = len(self.eval_rows)
+        if self.own_rewards:  # the user's rewards first, each before and after; exact-match accuracy after them
+            text = "rewards " + ", ".join(
+                f"{name} {_fmt(self.initial_eval.get(f'rewards/{name}/mean'))} -> {_fmt(final_eval.get(f'rewards/{name}/mean'))}"
+                for name in self.rewards.names)
+            for key in ("turns/mean", "tool_calls/mean"):
+                if key in final_eval:
+                    text += f", {key.removesuffix('/mean').replace('_', ' ')} {_fmt(self.initial_eval.get(key))} -> {_fmt(final_eval[key])}"
+            if self.has_answers:
+                before, after = self.initial_eval["accuracy"], final_eval["accuracy"]
+                se = f"SE {math.sqrt(after * (1 - after) / n):.3f}, " if n < 100 else ""
+                text += f"; accuracy (exact match) {before:.3f} -> {after:.3f} ({100 * (after - before):+.1f} pp, {se}{n} prompts, greedy)"
+            else:
+                text += f" ({n} prompts, greedy)"
+            self.log(f"Held-out {text}; {done}")
+            return summary
         metric = self.headline_metric
         before, after = self.initial_eval[metric], final_eval[metric]
         gain = f"{100 * (after - before):+.1f} pp, " if metric == "accuracy" else ""
