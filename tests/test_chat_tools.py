@@ -197,7 +197,8 @@ def test_the_console_script_trains_a_chat_environment_and_logs_marked_transcript
     out = tmp_path / "run"
     done = launch("train", "--model_name_or_path", tiny_tool_chat_model_dir, "--dataset_name", chat_jsonl, "--environment", f"{env_file}:Env",
                   "--output_dir", out, "--max_steps", 2, "--num_generations", 2, "--prompts_per_step", 2, "--max_completion_length", 6,
-                  "--max_turns", 3, "--max_transcript_length", 80, "--max_prompt_length", 400, "--num_eval_prompts", 2, "--eval_strategy", "no")
+                  "--max_turns", 3, "--max_transcript_length", 80, "--max_prompt_length", 400, "--num_eval_prompts", 2, "--eval_strategy", "no",
+                  "--logging_steps", 1)
     assert done.returncode == 0 and "Traceback" not in done.stderr, done.stdout + done.stderr[-3000:]
     # The fixture's EOS bias is a generation_config.sequence_bias: the default fast path steps aside for it by itself.
     assert "forward: the model's own (generation_config.sequence_bias" in done.stdout + done.stderr

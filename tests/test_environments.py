@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 from safetensors.torch import load_file
-from support import OLD_DEFAULTS, free_port
+from support import OLD_DEFAULTS, free_port, old_default_flags
 
 from grpo_lm.advantages import group_advantages
 from grpo_lm.checkpoints import list_checkpoints
@@ -87,8 +87,8 @@ def echo_env(tmp_path_factory) -> Path:
 
 
 def train_args(model: Path, data: Path, env: Path, out: Path, max_steps: int, *extra: object) -> list[object]:
-    return ["train", "--model_name_or_path", model, "--dataset_name", data, "--environment", f"{env}:Echo", "--output_dir", out,
-            "--num_generations", 4, "--prompts_per_step", 2, "--max_completion_length", 4, "--max_turns", 3,
+    return ["train", *old_default_flags(), "--model_name_or_path", model, "--dataset_name", data, "--environment", f"{env}:Echo",
+            "--output_dir", out, "--num_generations", 4, "--prompts_per_step", 2, "--max_completion_length", 4, "--max_turns", 3,
             "--max_transcript_length", 24, "--num_eval_prompts", 4, "--eval_strategy", "no", "--learning_rate", 3e-3,
             "--max_steps", max_steps, *extra]
 

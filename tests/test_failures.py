@@ -90,7 +90,8 @@ BAD_INPUTS: list[tuple[str, Setup, str]] = [
     ("blank_lines_file", lambda t, m, d, o: ["--dataset_name", str(write(t / "blank.jsonl", "\n \n"))], "dataset_name: '{t}/blank.jsonl' is empty"),
     ("header_only_csv", lambda t, m, d, o: ["--dataset_name", str(write(t / "h.csv", "prompt,answer\n"))], "dataset_name: '{t}/h.csv' is empty"),
     ("empty_parquet", lambda t, m, d, o: ["--dataset_name", empty_parquet(t / "e.parquet")], "dataset_name: '{t}/e.parquet' is empty"),
-    ("prompt_over_max_prompt_length", lambda t, m, d, o: ["--dataset_name", str(jsonl(t / "long.jsonl", [{"prompt": "x" * 70, "answer": "1"}] * 4))],
+    ("prompt_over_max_prompt_length", lambda t, m, d, o: ["--max_prompt_length", "64",
+                                                          "--dataset_name", str(jsonl(t / "long.jsonl", [{"prompt": "x" * 70, "answer": "1"}] * 4))],
      "max_prompt_length: train row 0 has a 70-token prompt; raise max_prompt_length or shorten it"),
     ("prompt_over_model_context", lambda t, m, d, o: ["--max_prompt_length", "1000", "--dataset_name",
                                                       str(jsonl(t / "long.jsonl", [{"prompt": "x" * 130, "answer": "1"}] * 4))],
@@ -184,7 +185,8 @@ def test_nonfinite_streak_stops_the_run_with_its_checkpoint(tiny_model_dir, seve
     out = tmp_path / "run"
     args = ["train", "--model_name_or_path", str(tiny_model_dir), "--dataset_name", str(sevens_jsonl), "--output_dir", str(out),
             "--reward_funcs", "length_penalty", "--num_generations", "4", "--prompts_per_step", "4", "--max_completion_length", "4",
-            "--max_steps", "8", "--num_eval_prompts", "4", "--eval_strategy", "no", "--save_steps", "2", "--max_nonfinite_steps", "2"]
+            "--max_steps", "8", "--num_eval_prompts", "4", "--eval_strategy", "no", "--save_steps", "2", "--max_nonfinite_steps", "2",
+            "--logging_steps", "1"]
     with monkeypatch.context() as m:
         m.setattr(trainer_module, "policy_loss", broken_policy_loss(trainer_module.policy_loss, "loss", from_call=3))  # steps 3 and 4 are NaN
         assert main(args) == 2

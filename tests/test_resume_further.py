@@ -108,7 +108,9 @@ def test_a_finished_lm_run_continues_to_a_larger_max_steps_without_redoing_a_ste
     assert not any(line.startswith("Initial held-out") for line in lines)  # not measured again ...
     summary = json.loads((out / "summary.json").read_text())
     assert summary["initial_eval"] == first_summary["initial_eval"]  # ... but the run's own, from the checkpoint, is compared with
-    assert lines[-1].startswith(f"Held-out accuracy: initial {first_summary['initial_eval']['accuracy']:.3f} -> final ")
+    # A reward of the user's own leads the last line; the accuracy after it starts from the run's own initial figure.
+    assert lines[-1].startswith("Held-out rewards near_two ")
+    assert f"accuracy (exact match) {first_summary['initial_eval']['accuracy']:.3f} -> " in lines[-1]
     assert (out / "metrics.jsonl").read_text().startswith(before)  # rows for the new steps only, after the old ones as they were
     assert_rows_match(read_jsonl(lm.straight / "metrics.jsonl"), read_jsonl(out / "metrics.jsonl"), "step")
     assert_same_weights(lm.straight / "final", out / "final")

@@ -82,7 +82,7 @@ def test_trl_docs_reward_runs_unchanged(tiny_model_dir, sevens_jsonl, tmp_path):
     out = tmp_path / "run"
     args = ["train", "--model_name_or_path", str(tiny_model_dir), "--dataset_name", str(sevens_jsonl), "--output_dir", str(out),
             "--reward_funcs", f"{plugin}:reward_len", "--num_generations", "4", "--prompts_per_step", "2", "--max_steps", "2",
-            "--num_eval_prompts", "4", "--max_completion_length", "4"]
+            "--num_eval_prompts", "4", "--max_completion_length", "4", "--logging_steps", "1"]
     assert main(args) == 0
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert len(rows) == 2 and rows[0]["rewards/reward_len/mean"] <= -16  # completions are at most 4 characters
@@ -214,7 +214,7 @@ def test_failing_reward_stops_the_run_with_one_line_and_keeps_the_checkpoint(tin
     out = tmp_path / "run"
     args = ["train", "--model_name_or_path", str(tiny_model_dir), "--dataset_name", str(sevens_jsonl), "--output_dir", str(out),
             "--reward_funcs", f"{plugin}:flaky", "--num_generations", "2", "--prompts_per_step", "2", "--max_steps", "5",
-            "--save_steps", "2", "--num_eval_prompts", "2", "--max_completion_length", "3"]
+            "--save_steps", "2", "--num_eval_prompts", "2", "--max_completion_length", "3", "--logging_steps", "1"]
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("grpo-lm train: error: reward function 'flaky' raised RuntimeError: scorer went away on sample 0")

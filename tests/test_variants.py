@@ -119,9 +119,9 @@ def test_variant_cross_field_rules(overrides, message):
 
 
 def run(tiny_model_dir, sevens_jsonl, out, **overrides):
-    options = dict(**OLD_DEFAULTS, model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(out),
-                   num_generations=4, prompts_per_step=4, max_completion_length=4, max_steps=3, num_eval_prompts=4,
-                   eval_strategy="no", save_steps=0, learning_rate=1e-3, reward_funcs=["test_half_constant"])
+    options = {**OLD_DEFAULTS, **dict(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(out),
+                                      num_generations=4, prompts_per_step=4, max_completion_length=4, max_steps=3, num_eval_prompts=4,
+                                      eval_strategy="no", save_steps=0, learning_rate=1e-3, reward_funcs=["test_half_constant"])}
     cfg = GRPOConfig(**{**options, **overrides})
     trainer = GRPOTrainer(args=cfg, log=lambda *_: None)
     trainer.train()

@@ -91,6 +91,22 @@ def _addition_chat_rows(rng: random.Random) -> tuple[list[dict], list[dict]]:
     return [chat(r) for r in train], [chat(r) for r in test]
 
 
+SUMS_QUESTIONS = ("What is {a} + {b}?", "Compute {a} + {b}.", "{a} + {b} = ?", "Add {a} and {b}.")
+
+
+def _sums_chat_rows(rng: random.Random) -> tuple[list[dict], list[dict]]:
+    # Single-digit pairs, each asked four ways; 50 of the 100 pairs (200 prompts) are held out whole, so no held-out
+    # question is a rephrasing of a trained one. A pretrained chat model knows these sums but answers "3 + 4 = 7".
+    pairs = [(a, b) for a in range(10) for b in range(10)]
+    rng.shuffle(pairs)
+
+    def rows(part: list[tuple[int, int]]) -> list[dict]:
+        return [{"prompt": [{"role": "user", "content": q.format(a=a, b=b) + " Reply with the number only."}], "answer": str(a + b)}
+                for a, b in part for q in SUMS_QUESTIONS]
+
+    return rows(pairs[50:]), rows(pairs[:50])
+
+
 def _unique_strings(rng: random.Random, alphabet: str, lengths: tuple[int, int], count: int) -> list[str]:
     seen: set[str] = set()
     while len(seen) < count:
@@ -161,6 +177,11 @@ TASKS: dict[str, Task] = {
              _addition_chat_rows, ("exact_match",)),
         Task("reversal", "rev:w= for lowercase words of 3-6 letters, answered reversed", _reversal_rows, ("exact_match",)),
         Task("sorting", "sort:d= for 4-6 digits, answered sorted; graded per-character credit", _sorting_rows, ("char_credit",)),
+        Task("sums_chat", "'What is 3 + 4? Reply with the number only.' and three rephrasings, single-digit pairs, for a pretrained "
+             "chat model (configs/smollm2_sums.yaml); 50 pairs held out whole", _sums_chat_rows, ("numeric_match", "format_regex"),
+             # format_regex's own default asks for <answer> tags; this task asks for the bare number.
+             settings=(("reward_kwargs", {"format_regex": {"pattern": r"\s*-?\d+\s*", "full_match": True}}),
+                       ("max_completion_length", 16))),
         Task("tool_addition", "a+b= for 3-4 digit a, b, with an add tool (<tool>add(a,b)</tool>); warm-started on a third of tool-use "
              "demonstrations", _tool_addition_rows, (), environment="tool_addition",
              settings=(("max_turns", 3), ("max_completion_length", 32), ("max_transcript_length", 96))),
