@@ -20,7 +20,8 @@ from grpo_lm.lm.distributed import local_shards, seeded_sampling, shard_seed
 STEPS = 2
 ARGS = ["--reward_funcs", "char_credit", "--prompts_per_step", "4", "--num_generations", "4", "--max_steps", str(STEPS),
         "--max_completion_length", "4", "--learning_rate", "1e-3", "--warmup_steps", "0", "--eval_strategy", "no",
-        "--num_eval_prompts", "4", "--save_steps", "0", "--device", "cpu", "--log_completions_steps", "1"]
+        "--num_eval_prompts", "4", "--save_steps", "0", "--device", "cpu", "--log_completions_steps", "1", "--logging_steps", "1"]
+# --logging_steps 1 (TRL's default is 10): a metrics row every step, compared step by step.
 
 
 def run_cli(tiny_model_dir: Path, data: Path, out: Path, *extra: str, processes: int = 1) -> subprocess.CompletedProcess:
@@ -71,7 +72,7 @@ def test_two_processes_make_the_update_of_one_with_accumulation(tiny_model_dir, 
     two = run_cli(tiny_model_dir, sevens_jsonl, tmp_path / "two", processes=2)
     assert one.returncode == 0, one.stderr[-3000:]
     assert two.returncode == 0, two.stderr[-3000:]
-    assert "on 2 process(es)" in two.stdout and two.stdout.count("Held-out accuracy: initial") == 1  # the main process talks
+    assert "on 2 process(es)" in two.stdout and two.stdout.count("Held-out rewards char_credit ") == 1  # the main process talks
 
     rows = {name: [json.loads(line) for line in (tmp_path / name / "metrics.jsonl").read_text().splitlines()] for name in ("one", "two")}
     assert len(rows["two"]) == STEPS  # one row per step, not one per process
@@ -112,13 +113,16 @@ def test_prompts_must_split_over_the_processes(tiny_model_dir, sevens_jsonl, tmp
 
 
 def test_two_process_resume_continues_the_same_run(tiny_model_dir, sevens_jsonl, tmp_path):
-    straight = run_cli(tiny_model_dir, sevens_jsonl, tmp_path / "straight", "--max_steps", "3", processes=2)
+    # A learning rate that does not depend on max_steps (TRL's default linear decay does), so the 2-step run that is resumed
+    # to 3 trains its first 2 steps as the 3-step straight run does.
+    constant = ("--lr_scheduler_type", "constant_with_warmup")
+    straight = run_cli(tiny_model_dir, sevens_jsonl, tmp_path / "straight", "--max_steps", "3", *constant, processes=2)
     assert straight.returncode == 0, straight.stderr[-3000:]
     # Finished at step 2 with checkpoints at steps 1 and 2 (the main process writes them), then continued to step 3.
-    first = run_cli(tiny_model_dir, sevens_jsonl, tmp_path / "resumed", "--max_steps", "2", "--save_steps", "1", processes=2)
+    first = run_cli(tiny_model_dir, sevens_jsonl, tmp_path / "resumed", "--max_steps", "2", "--save_steps", "1", *constant, processes=2)
     assert first.returncode == 0, first.stderr[-3000:]
     assert sorted(p.name for p in (tmp_path / "resumed").glob("checkpoint-*")) == ["checkpoint-1", "checkpoint-2"]
-    again = run_cli(tiny_model_dir, sevens_jsonl, tmp_path / "resumed", "--max_steps", "3", "--resume", processes=2)
+    again = run_cli(tiny_model_dir, sevens_jsonl, tmp_path / "resumed", "--max_steps", "3", "--resume", *constant, processes=2)
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.count("checkpoint-2: continuing from step 2 to step 3") == 1  # resumed there, said once
     a, b = (load_file(tmp_path / name / "final" / "model.safetensors") for name in ("straight", "resumed"))

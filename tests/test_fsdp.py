@@ -37,7 +37,7 @@ def train_args(model_dir: Path, data: Path, plugin: Path, out: Path, *extra: str
     return ["train", "--model_name_or_path", str(model_dir), "--dataset_name", str(data), "--reward_funcs", f"{plugin}:dense",
             "--prompts_per_step", "4", "--num_generations", "4", "--max_completion_length", "4", "--learning_rate", "1e-3",
             "--warmup_steps", "0", "--eval_strategy", "no", "--num_eval_prompts", "4", "--save_steps", "0", "--log_completions_steps", "0",
-            "--output_dir", str(out), *extra]
+            "--logging_steps", "1", "--output_dir", str(out), *extra]  # a metrics row every step (TRL's default is 10)
 
 
 def launch(args: list[str], processes: int, cwd: Path, background: bool = False, **env: str) -> subprocess.CompletedProcess | subprocess.Popen:

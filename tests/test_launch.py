@@ -25,7 +25,9 @@ GRPO_LM = str(Path(sys.executable).with_name("grpo-lm"))
 TORCHRUN = [sys.executable, "-m", "torch.distributed.run"]
 ACCELERATE = str(Path(sys.executable).with_name("accelerate"))
 SMALL = ["--prompts_per_step", "4", "--num_generations", "4", "--max_steps", "2", "--max_completion_length", "4",
-         "--num_eval_prompts", "4", "--eval_strategy", "no", "--save_steps", "0"]
+         "--num_eval_prompts", "4", "--eval_strategy", "no", "--save_steps", "0", "--logging_steps", "1"]
+# --num_eval_prompts evaluates before the first step and after the last; --logging_steps 1 (TRL's default is 10) writes a
+# metrics row every step, which assert_one_group counts.
 
 
 def launch(cmd: list[str], cwd: Path, **env: str) -> subprocess.CompletedProcess:
