@@ -254,7 +254,8 @@ def test_an_environment_runs_transcript_shows_its_turns_marked(browser, tiny_mod
     out = tmp_path / "episodes"
     done = run_cli("train", "--model_name_or_path", str(tiny_model_dir), "--dataset_name", str(sevens_jsonl), "--environment", f"{env}:Echo",
                    "--output_dir", str(out), "--max_steps", "2", "--num_generations", "4", "--prompts_per_step", "2", "--log_completions_steps", "1",
-                   "--max_completion_length", "4", "--max_turns", "3", "--max_transcript_length", "24", "--num_eval_prompts", "2")
+                   "--max_completion_length", "4", "--max_turns", "3", "--max_transcript_length", "24", "--num_eval_prompts", "2",
+                   "--seed", "0")  # the old default: under TRL's 42 no episode of these two steps got an observation
     assert done.returncode == 0, done.stderr[-3000:]
     rows = read_jsonl(out / "completions.jsonl")
     assert any(t.get("tool") for r in rows for t in r["turns"])  # some episode got an observation, marked a tool's
