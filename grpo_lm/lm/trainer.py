@@ -1076,26 +1076,6 @@ class GRPOTrainer:
                      f"{batch} (first -> last metrics row); {done}")
             return summary
         n = len(self.eval_rows)
-        if self.own_rewards:  # the user's rewards first, each before and after; exact-match accuracy after them
-            text = "rewards " + ", ".join(
-                f"{name} {_fmt(self.initial_eval.get(f'rewards/{name}/mean'))} -> {_fmt(final_eval.get(f'rewards/{name}/mean'))}"
-                for name in self.rewards.names)
-            for key in ("turns/mean", "tool_calls/mean"):
-                if key in final_eval:
-                    text += f", {key.removesuffix('/mean').replace('_', ' ')} {_fmt(self.initial_eval.get(key))} -> {_fmt(final_eval[key])}"
-            if self.has_answers:
-                before, after = self.initial_eval["accuracy"], final_eval["accuracy"]
-                se = f"SE {math.sqrt(after * (1 - after) / n):.3f}, " if n < 100 else ""
-                text += f"; accuracy (exact match) {before:.3f} -> {after:.3f} ({100 * (after - before):+.1f} pp, {se}{n} prompts, greedy)"
-            else:
-                text += f" ({n} prompts, greedy)"
-            self.log(f"Held-out {text}; {done}")
-            return summary
-        metric = self.headline_metric
-        before, after = self.initial_eval[metric], final_eval[metric]
-        gain = f"{100 * (after - before):+.1f} pp, " if metric == "accuracy" else ""
-        if metric == "accuracy" and len(self.eval_rows) < 100:  # a small evaluation's accuracy is a noisy figure: say how noisy
-            gain += f"SE {math.sqrt(after * (1 - after) / len(self.eval_rows)):.3f}, "
         optimised = ", ".join(f"{name} {_fmt(self.initial_eval.get(f'rewards/{name}/mean'))} -> {_fmt(final_eval.get(f'rewards/{name}/mean'))}"
                               for name in self.rewards.names)
         if not self.rewards.names:  # an environment's own reward, with no reward function beside it
@@ -1103,7 +1083,17 @@ class GRPOTrainer:
         for key in ("turns/mean", "tool_calls/mean"):  # an episode's length and tool use, where episodes ran
             if key in final_eval:
                 optimised += f", {key.removesuffix('/mean').replace('_', ' ')} {_fmt(self.initial_eval.get(key))} -> {_fmt(final_eval[key])}"
+        before, after = self.initial_eval.get("accuracy"), final_eval.get("accuracy")
+        # Accuracy's gain in points, and for a small evaluation how noisy the figure is.
+        gain = (f"{100 * (after - before):+.1f} pp, " + (f"SE {math.sqrt(after * (1 - after) / n):.3f}, " if n < 100 else "")
+                if self.has_answers else "")
+        if self.own_rewards:  # the user's rewards first, each before and after; exact-match accuracy after them
+            accuracy = (f"; accuracy (exact match) {before:.3f} -> {after:.3f} ({gain}{n} prompts, greedy)" if self.has_answers
+                        else f" ({n} prompts, greedy)")
+            self.log(f"Held-out rewards {optimised}{accuracy}; {done}")
+            return summary
+        metric = self.headline_metric
+        before, after = self.initial_eval[metric], final_eval[metric]
         self.log(f"Held-out {metric.removesuffix('_mean')}: initial {before:.3f} -> final {after:.3f} "
-                 f"({gain}{len(self.eval_rows)} prompts, greedy); rewards {optimised}; {self.step} steps, "
-                 f"{self.completions_sampled} completions, {wall_seconds:.0f} s. Outputs in {self.output_dir}/")
+                 f"({gain if metric == 'accuracy' else ''}{n} prompts, greedy); rewards {optimised}; {done}")
         return summary
