@@ -360,7 +360,7 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     share_prompt_forward: bool = True
     """Run each group's prompt once and reuse its keys and values for the G completions, in generation's prefill and in scoring (the same samples, log-probs and gradients, fewer prompt forwards). On the model's own forward, scoring does not share under gradient_checkpointing or chunked scoring, whose passes take no cache."""
     fast_decoder: bool = True
-    """Run a Llama-family decoder (Llama and SmolLM, Mistral without a sliding window, Qwen2, Qwen3; the built-in model is a Llama) through grpo_lm's own forward and decode loop, on the model's own parameters: the same maths, samples and gradients to float rounding, with fused matmuls, a complex-multiply rotary embedding and a preallocated KV cache. Other models, peft adapters, gradient_checkpointing and sharded engines use the model's own forward, and the log says which ran. Held-out evaluation always uses model.generate."""
+    """Run a Llama-family decoder (Llama and SmolLM, Mistral without a sliding window, Qwen2, Qwen3; the built-in model is a Llama) through grpo_lm's own forward and decode loop, on the model's own parameters: the same maths, samples and gradients to float rounding, with fused matmuls, a complex-multiply rotary embedding and a preallocated KV cache. LoRA adapters without dropout run on it too. Other models, adapters with dropout, gradient_checkpointing and sharded engines use the model's own forward, and the log says which ran. Held-out evaluation always uses model.generate."""
 
     bf16: bool = False
     """TRL's mixed precision: forwards run under bfloat16 autocast while the weights and optimizer stay in dtype (float32)."""
@@ -373,7 +373,7 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     lora_alpha: int = 32
     """LoRA scaling numerator: each update is scaled by lora_alpha / lora_r."""
     lora_dropout: float = 0.05
-    """Dropout on the adapter's input during training, in [0, 1)."""
+    """Dropout on the adapter's input during training, in [0, 1). TRL's ModelConfig default; 0 (peft's LoraConfig default) lets the adapter train on fast_decoder."""
     lora_target_modules: list[str] = field(default_factory=list)
     """Module names that get an adapter (e.g. q_proj,v_proj); empty means peft's all-linear: every linear layer but the output head (for builtin:tiny, q/k/v/o_proj and gate/up/down_proj)."""
     merge_adapter_on_save: bool = True

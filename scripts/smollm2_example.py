@@ -14,6 +14,7 @@ import random
 import re
 
 from datasets import Dataset
+from peft import LoraConfig
 
 from grpo_lm import GRPOConfig, GRPOTrainer
 
@@ -61,7 +62,6 @@ def main() -> None:
         max_completion_length=16,  # a bare number ends in 2-3 tokens; rambling is cut here and earns no format reward
         learning_rate=2e-4 if cli.use_peft else 1e-5,  # an adapter starts at zero and needs a larger step
         lr_scheduler_type="constant",
-        use_peft=cli.use_peft,
         eval_strategy="steps",  # greedy held-out accuracy before the first step, every eval_steps and after the last
         eval_steps=25,
         num_eval_prompts=100,
@@ -72,8 +72,10 @@ def main() -> None:
         bf16=False,
         overwrite=True,
     )
+    # peft's LoraConfig defaults to no dropout, which keeps the adapter on grpo_lm's fast forward.
+    peft_config = LoraConfig(r=16, lora_alpha=32, target_modules="all-linear", task_type="CAUSAL_LM") if cli.use_peft else None
     trainer = GRPOTrainer(model="smollm2", reward_funcs=[correct, number_only], args=args,
-                          train_dataset=train_dataset, eval_dataset=eval_dataset)
+                          train_dataset=train_dataset, eval_dataset=eval_dataset, peft_config=peft_config)
     summary = trainer.train()
     print("held-out strict accuracy:", summary["initial_eval"].get("accuracy"), "->", summary["final_eval"].get("accuracy"))
 

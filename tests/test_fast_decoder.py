@@ -127,7 +127,6 @@ def test_bfloat16_runs_and_agrees_to_bfloat16_rounding(tiny_model_dir):
     (lambda: decoder(Qwen2Config, Qwen2ForCausalLM, use_sliding_window=True, sliding_window=16, max_window_layers=1), "sliding attention window"),
     (lambda: gqa_llama(attention_dropout=0.1), "attention_dropout"),
     (lambda: gqa_llama(rope_parameters={"rope_type": "dynamic", "rope_theta": 10000.0, "factor": 2.0}), "rope type 'dynamic'"),
-    (lambda: get_peft_model(gqa_llama(), LoraConfig(r=2, target_modules=["q_proj"])), "PeftModel is not one of"),
     (lambda: GPT2LMHeadModel(GPT2Config(n_layer=1, n_embd=32, n_head=2, vocab_size=98)), "GPT2LMHeadModel"),
 ])
 def test_what_it_does_not_cover_is_named(make, reason):
@@ -140,10 +139,68 @@ def test_a_generation_config_that_only_generate_applies_is_refused():
     assert "generation_config.repetition_penalty" in fast_decoder.unsupported_reason(model)
 
 
-def test_a_lora_adapter_is_refused_at_layer_level_too():
-    model = gqa_llama()
-    peft = get_peft_model(model, LoraConfig(r=2, target_modules=["q_proj"]))
-    assert "not a plain nn.Linear" in fast_decoder.unsupported_reason(peft.get_base_model())
+LORA_TARGETS = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
+
+
+def with_lora(model: PreTrainedModel, **overrides):
+    """``model`` under a LoRA adapter on all seven projections, B drawn at random (peft starts it at 0, which would hide a wrong B A)."""
+    torch.manual_seed(3)
+    config = dict(r=4, lora_alpha=8, lora_dropout=0.0, target_modules=LORA_TARGETS, init_lora_weights=False)
+    return get_peft_model(model, LoraConfig(**{**config, **overrides}))
+
+
+def adapter_scores(model, r, **kwargs):
+    """A rollout's log-probs and entropies, and the gradient of their masked sum on each trainable (adapter) parameter."""
+    model.zero_grad()
+    logp, entropy = token_logprobs(model, r.prompt_ids, r.prompt_mask, r.completion_ids, r.completion_mask, temperature=0.7,
+                                   with_entropy=True, **kwargs)
+    (logp * r.completion_mask).sum().backward()
+    return logp.detach(), entropy, {n: p.grad.clone() for n, p in model.named_parameters() if p.requires_grad}
+
+
+@pytest.mark.parametrize("arch, targets", [("gqa", LORA_TARGETS), ("qwen2", LORA_TARGETS), ("qwen3", LORA_TARGETS),
+                                           ("gqa", ["k_proj", "o_proj", "up_proj", "down_proj"])])  # some of a fused projection's parts only
+@pytest.mark.parametrize("group_size", [1, 4])
+def test_a_lora_adapter_scores_samples_and_takes_gradients_as_peft(arch, targets, group_size):
+    """Under a LoRA adapter (dropout 0) the fast path is peft's forward: the same log-probs, the same gradient on every A and B
+    (unmerged under autograd, down_proj merged), and the same draws under one seed (merged); with the adapter disabled (the
+    reference under use_peft) it is the base model again."""
+    peft_model = with_lora(ARCHITECTURES[arch](), target_modules=targets)
+    tok = build_tokenizer()
+    assert fast_decoder.unsupported_reason(peft_model) is None
+    torch.manual_seed(0)
+    r = sample(peft_model, tok, PROMPTS, max_completion_length=6)
+    ref = adapter_scores(peft_model, r, group_size=group_size)
+    assert ref[2] and all(n.endswith(("lora_A.default.weight", "lora_B.default.weight")) for n in ref[2])
+    assert all(float(g.abs().max()) > 0 for g in ref[2].values())  # every A and B of every projection is reached
+    logp, entropy, grads = adapter_scores(peft_model, r, group_size=group_size, fast=True)
+    m = r.completion_mask.bool()
+    assert torch.allclose(logp[m], ref[0][m], atol=1e-5) and torch.allclose(entropy[m], ref[1][m], atol=1e-5)
+    for name, grad in ref[2].items():
+        # W + s B A and peft's W x + s B (A x) sum in different orders: A's gradient passes through a dense [out, in] one here,
+        # so its rounding is relative to the tensor's scale (|grad| up to ~20), not to each element.
+        assert float((grads[name] - grad).abs().max()) <= 5e-5 * float(grad.abs().max()), name
+    for seed in range(2):
+        torch.manual_seed(seed)
+        plain = sample(peft_model, tok, PROMPTS, max_completion_length=6, group_size=group_size)
+        torch.manual_seed(seed)
+        fast = sample(peft_model, tok, PROMPTS, max_completion_length=6, group_size=group_size, fast=True)
+        assert torch.equal(fast.completion_ids, plain.completion_ids)
+    with torch.no_grad(), peft_model.disable_adapter():
+        base = token_logprobs(peft_model, r.prompt_ids, r.prompt_mask, r.completion_ids, r.completion_mask, fast=True)[0]
+        expected = token_logprobs(peft_model.get_base_model(), r.prompt_ids, r.prompt_mask, r.completion_ids, r.completion_mask)[0]
+    assert torch.allclose(base[m], expected[m], atol=1e-5)
+    adapted = token_logprobs(peft_model, r.prompt_ids, r.prompt_mask, r.completion_ids, r.completion_mask, fast=True)[0].detach()
+    assert not torch.allclose(base[m], adapted[m], atol=1e-3)  # the adapter does change the model: the check above can fail
+
+
+@pytest.mark.parametrize("overrides, reason", [
+    ({"lora_dropout": 0.05}, "lora_dropout 0.05"),
+    ({"use_dora": True}, "DoRA"),
+    ({"target_modules": ["q_proj", "lm_head"]}, "output head"),
+])
+def test_an_adapter_the_fast_path_does_not_cover_is_named(overrides, reason):
+    assert reason in fast_decoder.unsupported_reason(with_lora(gqa_llama(), **overrides))
 
 
 def kept_in(lines: list[str]):
@@ -191,14 +248,29 @@ def test_the_trainer_takes_the_fast_path_and_learns_the_same(which, request, sev
     assert all(r["grad_norm"] > 0 for r in fast_rows)  # the rewards differ within groups: real updates
 
 
-def test_the_trainer_falls_back_under_lora(tiny_model_dir, sevens_jsonl, tmp_path):
+def lora_run(model_dir, data, out, **options) -> tuple[list[str], list[dict]]:
+    """Two steps of a LoRA run on the tiny model; its log lines and metric rows."""
     lines: list[str] = []
     cfg = GRPOConfig(**{**OLD_DEFAULTS, **dict(
-                     model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / "run"),
-                     reward_funcs=["char_credit"], num_generations=2, prompts_per_step=2, max_completion_length=3, max_steps=1,
-                     num_eval_prompts=2, eval_strategy="no", save_steps=0, use_peft=True, lora_r=2, seed=0)})
-    GRPOTrainer(args=cfg, log=kept_in(lines)).train()
-    assert any(line.startswith("forward: the model's own (PeftModel") for line in lines)
+                     model_name_or_path=str(model_dir), dataset_name=str(data), output_dir=str(out), num_generations=4, prompts_per_step=4,
+                     max_completion_length=4, max_steps=2, num_eval_prompts=2, eval_strategy="no", save_steps=0, use_peft=True,
+                     lora_r=4, learning_rate=3e-3, warmup_steps=0, seed=0), **options})
+    GRPOTrainer(reward_funcs=token_sum_mod_7, args=cfg, log=kept_in(lines)).train()
+    return lines, [json.loads(row) for row in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_the_trainer_takes_the_fast_path_under_lora_and_learns_the_same(tiny_model_dir, sevens_jsonl, tmp_path):
+    """use_peft with lora_dropout 0 runs on fast_decoder and takes the updates of the model's own forward; with dropout it falls back
+    and says why."""
+    fast_lines, fast_rows = lora_run(tiny_model_dir, sevens_jsonl, tmp_path / "fast", lora_dropout=0.0)
+    _, plain_rows = lora_run(tiny_model_dir, sevens_jsonl, tmp_path / "plain", lora_dropout=0.0, fast_decoder=False)
+    assert "forward: grpo_lm fast_decoder" in fast_lines
+    assert [r["reward"] for r in fast_rows] == [r["reward"] for r in plain_rows]
+    assert [r["loss"] for r in fast_rows] == pytest.approx([r["loss"] for r in plain_rows], abs=1e-5)
+    assert [r["grad_norm"] for r in fast_rows] == pytest.approx([r["grad_norm"] for r in plain_rows], rel=1e-3)
+    assert all(r["grad_norm"] > 0 for r in fast_rows)
+    lines, _ = lora_run(tiny_model_dir, sevens_jsonl, tmp_path / "dropout", max_steps=1)  # lora_dropout's default, 0.05
+    assert "forward: the model's own (lora_dropout 0.05 (the fast forward has no dropout; lora_dropout 0 runs here))" in lines
 
 
 @pytest.mark.parametrize("chunk_size", [1, 4])

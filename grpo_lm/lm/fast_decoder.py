@@ -45,8 +45,16 @@ log-probs, gradients and sampled tokens for each architecture). There is no drop
 with ``attention_dropout`` > 0 is refused, and no sliding window, so a model that uses one is
 refused. :func:`unsupported_reason` lists what is covered: one of the four classes, with
 ``nn.Linear`` projections, silu, and a rotary table that does not depend on the sequence length.
-Everything else runs through the model's own forward: peft adapters, other architectures, and (the
-trainer decides) gradient checkpointing, chunked scoring and the sharded engines.
+A peft LoRA adapter on the projections runs here too (:func:`projection`). Without gradients
+(sampling, the reference) each adapted weight is merged once per call, W + (alpha / r) B A: one
+matmul a projection, as for a plain model. Under autograd, q/k/v, o and gate/up keep W frozen and
+add the low-rank path (x A^T) B^T (:class:`LowRank`, the adapters of a fused projection side by
+side), so the backward pass forms no dense [out, in] weight gradient; ``down_proj``, whose input
+lives only inside :class:`SwiGLUDown`, is merged inside autograd instead. Either way it is peft's
+function, to float rounding. An adapter with dropout (p > 0), DoRA, a LoRA bias or a quantised base
+layer is not covered. Everything else runs
+through the model's own forward: other architectures, and (the trainer decides) gradient
+checkpointing, chunked scoring and the sharded engines.
 """
 
 from __future__ import annotations
@@ -56,6 +64,8 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from peft import PeftModel
+from peft.tuners.lora import Linear as LoraLinear
 from torch import nn
 from transformers import LlamaForCausalLM, MistralForCausalLM, PreTrainedModel, Qwen2ForCausalLM, Qwen3ForCausalLM
 from transformers.generation.logits_process import LogitsProcessorList, TemperatureLogitsWarper, TopKLogitsWarper, TopPLogitsWarper
@@ -72,8 +82,31 @@ PLAIN_GENERATION = {  # generation_config fields whose non-default values would 
 }
 
 
-def unsupported_reason(model: PreTrainedModel) -> str | None:
+def decoder_of(model: PreTrainedModel | PeftModel) -> PreTrainedModel:
+    """The decoder itself: a peft model's base model (whose projections carry the adapter), else the model."""
+    return model.get_base_model() if isinstance(model, PeftModel) else model
+
+
+def adapter_reason(m: nn.Module) -> str | None:
+    """Why the projection ``m`` is neither a plain ``nn.Linear`` nor a LoRA adapter that :func:`projection` covers (None when it is)."""
+    if type(m) is nn.Linear:
+        return None
+    if type(m) is not LoraLinear or type(m.base_layer) is not nn.Linear:
+        return "a projection is not a plain nn.Linear or a peft LoRA adapter on one (a quantised layer?)"
+    if len(m.active_adapters) > 1:
+        return f"{len(m.active_adapters)} LoRA adapters active at once"
+    name = m.active_adapters[0]
+    dropout = m.lora_dropout[name]
+    if isinstance(dropout, nn.Dropout) and dropout.p > 0:
+        return f"lora_dropout {dropout.p} (the fast forward has no dropout; lora_dropout 0 runs here)"
+    if m.use_dora.get(name) or getattr(m, "lora_bias", {}).get(name) or m.fan_in_fan_out:
+        return "a DoRA, LoRA-bias or fan_in_fan_out adapter"
+    return None
+
+
+def unsupported_reason(model: PreTrainedModel | PeftModel) -> str | None:
     """Why this module cannot run ``model`` (None when it can)."""
+    model = decoder_of(model)
     if type(model) not in COVERED:
         return f"{type(model).__name__} is not one of {', '.join(c.__name__ for c in COVERED)}"
     cfg = model.config
@@ -90,13 +123,59 @@ def unsupported_reason(model: PreTrainedModel) -> str | None:
     attn_parts = ("q_proj", "k_proj", "v_proj", "o_proj")
     linears = [getattr(layer.self_attn, n) for layer in model.model.layers for n in attn_parts]
     linears += [getattr(layer.mlp, n) for layer in model.model.layers for n in ("gate_proj", "up_proj", "down_proj")]
-    if any(type(m) is not nn.Linear for m in linears) or type(model.lm_head) is not nn.Linear or model.lm_head.bias is not None:
-        return "a projection is not a plain nn.Linear (an adapter or a quantised layer)"
+    reason = next((r for r in map(adapter_reason, linears) if r is not None), None)
+    if reason is not None:
+        return reason
+    if type(model.lm_head) is not nn.Linear or model.lm_head.bias is not None:
+        return "the output head is not a plain nn.Linear without a bias (an adapter or a quantised layer)"
     gen = model.generation_config
     for name, defaults in PLAIN_GENERATION.items():
         if getattr(gen, name, None) not in defaults:
             return f"generation_config.{name} = {getattr(gen, name)!r}, which only generate() applies"
     return None
+
+
+@dataclass
+class LowRank:
+    """A low-rank path added to a projection's output: ``F.linear(F.linear(x, a), b)``, b already scaled by alpha / r."""
+
+    a: torch.Tensor
+    """[R, in]: the adapters' A matrices, stacked (R = the sum of their ranks)."""
+    b: torch.Tensor
+    """[out, R]: their B matrices, block-diagonal, each scaled, rows arranged as the fused weight's."""
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        return F.linear(F.linear(x, self.a), self.b)  # [n, in] -> [n, R] -> [n, out]
+
+
+def projection(m: nn.Linear | LoraLinear, merge: bool) -> tuple[torch.Tensor, torch.Tensor | None, tuple[torch.Tensor, torch.Tensor] | None]:
+    """The weight [out, in] and bias [out] (or None) that ``m`` applies, and its adapter as (A [r, in], scaling * B [out, r]) or None.
+
+    With ``merge`` (or no active adapter: a plain layer, peft's ``disable_adapter()`` for the frozen reference, or an adapter
+    already merged into W), the adapter is folded into the weight, W + scaling B A, and None is returned for it."""
+    if type(m) is nn.Linear:
+        return m.weight, m.bias, None
+    base = m.base_layer
+    if m.disable_adapters or m.merged:
+        return base.weight, base.bias, None
+    name = m.active_adapters[0]
+    a, b, scaling = m.lora_A[name].weight, m.lora_B[name].weight, m.scaling[name]
+    if merge:  # B [out, r] @ A [r, in]; under autograd the gradients reach A and B through this product, W (frozen) gets none
+        return torch.addmm(base.weight, b, a, alpha=scaling), base.bias, None
+    return base.weight, base.bias, (a, b * scaling)
+
+
+def low_rank(parts: list[tuple[torch.Tensor, torch.Tensor, tuple | None]], arrange: list | None = None) -> LowRank | None:
+    """The adapters of fused projections (``parts`` as :func:`projection` returns them) as one :class:`LowRank`, or None if none has one.
+    ``arrange`` maps each part's B [out, r] to its rows' place in the fused weight (the q/k pairing and scale)."""
+    if all(lr is None for _, _, lr in parts):
+        return None
+    a_parts, b_parts = [], []
+    for j, (w, _, lr) in enumerate(parts):
+        a, b = lr if lr is not None else (w.new_zeros(0, w.shape[1]), w.new_zeros(w.shape[0], 0))
+        a_parts.append(a)
+        b_parts.append(arrange[j](b) if arrange else b)
+    return LowRank(torch.cat(a_parts), torch.block_diag(*b_parts))
 
 
 @dataclass
@@ -109,6 +188,8 @@ class Layer:
     """[(H + 2 KV) hd, D]: q (scaled unless q_norm carries the scale), k, v."""
     qkv_bias: torch.Tensor | None
     """[(H + 2 KV) hd], arranged as qkv, or None."""
+    qkv_lora: LowRank | None
+    """q, k and v's LoRA adapters, rows arranged as qkv, when they train unmerged; else None."""
     q_norm: torch.Tensor | None
     """[hd] per-head RMSNorm weight of q (Qwen3), paired and scaled, or None."""
     k_norm: torch.Tensor | None
@@ -116,11 +197,13 @@ class Layer:
     o: torch.Tensor
     """[D, H hd] output projection."""
     o_bias: torch.Tensor | None
+    o_lora: LowRank | None
     norm2: torch.Tensor
     """[D] post-attention RMSNorm weight."""
     gate_up: torch.Tensor | tuple[torch.Tensor, torch.Tensor]
     """[2 I, D]: gate, then up; under autograd the two [I, D] weights, which :class:`ConcatLinear` concatenates."""
     gate_up_bias: torch.Tensor | None
+    gate_up_lora: LowRank | None
     down: torch.Tensor
     """[D, I]."""
     down_bias: torch.Tensor | None
@@ -152,8 +235,10 @@ class Weights:
     """The RMSNorm epsilon."""
 
 
-def weights(model: PreTrainedModel) -> Weights:
-    """Gather and fuse the model's parameters (differentiable: gradients reach the model's own tensors)."""
+def weights(model: PreTrainedModel | PeftModel) -> Weights:
+    """Gather and fuse the model's parameters (differentiable: gradients reach the model's own tensors, or a LoRA adapter's)."""
+    training = torch.is_grad_enabled() and any(p.requires_grad for p in model.parameters())
+    model = decoder_of(model)
     cfg = model.config
     heads, kv_heads = cfg.num_attention_heads, cfg.num_key_value_heads
     head_dim = getattr(cfg, "head_dim", None) or cfg.hidden_size // heads
@@ -164,34 +249,37 @@ def weights(model: PreTrainedModel) -> Weights:
     def pair_rows(w: torch.Tensor, n: int) -> torch.Tensor:  # [n hd, ...] or [n hd]
         return w.view(n, head_dim, -1)[:, paired].reshape(n * head_dim, *w.shape[1:])
 
-    def fused(q: nn.Linear, k: nn.Linear, v: nn.Linear, scale: float, part: str) -> torch.Tensor | None:
-        ts = [getattr(q, part), getattr(k, part), getattr(v, part)]
+    def fused(q: tuple, k: tuple, v: tuple, scale: float, part: int) -> torch.Tensor | None:  # q, k, v as projection() gives them
+        ts = [q[part], k[part], v[part]]  # part 0: weights, 1: biases
         if all(t is None for t in ts):
             return None
-        qt, kt, vt = (t if t is not None else m.weight.new_zeros(m.out_features) for t, m in zip(ts, (q, k, v)))
+        qt, kt, vt = (t if t is not None else w.new_zeros(w.shape[0]) for t, (w, _, _) in zip(ts, (q, k, v)))
         return torch.cat([pair_rows(qt, heads) * scale, pair_rows(kt, kv_heads), vt])
 
-    def cat_bias(*ms: nn.Linear) -> torch.Tensor | None:
-        return None if all(m.bias is None for m in ms) else torch.cat([m.bias if m.bias is not None else m.weight.new_zeros(m.out_features)
-                                                                        for m in ms])
+    def cat_bias(*ps: tuple) -> torch.Tensor | None:
+        return None if all(b is None for _, b, _ in ps) else torch.cat([b if b is not None else w.new_zeros(w.shape[0]) for w, b, _ in ps])
 
-    training = torch.is_grad_enabled() and model.model.embed_tokens.weight.requires_grad
     layers = []
     for layer in model.model.layers:
         attn, mlp = layer.self_attn, layer.mlp
+        # Under autograd the adapters stay unmerged (no dense weight gradient), but down_proj's, whose input SwiGLUDown keeps inside.
+        q, k, v, o, gate, up = (projection(getattr(m, n), merge=not training)
+                                for m, n in ((attn, "q_proj"), (attn, "k_proj"), (attn, "v_proj"), (attn, "o_proj"), (mlp, "gate_proj"), (mlp, "up_proj")))
+        down = projection(mlp.down_proj, merge=True)
         q_norm, k_norm = getattr(attn, "q_norm", None), getattr(attn, "k_norm", None)
         # A per-head norm after the projection would undo a scale folded into it, so the scale moves into the norm's weight.
         scale = 1.0 if q_norm is not None else attn.scaling
         layers.append(Layer(
             norm1=layer.input_layernorm.weight,
-            qkv=fused(attn.q_proj, attn.k_proj, attn.v_proj, scale, "weight"),  # type: ignore[arg-type]
-            qkv_bias=fused(attn.q_proj, attn.k_proj, attn.v_proj, scale, "bias"),
+            qkv=fused(q, k, v, scale, 0),  # type: ignore[arg-type]
+            qkv_bias=fused(q, k, v, scale, 1),
+            qkv_lora=low_rank([q, k, v], [lambda b: pair_rows(b, heads) * scale, lambda b: pair_rows(b, kv_heads), lambda b: b]),
             q_norm=None if q_norm is None else q_norm.weight[paired] * attn.scaling,
             k_norm=None if k_norm is None else k_norm.weight[paired],
-            o=attn.o_proj.weight, o_bias=attn.o_proj.bias, norm2=layer.post_attention_layernorm.weight,
-            gate_up=(mlp.gate_proj.weight, mlp.up_proj.weight) if training else torch.cat([mlp.gate_proj.weight, mlp.up_proj.weight]),
-            gate_up_bias=cat_bias(mlp.gate_proj, mlp.up_proj),
-            down=mlp.down_proj.weight, down_bias=mlp.down_proj.bias))
+            o=o[0], o_bias=o[1], o_lora=low_rank([o]), norm2=layer.post_attention_layernorm.weight,
+            gate_up=(gate[0], up[0]) if training else torch.cat([gate[0], up[0]]),
+            gate_up_bias=cat_bias(gate, up), gate_up_lora=low_rank([gate, up]),
+            down=down[0], down_bias=down[1]))
     rotary = model.model.rotary_emb
     return Weights(model.model.embed_tokens.weight, layers, model.model.norm.weight, model.lm_head.weight,
                    rotary.inv_freq.float(), float(rotary.attention_scaling), heads, kv_heads, head_dim, cfg.rms_norm_eps)
@@ -279,7 +367,11 @@ def forward(w: Weights, segments: list[Segment], project: bool = True) -> tuple[
     x = embed(ids, w.embed)  # [n, D]
     new_kv: list[list[tuple[torch.Tensor, torch.Tensor]]] = [[] for _ in segments]
     for i, layer in enumerate(w.layers):
-        qkv = F.linear(F.rms_norm(x, (x.shape[-1],), layer.norm1, w.eps), layer.qkv, layer.qkv_bias).view(-1, h + 2 * kvh, hd)  # [n, H+2KV, hd]
+        normed = F.rms_norm(x, (x.shape[-1],), layer.norm1, w.eps)
+        qkv = F.linear(normed, layer.qkv, layer.qkv_bias)
+        if layer.qkv_lora is not None:
+            qkv = qkv + layer.qkv_lora(normed)
+        qkv = qkv.view(-1, h + 2 * kvh, hd)  # [n, H+2KV, hd]
         qk = qkv[:, :h + kvh]
         if layer.q_norm is not None:  # Qwen3: RMSNorm over each head's q and k, before the rotary
             qk = torch.cat([F.rms_norm(qk[:, :h], (hd,), layer.q_norm, w.eps), F.rms_norm(qk[:, h:], (hd,), layer.k_norm, w.eps)], dim=1)
@@ -300,10 +392,15 @@ def forward(w: Weights, segments: list[Segment], project: bool = True) -> tuple[
             scores = torch.matmul(q.reshape(b, kvh, g * s, hd), k.transpose(-1, -2)) + bias  # [b, KV, g*s, K]
             out = torch.matmul(key_softmax(scores).to(v.dtype), v)  # [b, KV, g*s, hd]
             outs.append(_pick(out.view(b, h, s, hd).transpose(1, 2).reshape(b * s, h * hd), pick))
-        x = x + F.linear(_flat(outs), layer.o, layer.o_bias)
+        attended = _flat(outs)  # [n, H hd]
+        x = x + F.linear(attended, layer.o, layer.o_bias)
+        if layer.o_lora is not None:
+            x = x + layer.o_lora(attended)
         normed = F.rms_norm(x, (x.shape[-1],), layer.norm2, w.eps)
         gate_up = (ConcatLinear.apply(normed, *layer.gate_up, layer.gate_up_bias) if isinstance(layer.gate_up, tuple)
                    else F.linear(normed, layer.gate_up, layer.gate_up_bias))
+        if layer.gate_up_lora is not None:
+            gate_up = gate_up + layer.gate_up_lora(normed)
         x = x + swiglu_down(gate_up, layer.down, layer.down_bias)
     kept = []
     for seg, pick, rows in zip(segments, picks, x.split(sizes)):
