@@ -49,8 +49,8 @@ LORA_TARGETS = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", 
 class BenchArgs:
     """Options of scripts/bench_real_model.py (both sides get the same unless a field says otherwise)."""
 
-    steps: int = 20
-    """Optimizer steps per run, one generation round each."""
+    steps: int = 10
+    """Optimizer steps per run, one generation round each (TRL takes about 30 s a step here: 3 pairs of both modes take about an hour)."""
     pairs: int = 3
     """Runs per side and mode, alternating ours, TRL, ours, TRL, ..."""
     seed: int = 0
@@ -269,7 +269,7 @@ def main(argv: list[str]) -> int:
     payload = {key: full[key] for key in ("trl_version", "model", "ours", "trl", "ratio_completions_per_s", "ratio_peak_rss_mb", "pairs", "targets")}
     payload |= {mode: results[mode] for mode in args.modes if mode != "full"}
     payload |= {"args": asdict(args), "date": datetime.now().strftime("%Y-%m-%d"), "machine": machine(), "code": code_state(),
-                "command": "python scripts/bench_real_model.py " + " ".join(argv), "wall_seconds": time.perf_counter() - started}
+                "command": " ".join(["python scripts/bench_real_model.py", *argv]), "wall_seconds": time.perf_counter() - started}
     out = ROOT / args.out
     (out / "real_model.json").write_text(json.dumps(payload, indent=2) + "\n")
     (out / "real_model.md").write_text(markdown({**payload, "full": full}))
