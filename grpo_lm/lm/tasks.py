@@ -184,13 +184,15 @@ TASKS: dict[str, Task] = {
                        ("max_completion_length", 16))),
         Task("tool_addition", "a+b= for 3-4 digit a, b, with an add tool (<tool>add(a,b)</tool>); warm-started on a third of tool-use "
              "demonstrations", _tool_addition_rows, (), environment="tool_addition",
-             settings=(("max_turns", 3), ("max_completion_length", 32), ("max_transcript_length", 96))),
+             # 100 steps, as configs/tool_addition.yaml: a step plays 128 episodes of up to 3 turns, so 800 would take ~20 minutes.
+             settings=(("max_turns", 3), ("max_completion_length", 32), ("max_transcript_length", 96), ("max_steps", 100))),
         Task("guess_number", "guess lo-hi: a hidden number in 8-16, told higher; or lower; after each guess; reward falls with the turns",
              _guess_number_rows, (), environment="guess_number",
              # A warm start that keeps its guesses inside the range, and a KL term: without them the entropy and the solved
              # rate collapsed within 200 steps (docs/environments.md).
              settings=(("max_turns", 6), ("max_completion_length", 4), ("max_transcript_length", 72),
-                       ("warmstart_target_accuracy", 0.45), ("beta", 0.04))),
+                       # 100 steps keep a first run within 5 minutes (200, configs/guess_number.yaml's, took 427 s on 2 cores).
+                       ("warmstart_target_accuracy", 0.45), ("beta", 0.04), ("max_steps", 100))),
     )
 }
 
