@@ -52,9 +52,8 @@ add the low-rank path (x A^T) B^T (:class:`LowRank`, the adapters of a fused pro
 side), so the backward pass forms no dense [out, in] weight gradient; ``down_proj``, whose input
 lives only inside :class:`SwiGLUDown`, is merged inside autograd instead. Either way it is peft's
 function, to float rounding. An adapter with dropout (p > 0), DoRA, a LoRA bias or a quantised base
-layer is not covered. Everything else runs
-through the model's own forward: other architectures, and (the trainer decides) gradient
-checkpointing, chunked scoring and the sharded engines.
+layer is not covered. Everything else runs through the model's own forward: other architectures,
+and (the trainer decides) gradient checkpointing, chunked scoring and the sharded engines.
 """
 
 from __future__ import annotations
