@@ -96,13 +96,12 @@ def run_child(spec: dict[str, Any]) -> dict[str, Any]:
     args, side, mode = BenchArgs(**spec["args"]), spec["side"], spec["mode"]
     torch.set_num_threads(args.threads)
     sys.path.insert(0, str(ROOT / "scripts"))
-    import random
-
     from peft import LoraConfig
-    from smollm2_example import correct, number_only, sums
+    from smollm2_example import correct, number_only, split
     from transformers import AutoTokenizer
 
     from grpo_lm.lm.evaluation import evaluate
+    from grpo_lm.lm.fetch import resolve_fetched
     from grpo_lm.outputs import peak_memory_mb
 
     if side == "trl":
@@ -111,9 +110,8 @@ def run_child(spec: dict[str, Any]) -> dict[str, Any]:
     else:
         from grpo_lm import GRPOConfig, GRPOTrainer
 
-    pairs = [(a, b) for a in range(10) for b in range(10)]
-    random.Random(1234).shuffle(pairs)  # the example's split
-    train_dataset, eval_dataset = sums(pairs[25:]), sums(pairs[:25])
+    train_dataset, eval_dataset = split()
+    model_path = str(resolve_fetched(args.model))  # one line naming `grpo-lm fetch` if it is missing or damaged
     counts = {"completions": 0, "tokens": 0}
 
     def counted(fn: Any) -> Any:
@@ -133,9 +131,9 @@ def run_child(spec: dict[str, Any]) -> dict[str, Any]:
         options |= {"overwrite": True}
     peft_config = (LoraConfig(r=args.lora_r, lora_alpha=args.lora_alpha, lora_dropout=0.0, target_modules=LORA_TARGETS, task_type="CAUSAL_LM")
                    if mode == "lora" else None)
-    tokenizer = AutoTokenizer.from_pretrained(spec["model_path"])
+    tokenizer = AutoTokenizer.from_pretrained(model_path)
     clock = step_clock()
-    trainer = GRPOTrainer(model=spec["model_path"], reward_funcs=[counted(correct), counted(number_only)], args=GRPOConfig(**options),
+    trainer = GRPOTrainer(model=model_path, reward_funcs=[counted(correct), counted(number_only)], args=GRPOConfig(**options),
                           train_dataset=train_dataset, processing_class=tokenizer, peft_config=peft_config,
                           **({"callbacks": [clock]} if side == "trl" else {}))
     rows = eval_dataset.to_list()
@@ -201,7 +199,8 @@ def markdown(results: dict[str, Any]) -> str:
              f"transformers {results['machine']['transformers']}, {a['threads']} threads, float32. `scripts/smollm2_example.py`'s task and "
              f"rewards, {a['steps']} steps of 32 completions (4 prompts x 8), at most 16 tokens; {a['pairs']} runs per side, alternating. "
              f"Regenerate: `{results['command']}` ({results['wall_seconds'] / 60:.0f} min). Code: commit {results['code']['commit'][:10]}.", "",
-             "| mode | side | completions/s, median [min-max] | s per step | tokens per completion | peak RSS MB | held-out before -> after (median; after: min-max) |",
+             "| mode | side | completions/s, median [min-max] | s per step | tokens per completion | peak RSS MB | "
+             "held-out before -> after (median; after: min-max) |",
              "|---|---|---|---|---|---|---|"]
     for mode in a["modes"]:
         r = results[mode]
@@ -216,11 +215,13 @@ def markdown(results: dict[str, Any]) -> str:
     for mode in a["modes"]:
         met = ", ".join(f"{k} {'met' if v else '**not met**'}" for k, v in results[mode]["targets"].items())
         lines.append(f"- {mode}: {met}")
-    lines += ["", "## Runs", "", "| mode | pair | side | seed | train s | completions/s | peak RSS MB | held-out before -> after | train reward first 5 -> last 5 |",
+    lines += ["", "## Runs", "", "| mode | pair | side | seed | train s | completions/s | peak RSS MB | held-out before -> after | "
+              "train reward first 5 -> last 5 |",
               "|---|---|---|---|---|---|---|---|---|"]
     for mode in a["modes"]:
         for r in results[mode]["ours"]["runs"] + results[mode]["trl"]["runs"]:
-            lines.append(f"| {mode} | {r['pair']} | {r['side']} | {r['seed']} | {r['train_seconds']:.0f} | {r['completions'] / r['train_seconds']:.2f} | "
+            lines.append(f"| {mode} | {r['pair']} | {r['side']} | {r['seed']} | {r['train_seconds']:.0f} | "
+                         f"{r['completions'] / r['train_seconds']:.2f} | "
                          f"{r['peak_rss_mb']:,.0f} | {r['heldout_before']:.2f} -> {r['heldout_after']:.2f} | "
                          f"{r['train_reward_first5']:.2f} -> {r['train_reward_last5']:.2f} |")
     return "\n".join(lines) + "\n"
@@ -243,10 +244,6 @@ def main(argv: list[str]) -> int:
         Path(spec["result"]).write_text(json.dumps(run_child(spec), indent=2))
         return 0
     args = parse(argv)
-    model_path = Path.home() / ".cache" / "grpo_lm" / "models" / args.model / "model"
-    if not (model_path / "config.json").is_file():
-        print(f"model: {args.model} is not fetched; run `grpo-lm fetch {args.model}` first", file=sys.stderr)
-        return 2
     work, started = (ROOT / args.work_dir).resolve(), time.perf_counter()
     results: dict[str, Any] = {"args": asdict(args)}
     trl_version = ""
@@ -255,10 +252,13 @@ def main(argv: list[str]) -> int:
         for pair in range(args.pairs):
             for side in ("ours", "trl"):
                 name, seed = f"{mode}-{side}-{pair}", args.seed + pair
-                spec = {"args": asdict(args), "side": side, "mode": mode, "seed": seed, "model_path": str(model_path),
-                        "run_dir": str(work / "runs" / name)}
+                spec = {"args": asdict(args), "side": side, "mode": mode, "seed": seed, "run_dir": str(work / "runs" / name)}
                 t = time.perf_counter()
-                run = {"side": side, "pair": pair, "seed": seed, **launch(spec, work, name, args.threads, script=Path(__file__))}
+                try:
+                    run = {"side": side, "pair": pair, "seed": seed, **launch(spec, work, name, args.threads, script=Path(__file__))}
+                except RuntimeError as exc:  # the child's log ends with its one-line error (e.g. the model is not fetched)
+                    print(exc, file=sys.stderr)
+                    return 2
                 trl_version = run["trl_version"] or trl_version
                 print(f"{name}: {run['completions'] / run['train_seconds']:.2f} completions/s, {statistics.median(run['step_seconds']):.1f} s/step, "
                       f"peak {run['peak_rss_mb']:,.0f} MB, held-out {run['heldout_before']:.2f} -> {run['heldout_after']:.2f} "

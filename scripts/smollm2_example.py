@@ -30,6 +30,13 @@ def sums(pairs: list[tuple[int, int]]) -> Dataset:
     ])
 
 
+def split() -> tuple[Dataset, Dataset]:
+    """(train, held-out): one split for every seed, 75 pairs trained on and 25 pairs (100 prompts) held out whole."""
+    pairs = [(a, b) for a in range(10) for b in range(10)]
+    random.Random(1234).shuffle(pairs)
+    return sums(pairs[25:]), sums(pairs[:25])
+
+
 def correct(completions, answer, **kwargs):
     """1 if the first number of the reply is the sum (the model's own "3 + 4 = 7" starts with 3)."""
     firsts = [NUMBER.search(c[0]["content"]) for c in completions]
@@ -49,9 +56,7 @@ def main() -> None:
     parser.add_argument("--use_peft", action="store_true", help="train a LoRA adapter (peft) instead of every weight")
     cli = parser.parse_args()
 
-    pairs = [(a, b) for a in range(10) for b in range(10)]
-    random.Random(1234).shuffle(pairs)  # one split for every seed: 25 pairs (100 prompts) held out whole, 75 pairs trained on
-    train_dataset, eval_dataset = sums(pairs[25:]), sums(pairs[:25])
+    train_dataset, eval_dataset = split()
 
     args = GRPOConfig(
         output_dir=cli.output_dir,

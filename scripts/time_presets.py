@@ -70,14 +70,16 @@ def write(payload: dict, out: Path) -> str:
     lines = ["# First run of each built-in preset, warm start included", "",
              f"{payload['cores']} cores, `grpo-lm train --task T` on an empty model cache. Regenerate: "
              f"`{payload['command']}`. Wall time is the whole process; the bar is {payload['limit_s']:.0f} s.", "",
-             "| task | date | first run, s | of it in train() (warm start excluded) | warm-start steps | RL steps | held-out | before -> after | within the bar |",
+             "| task | date | first run, s | of it in train() (warm start excluded) | warm-start steps | RL steps | held-out | before -> after | "
+             "within the bar |",
              "|---|---|---|---|---|---|---|---|---|"]
     for r in payload["runs"]:
         if r["wall_seconds"] is None:
             lines.append(f"| `{r['task']}` | {r['date']} | stopped at {r['stopped_after_s']:.0f} | - | - | - | - | - | **no**: `{r['stopped_at']}` |")
             continue
         ok = "yes" if r["wall_seconds"] <= payload["limit_s"] else "**no**"
-        lines.append(f"| `{r['task']}` | {r['date']} | {r['wall_seconds']:.0f} | {r['training_seconds']:.0f} | {r['warmstart_steps']} | {r['steps']} | "
+        lines.append(f"| `{r['task']}` | {r['date']} | {r['wall_seconds']:.0f} | {r['training_seconds']:.0f} | {r['warmstart_steps']} | "
+                     f"{r['steps']} | "
                      f"{r['headline']} | {fmt(r['before'])} -> {fmt(r['after'])} | {ok} |")
     (out / "presets.md").write_text("\n".join(lines) + "\n")
     return "\n".join(lines)

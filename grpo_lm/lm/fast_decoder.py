@@ -262,8 +262,8 @@ def weights(model: PreTrainedModel | PeftModel) -> Weights:
     for layer in model.model.layers:
         attn, mlp = layer.self_attn, layer.mlp
         # Under autograd the adapters stay unmerged (no dense weight gradient), but down_proj's, whose input SwiGLUDown keeps inside.
-        q, k, v, o, gate, up = (projection(getattr(m, n), merge=not training)
-                                for m, n in ((attn, "q_proj"), (attn, "k_proj"), (attn, "v_proj"), (attn, "o_proj"), (mlp, "gate_proj"), (mlp, "up_proj")))
+        q, k, v, o = (projection(getattr(attn, n), merge=not training) for n in ("q_proj", "k_proj", "v_proj", "o_proj"))
+        gate, up = (projection(getattr(mlp, n), merge=not training) for n in ("gate_proj", "up_proj"))
         down = projection(mlp.down_proj, merge=True)
         q_norm, k_norm = getattr(attn, "q_norm", None), getattr(attn, "k_norm", None)
         # A per-head norm after the projection would undo a scale folded into it, so the scale moves into the norm's weight.
@@ -272,7 +272,7 @@ def weights(model: PreTrainedModel | PeftModel) -> Weights:
             norm1=layer.input_layernorm.weight,
             qkv=fused(q, k, v, scale, 0),  # type: ignore[arg-type]
             qkv_bias=fused(q, k, v, scale, 1),
-            qkv_lora=low_rank([q, k, v], [lambda b: pair_rows(b, heads) * scale, lambda b: pair_rows(b, kv_heads), lambda b: b]),
+            qkv_lora=low_rank([q, k, v], [lambda b, scale=scale: pair_rows(b, heads) * scale, lambda b: pair_rows(b, kv_heads), lambda b: b]),
             q_norm=None if q_norm is None else q_norm.weight[paired] * attn.scaling,
             k_norm=None if k_norm is None else k_norm.weight[paired],
             o=o[0], o_bias=o[1], o_lora=low_rank([o]), norm2=layer.post_attention_layernorm.weight,
