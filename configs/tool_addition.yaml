@@ -9,5 +9,6 @@ num_generations: 8
 prompts_per_step: 16
 learning_rate: 1.0e-4
 max_steps: 100
+warmstart_learning_rate: 3.0e-4
 beta: 0.0
 seed: 0

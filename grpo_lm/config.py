@@ -146,6 +146,8 @@ class ModelConfig:
     """The built-in model's supervised warm start stops once greedy accuracy on a validation slice reaches this, leaving room for RL to show a gain."""
     warmstart_max_steps: int = 3000
     """Upper bound on supervised warm-start steps for the built-in model."""
+    warmstart_learning_rate: float = 1e-3
+    """AdamW learning rate of the built-in model's warm start (tool_addition's preset 3e-4: at 1e-3 its warm start did not reach the target within 5 minutes)."""
 
     def __post_init__(self) -> None:
         self._take_model_init_kwargs()
@@ -157,6 +159,8 @@ class ModelConfig:
             raise ConfigError(f"seed: must be in [0, 2**32 - 1] (NumPy's seed range), got {self.seed}")
         if self.warmstart_max_steps < 1:
             raise ConfigError(f"warmstart_max_steps: must be >= 1, got {self.warmstart_max_steps}")
+        if not self.warmstart_learning_rate > 0:
+            raise ConfigError(f"warmstart_learning_rate: must be > 0, got {self.warmstart_learning_rate}")
         if not 0 < self.warmstart_target_accuracy <= 1:
             raise ConfigError(f"warmstart_target_accuracy: must be in (0, 1], got {self.warmstart_target_accuracy}")
 

@@ -47,6 +47,7 @@ def test_a_multi_turn_task_presets_its_episode_lengths_under_yaml_and_flags(tmp_
     """Defaults < the task's settings < YAML < flags: `--task tool_addition` alone gets turns long enough for a tool call."""
     preset = parse(["--task", "tool_addition"])
     assert (preset.max_turns, preset.max_completion_length, preset.max_transcript_length) == (3, 32, 96)
+    assert (preset.warmstart_learning_rate, parse([]).warmstart_learning_rate) == (3e-4, 1e-3)  # its slow warm start, sped up
     cfg_file = tmp_path / "c.yaml"
     cfg_file.write_text("task: guess_number\nmax_turns: 5\n")
     cfg = parse(["--config", str(cfg_file), "--max_transcript_length", "80"])
@@ -80,6 +81,7 @@ def test_a_python_config_too_short_for_the_tasks_turns_is_refused_in_one_line(tm
         (["--num_generations", "1"], None, "num_generations: a group needs at least 2"),
         (["--learning_rate", "-1e-3"], None, "learning_rate: must be > 0"),
         (["--epsilon", "0"], None, "epsilon: must be > 0"),
+        (["--warmstart_learning_rate", "0"], None, "warmstart_learning_rate: must be > 0, got 0"),
         (["--num_generations", "four"], None, "num_generations: expected int, got 'four'"),
         (["--loss_type", "bnpo"], None, "loss_type: 'bnpo' is a TRL variant that grpo-lm does not implement; choose grpo, dapo, dr_grpo"),
         (["--loss_type", "ppo"], None, "loss_type: must be one of grpo, dapo, dr_grpo"),

@@ -5,6 +5,7 @@ import os
 import signal
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -119,6 +120,10 @@ def test_builtin_tiny_is_warm_started_once_then_cached(tmp_path, capsys):
     assert main(args) == 0
     again = capsys.readouterr().err
     assert "warm start step" not in again and "Preparing the built-in tiny model" not in again  # cached: nothing is built
+    assert main([*args, "--warmstart_learning_rate", "3e-4"]) == 0  # another recipe is another cache entry, built anew
+    assert "Preparing the built-in tiny model" in capsys.readouterr().err
+    built = [json.loads(p.read_text()) for p in (Path(os.environ["GRPO_LM_CACHE"]) / "builtin-tiny").glob("*/warmstart.json")]
+    assert sorted(r["learning_rate"] for r in built if r["max_steps"] == 20) == [3e-4, 1e-3]
 
 
 def test_generate_prints_prompt_and_completion(tiny_model_dir, capsys):

@@ -59,6 +59,7 @@ def resolve_model_path(
     warmstart_target_accuracy: float,
     warmstart_max_steps: int,
     max_completion_length: int,
+    warmstart_learning_rate: float = 1e-3,
     gguf_file: str | None = None,
     progress: Callable[[int, float], None] | None = None,
     log: Callable[[str], None] | None = None,
@@ -68,7 +69,8 @@ def resolve_model_path(
     the directory) is dequantized once into the cache; ``log`` is told of a build or a conversion."""
     if model_name_or_path == BUILTIN_TINY:
         return str(builtin_tiny(train, data_key, target_accuracy=warmstart_target_accuracy, max_steps=warmstart_max_steps,
-                                max_completion_length=max_completion_length, progress=progress, log=log))
+                                max_completion_length=max_completion_length, learning_rate=warmstart_learning_rate,
+                                progress=progress, log=log))
     path = Path(model_name_or_path).expanduser()
     if model_name_or_path in FETCHABLE and not path.exists():
         if gguf_file:

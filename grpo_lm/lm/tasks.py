@@ -185,7 +185,9 @@ TASKS: dict[str, Task] = {
         Task("tool_addition", "a+b= for 3-4 digit a, b, with an add tool (<tool>add(a,b)</tool>); warm-started on a third of tool-use "
              "demonstrations", _tool_addition_rows, (), environment="tool_addition",
              # 100 steps, as configs/tool_addition.yaml: a step plays 128 episodes of up to 3 turns, so 800 would take ~20 minutes.
-             settings=(("max_turns", 3), ("max_completion_length", 32), ("max_transcript_length", 96), ("max_steps", 100))),
+             # Warm start at 3e-4: at 1e-3 it had not reached its target after 610 steps (4.6 min); 3e-4 did at step 260.
+             settings=(("max_turns", 3), ("max_completion_length", 32), ("max_transcript_length", 96), ("max_steps", 100),
+                       ("warmstart_learning_rate", 3e-4))),
         Task("guess_number", "guess lo-hi: a hidden number in 8-16, told higher; or lower; after each guess; reward falls with the turns",
              _guess_number_rows, (), environment="guess_number",
              # A warm start that keeps its guesses inside the range, and a KL term: without them the entropy and the solved

@@ -41,7 +41,7 @@ CHAT_TEMPLATE = ("{% for message in messages %}<|{{ message['role'] }}|>{{ messa
                  "{% if message['role'] == 'assistant' %}{{ eos_token }}{% endif %}{% endfor %}"
                  "{% if add_generation_prompt %}<|assistant|>{% endif %}")
 """Each turn as <|role|>content (an assistant turn ends with EOS), then <|assistant|>: every character is in the vocabulary."""
-WARMSTART = {"batch_size": 64, "learning_rate": 1e-3, "eval_every": 10, "validation_rows": 200, "seed": 0}
+WARMSTART = {"batch_size": 64, "eval_every": 10, "validation_rows": 200, "seed": 0}
 
 
 def cache_root() -> Path:
@@ -118,6 +118,7 @@ def warm_start(
     target_accuracy: float,
     max_steps: int,
     max_completion_length: int,
+    learning_rate: float,
     progress: Callable[[int, float], None] | None = None,
 ) -> dict[str, float]:
     """Supervised steps until validation greedy accuracy >= target_accuracy (or max_steps)."""
@@ -127,7 +128,7 @@ def warm_start(
     # A demonstration's first model turn is what validation asks for: the warm start stops once the model has its format.
     val = [{**r, "answer": r["demonstration"][0]} if r.get("demonstration") else r for r in val]
     rng = random.Random(WARMSTART["seed"])
-    opt = torch.optim.AdamW(model.parameters(), lr=WARMSTART["learning_rate"])
+    opt = torch.optim.AdamW(model.parameters(), lr=learning_rate)
     accuracy, step = 0.0, 0
     model.train()
     while step < max_steps:
@@ -154,12 +155,13 @@ def builtin_tiny(
     target_accuracy: float,
     max_steps: int,
     max_completion_length: int,
+    learning_rate: float = 1e-3,
     progress: Callable[[int, float], None] | None = None,
     log: Callable[[str], None] | None = None,
 ) -> Path:
     """Path of the warm-started tiny model for this data, building and caching it if needed; ``log`` hears only of a build."""
     recipe = {"arch": ARCH_VERSION, "data": data_key, "target": target_accuracy, "max_steps": max_steps,
-              "max_completion_length": max_completion_length, **WARMSTART}
+              "max_completion_length": max_completion_length, "learning_rate": learning_rate, **WARMSTART}
     digest = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
     path = cache_root() / "builtin-tiny" / digest
     if (path / "config.json").is_file():
@@ -172,7 +174,7 @@ def builtin_tiny(
     with torch.random.fork_rng():
         model = build_model(tokenizer, seed=WARMSTART["seed"])
         stats = warm_start(model, tokenizer, train, target_accuracy=target_accuracy, max_steps=max_steps,
-                           max_completion_length=max_completion_length, progress=progress)
+                           max_completion_length=max_completion_length, learning_rate=learning_rate, progress=progress)
     # Write beside the final path, then rename: a crash never leaves a half-written cache entry.
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{digest}-"))

@@ -160,7 +160,7 @@ def prepare_model(cfg: Any, data: DatasetDict, data_key: str, log: Any = print, 
                                   f"'{cfg.answer_column}' column; give answer_column or a model of your own")
         path = resolve_model_path(cfg.model_name_or_path, train=data["train"], data_key=data_key,
                                   warmstart_target_accuracy=cfg.warmstart_target_accuracy,
-                                  warmstart_max_steps=cfg.warmstart_max_steps,
+                                  warmstart_max_steps=cfg.warmstart_max_steps, warmstart_learning_rate=cfg.warmstart_learning_rate,
                                   max_completion_length=cfg.max_completion_length, gguf_file=cfg.gguf_file, progress=progress, log=log)
         model, tokenizer = load_model_and_tokenizer(path, dtype=cfg.dtype, trust_remote_code=cfg.trust_remote_code, tokenizer=tokenizer)
     if is_conversational(data["train"][0]["prompt"]):
