@@ -190,18 +190,17 @@ def load_trainer_state(checkpoint: Path) -> dict[str, Any]:
                                              "(an older or altered checkpoint)") from None
 
 
-def load_model_weights(model: Any, directory: Path, adapter: bool) -> None:
-    """Load ``model/`` of an LM checkpoint into ``model``: the LoRA adapter (``adapter``) or every weight, each accounted for.
+def load_model_weights(model: Any, directory: Path, load_adapter: Callable[[Any, Path], None] | None = None) -> None:
+    """Load ``model/`` of an LM checkpoint into ``model``: every weight, or with ``load_adapter`` (the caller's LoRA loader,
+    :func:`grpo_lm.lm.models.load_adapter_weights`) the adapter alone, each accounted for.
 
     Raises :class:`UnreadableCheckpoint` naming the weights file when it is missing, truncated or corrupt, or lacks weights.
     """
-    if adapter:
+    if load_adapter is not None:
         from peft.utils import SAFETENSORS_WEIGHTS_NAME
 
-        from grpo_lm.lm.models import load_adapter_weights
-
         with reading(directory / SAFETENSORS_WEIGHTS_NAME):
-            load_adapter_weights(model, directory)
+            load_adapter(model, directory)
         return
     from transformers.utils import logging
 

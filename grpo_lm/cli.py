@@ -40,7 +40,7 @@ def _model_and_data(cfg: Any) -> tuple[Any, Any, Any]:
     """The data and the model, on the configured device (``auto``: a visible GPU, as train's accelerate picks for one process)."""
     import torch
 
-    from grpo_lm.lm.trainer import check_prompt_lengths, load_data, prepare_model
+    from grpo_lm.lm.preparation import check_prompt_lengths, load_data, prepare_model
 
     data, key = load_data(cfg)
     model, tokenizer, _ = prepare_model(cfg, data, key, log=lambda m: print(m, file=sys.stderr))
@@ -53,8 +53,8 @@ def evaluate(argv: list[str]) -> int:
     cfg = parse_args(EvalConfig, argv, "grpo-lm eval", "Greedy accuracy and mean reward of a model on a task's held-out split.")
     require_single_process("grpo-lm eval")  # N launched copies would each do the whole job
     from grpo_lm.lm.evaluation import evaluate as run_eval
+    from grpo_lm.lm.preparation import reward_names
     from grpo_lm.lm.scoring import RewardSet
-    from grpo_lm.lm.trainer import reward_names
 
     model, tokenizer, data = _model_and_data(cfg)
     rows = data["test"].select(range(min(cfg.num_eval_prompts, len(data["test"])))).to_list()

@@ -17,30 +17,18 @@ type or refused with a :class:`ConfigError`.
 **Defaults.** Every option that TRL 1.20's ``GRPOConfig`` also has defaults to TRL's value, so a
 TRL script that leans on its defaults trains the same thing here (``learning_rate`` 1e-6,
 ``loss_type`` dapo, ``lr_scheduler_type`` linear, ``seed`` 42, 3 epochs, ``max_completion_length``
-512, ``logging_steps`` 10, ...). The few exceptions are :data:`TRL_DEFAULT_EXCEPTIONS`, each with its
-reason; ``tests/test_trl_defaults.py`` compares every shared field with ``trl.GRPOConfig``'s.
+512, ``logging_steps`` 10, ...). The few exceptions, each with its reason, are
+:data:`grpo_lm.trl_options.TRL_DEFAULT_EXCEPTIONS`; ``tests/test_trl_defaults.py`` compares every
+shared field with ``trl.GRPOConfig``'s.
 There is no prompt-length cap unless ``max_prompt_length`` is given: the model's context is the limit.
 
-**The built-in tasks' preset.** The built-in tasks (``task``, used when neither ``dataset_name`` nor
-the API's ``train_dataset`` gives the data) keep the values they were tuned with:
-:data:`grpo_lm.lm.tasks.BUILTIN_PRESET` (learning rate 1e-4, 8 tokens, the overview's ``grpo`` loss,
-constant schedule after 10 warm-up updates, seed 0, 800 steps of 16 prompts, held-out evaluation
-every 100 steps, a metrics row every step, ...) plus each task's own ``Task.settings``. They apply
-to every option the user did not set, in the same order on both paths:
+**The built-in tasks' preset.** The built-in tasks keep the values they were tuned with (learning rate
+1e-4, 8 tokens, the overview's ``grpo`` loss, seed 0, 800 steps, ...), applied to every option the user
+did not set: :mod:`grpo_lm.presets` gives the values and the rule, on the command line and in Python.
+The algorithmic variants (Dr. GRPO, GSPO, CoRPO, Reg-GRPO, ...) are opt-in.
 
-    dataclass defaults (TRL's)  <  the built-in task's preset  <  YAML  <  flags / keyword arguments
-
-- the command line and YAML files: :func:`grpo_lm.argparsing.resolve` asks :meth:`TaskConfig.presets`;
-- Python: ``GRPOConfig(...)`` itself holds TRL's defaults (the data is not known yet); it remembers
-  which options were passed by name, and :class:`grpo_lm.GRPOTrainer` applies the preset to the
-  others (:meth:`GRPOConfig.apply_presets`) when the data is a built-in task, never with
-  ``train_dataset`` or ``dataset_name``. A preset value is also skipped where the user gave the TRL
-  option it would contradict (``per_device_train_batch_size`` for ``prompts_per_step``,
-  ``num_train_epochs`` for ``max_steps``, ``warmup_ratio`` for ``warmup_steps``).
-
-So ``grpo-lm train`` with no arguments, ``GRPOTrainer().train()`` and ``configs/addition.yaml`` are
-the same toy run, while ``GRPOTrainer(model, rewards, args=GRPOConfig(...), train_dataset=ds)``
-trains with TRL's defaults. The algorithmic variants (Dr. GRPO, GSPO, CoRPO, Reg-GRPO, ...) are opt-in.
+**Where the rest lives.** The checks every config gets (names, types, ranges, cross-field rules) are
+:mod:`grpo_lm.config_checks`; TRL's spellings, names and refused options, :mod:`grpo_lm.trl_options`.
 
 **Evaluation.** ``eval_strategy`` (``no`` | ``steps`` | ``epoch``) and ``eval_steps`` have TRL's
 meaning; grpo-lm's evaluation is greedy on ``num_eval_prompts`` held-out prompts (500 by default),
@@ -53,69 +41,25 @@ and ``final_eval`` as null and says so in its last line.
 from __future__ import annotations
 
 import copy
-import functools
 import math
 import os
 import typing
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
 from grpo_lm.advantages import BASELINES, SCALES
-from grpo_lm.argparsing import coerce, unknown_option
+from grpo_lm.argparsing import coerce
+from grpo_lm.config_checks import check_field_types, check_grpo_options, checked_options
 from grpo_lm.errors import ConfigError
 from grpo_lm.losses import LOSS_TYPES
-from grpo_lm.trl_options import is_trl_default
+from grpo_lm.presets import task_presets
+from grpo_lm.trl_options import normalise_trl_values, resolve_trl_names
 
-LORA_FIELDS = ("lora_r", "lora_alpha", "lora_dropout", "lora_target_modules", "merge_adapter_on_save")
-"""GRPOConfig options that only mean something with use_peft; setting one without it is refused rather than ignored."""
 DEFAULT_NUM_EVAL_PROMPTS = 500
 """Held-out prompts scored at each evaluation when num_eval_prompts is not given."""
 
-TRL_DEFAULT_EXCEPTIONS: dict[str, str] = {
-    "bf16": "TRL's None means bfloat16 autocast unless fp16 is set, even on a CPU (a TRL user there writes bf16=False); grpo-lm "
-            "is a CPU-first project where bfloat16 autocast is slower and less exact, so it is off unless asked for",
-    "gradient_checkpointing": "TRL's None turns activation checkpointing on; here it is off (False), since it costs a forward "
-                              "pass per backward and sends the model off fast_decoder, and the models this project trains fit without it",
-}
-"""GRPOConfig options whose default is not TRL 1.20's, each with the reason (tests/test_trl_defaults.py allows only these)."""
-
-PRESET_ALIASES: dict[str, tuple[str, ...]] = {
-    "prompts_per_step": ("per_device_train_batch_size",),
-    "max_steps": ("num_train_epochs",),
-    "warmup_steps": ("warmup_ratio",),
-}
-"""A preset value for the key is skipped where the user gave one of these TRL options, which would contradict it."""
 
 
-def checked_options(cls: type) -> type:
-    """Wrap a config dataclass's ``__init__``: options by keyword only; a TRL-only option at TRL's default is dropped, and
-    any other unknown name (or a TRL-only option set to something else) raises :func:`unknown_option`'s ConfigError.
-    The names passed are kept as ``_given`` (not a field), for the built-in preset."""
-    init = cls.__init__
-    names = [f.name for f in fields(cls) if f.init]
-
-    @functools.wraps(init)
-    def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
-        if args:
-            raise ConfigError(f"{cls.__name__}: give options by name, e.g. {cls.__name__}(output_dir='runs/x')")
-        for key in [k for k in kwargs if k not in names]:
-            if is_trl_default(key, kwargs[key]):
-                del kwargs[key]
-            else:
-                raise unknown_option(key, names, cls.__name__)
-        # The options passed by name: the built-in task's preset (GRPOConfig.apply_presets) fills in only the others.
-        object.__setattr__(self, "_given", frozenset(kwargs))
-        init(self, **kwargs)
-
-    cls.__init__ = __init__  # type: ignore[method-assign]
-    return cls
-
-
-def check_field_types(cfg: Any) -> None:
-    """Coerce every field to its annotated type, as YAML and flags are, so a config built in Python gets the same one-line errors."""
-    hints = typing.get_type_hints(type(cfg))
-    for f in fields(cfg):
-        setattr(cfg, f.name, coerce(f.name, getattr(cfg, f.name), hints[f.name]))
 
 
 @dataclass
@@ -190,19 +134,8 @@ class TaskConfig:
 
     @classmethod
     def presets(cls, values: dict[str, Any]) -> dict[str, Any]:
-        """The built-in task's preset for the options not in ``values`` (those the user gave): the values the built-in tasks
-        were tuned with (:data:`grpo_lm.lm.tasks.BUILTIN_PRESET`) and the task's own ``Task.settings`` (a multi-turn task's
-        episode lengths, guess_number's warm start and KL term). None with ``dataset_name`` or an unknown task (refused
-        later); a key whose TRL alias was given (:data:`PRESET_ALIASES`) is left out. The API's ``train_dataset`` is the
-        trainer's to check: it applies no preset then."""
-        from grpo_lm.lm.tasks import BUILTIN_PRESET, TASKS
-
-        task = TASKS.get(values.get("task", cls.task))
-        if task is None or values.get("dataset_name"):
-            return {}
-        preset = {**dict(BUILTIN_PRESET), **dict(task.settings)}
-        return {k: v for k, v in preset.items()
-                if k not in values and not any(alias in values for alias in PRESET_ALIASES.get(k, ()))}
+        """The built-in task's preset for the options not in ``values`` (:func:`grpo_lm.presets.task_presets`)."""
+        return task_presets(values, cls.task)
 
     # --- data ---
     task: str = "addition"
@@ -444,141 +377,16 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     """Replace a finished or partial run already in output_dir."""
 
     def __post_init__(self) -> None:
-        self._normalise_trl_values()
+        normalise_trl_values(self)
         check_field_types(self)
         ModelConfig.__post_init__(self)
         TaskConfig.__post_init__(self)
         RewardConfig.__post_init__(self)
         SamplingConfig.__post_init__(self)
-        self._resolve_trl_names()
-        for name in ("num_generations", "prompts_per_step", "num_iterations", "max_nonfinite_steps", "gradient_accumulation_steps",
-                     "logging_steps"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
-        for name in ("max_completions", "eval_steps", "save_steps", "log_completions_steps", "warmup_steps", "micro_batch_size",
-                     "save_total_limit", "num_completions_to_log"):
-            if getattr(self, name) is not None and getattr(self, name) < 0:
-                raise ConfigError(f"{name}: must be >= 0, got {getattr(self, name)}")
-        if self.max_turns < 1:
-            raise ConfigError(f"max_turns: must be >= 1 (model turns per episode), got {self.max_turns}")
-        if self.max_transcript_length < 1:
-            raise ConfigError(f"max_transcript_length: must be >= 1, got {self.max_transcript_length}")
-        if not self.tool_timeout > 0:
-            raise ConfigError(f"tool_timeout: must be > 0 seconds, got {self.tool_timeout}")
-        if self.eval_steps is not None and self.eval_steps >= 1 and not float(self.eval_steps).is_integer():
-            raise ConfigError(f"eval_steps: a count of steps (>= 1) must be whole, or a fraction in (0, 1); got {self.eval_steps}")
-        if self.max_steps < 1 and self.max_steps != -1:
-            raise ConfigError(f"max_steps: must be >= 1, or -1 to train for num_train_epochs; got {self.max_steps}")
-        if self.warmup_steps >= 1 and not float(self.warmup_steps).is_integer():
-            raise ConfigError(f"warmup_steps: a count of updates (>= 1) must be whole, or a fraction in (0, 1); got {self.warmup_steps}")
-        for name in ("adam_beta1", "adam_beta2"):
-            if not 0 <= getattr(self, name) < 1:
-                raise ConfigError(f"{name}: must be in [0, 1), got {getattr(self, name)}")
-        if self.adam_epsilon <= 0:
-            raise ConfigError(f"adam_epsilon: must be > 0, got {self.adam_epsilon}")
-        if self.num_completions_to_print is not None and self.num_completions_to_print < 1:
-            raise ConfigError(f"num_completions_to_print: must be >= 1 or null (all), got {self.num_completions_to_print}")
-        if self.num_generations < 2:
-            raise ConfigError(f"num_generations: a group needs at least 2 completions, got {self.num_generations}")
-        if self.learning_rate <= 0:
-            raise ConfigError(f"learning_rate: must be > 0, got {self.learning_rate}")
-        if self.epsilon <= 0:
-            raise ConfigError(f"epsilon: must be > 0, got {self.epsilon}")
-        if self.epsilon_high is not None and self.epsilon_high <= 0:
-            raise ConfigError(f"epsilon_high: must be > 0 or null, got {self.epsilon_high}")
-        if self.beta < 0:
-            raise ConfigError(f"beta: must be >= 0, got {self.beta}")
-        if self.max_grad_norm < 0:
-            raise ConfigError(f"max_grad_norm: must be >= 0, got {self.max_grad_norm}")
-        if self.loss_type == "reg_grpo" and self.importance_sampling_level != "token":
-            raise ConfigError("importance_sampling_level: sequence is GSPO's clipped ratio; reg_grpo has no clip, so leave it at token")
-        if self.loss_type == "reg_grpo" and self.micro_batch_size % self.num_generations:
-            raise ConfigError(f"micro_batch_size: reg_grpo standardises within groups, so it must be a multiple of num_generations ({self.num_generations})")
-        if self.baseline != "group_mean" and self.scale_rewards == "group":
-            raise ConfigError(f"baseline: '{self.baseline}' does not centre each group, so a group's std may be 0; set scale_rewards to batch or none")
-        if self.baseline != "group_mean" and self.corpo_threshold is not None:
-            raise ConfigError("corpo_threshold: CoRPO defines its own baseline; leave baseline at group_mean")
-        if not 0 < self.baseline_ema_decay < 1:
-            raise ConfigError(f"baseline_ema_decay: must be in (0, 1), got {self.baseline_ema_decay}")
-        if self.max_dynamic_sampling_rounds < 0:
-            raise ConfigError(f"max_dynamic_sampling_rounds: must be >= 0, got {self.max_dynamic_sampling_rounds}")
-        if self.corpo_threshold is not None and self.scale_rewards != "none":
-            raise ConfigError("corpo_threshold: CoRPO's advantage is R - max(group mean, threshold), unscaled; also set scale_rewards: none")
-        if self.logprob_chunk_size is not None and self.logprob_chunk_size < 0:
-            raise ConfigError(f"logprob_chunk_size: must be >= 0 (0 = unchunked) or null (automatic), got {self.logprob_chunk_size}")
-        if self.lora_r < 1:
-            raise ConfigError(f"lora_r: must be >= 1, got {self.lora_r}")
-        if self.lora_alpha <= 0:
-            raise ConfigError(f"lora_alpha: must be > 0, got {self.lora_alpha}")
-        if not 0 <= self.lora_dropout < 1:
-            raise ConfigError(f"lora_dropout: must be in [0, 1), got {self.lora_dropout}")
-        if not self.use_peft:
-            for f in (f for f in fields(self) if f.name in LORA_FIELDS):
-                default = f.default_factory() if f.default is MISSING else f.default  # type: ignore[misc]
-                if getattr(self, f.name) != default:
-                    raise ConfigError(f"{f.name}: applies only to a LoRA run; also set use_peft: true, or leave {f.name} out")
-        if self.prompts_per_step % self.gradient_accumulation_steps:
-            raise ConfigError(f"gradient_accumulation_steps: must divide prompts_per_step ({self.prompts_per_step}), got {self.gradient_accumulation_steps}")
-        if self.dynamic_sampling and self.gradient_accumulation_steps > 1:
-            raise ConfigError("dynamic_sampling: refills the whole batch in rounds, so it needs gradient_accumulation_steps: 1")
-        if self.resume and self.overwrite:
-            raise ConfigError("resume and overwrite: choose one")
-        self._check_fsdp()
+        resolve_trl_names(self)
+        check_grpo_options(self)
         object.__setattr__(self, "_resolved", {f.name: copy.deepcopy(getattr(self, f.name)) for f in fields(self)})  # see apply_presets
         assert self.scale_rewards in SCALES and self.loss_type in LOSS_TYPES and self.baseline in BASELINES
-
-    def _check_fsdp(self) -> None:
-        """fsdp: TRL's space-separated options, of which FSDP2 here takes full_shard or shard_grad_op (and auto_wrap)."""
-        words = (self.fsdp or "").split()
-        if not words:
-            return
-        modes = [w for w in words if w in ("full_shard", "shard_grad_op")]
-        other = [w for w in words if w not in ("full_shard", "shard_grad_op", "auto_wrap")]
-        if other or len(modes) != 1:
-            raise ConfigError(f"fsdp: {self.fsdp!r}; give full_shard or shard_grad_op (optionally with auto_wrap): offload and hybrid "
-                              "sharding are not implemented")
-
-    def _normalise_trl_values(self) -> None:
-        """TRL's spellings of values that mean ours: scale_rewards true/false, report_to as a list or "none"."""
-        if isinstance(self.scale_rewards, bool):
-            self.scale_rewards = "group" if self.scale_rewards else "none"
-        if isinstance(self.report_to, (list, tuple)):
-            trackers = [t for t in self.report_to if t != "none"]
-            if len(trackers) > 1:
-                raise ConfigError(f"report_to: one tracker at a time, got {', '.join(trackers)}")
-            self.report_to = trackers[0] if trackers else "none"
-        if self.report_to == "all":
-            raise ConfigError("report_to: 'all' is not taken here; name one tracker: tensorboard, wandb or trackio")
-
-    def _resolve_trl_names(self) -> None:
-        """Turn TRL's names into ours where they overlap: batch size, warm-up ratio, checkpointing; refuse the two given at odds."""
-        if self.activation_checkpointing is not None:
-            self.gradient_checkpointing = self.activation_checkpointing
-        if self.warmup_ratio is not None:
-            if not 0 <= self.warmup_ratio < 1:
-                raise ConfigError(f"warmup_ratio: must be in [0, 1), got {self.warmup_ratio}")
-            if self.warmup_steps not in (0, self.warmup_ratio):
-                raise ConfigError("warmup_ratio: set warmup_ratio or warmup_steps, not both")
-            self.warmup_steps = self.warmup_ratio
-        if self.num_train_epochs is not None and self.num_train_epochs <= 0:
-            raise ConfigError(f"num_train_epochs: must be > 0, got {self.num_train_epochs}")
-        given = getattr(self, "_given", None)
-        processes = self.world_size * self.gradient_accumulation_steps
-        if self.prompts_per_step is None or given is None or "per_device_train_batch_size" in given:
-            # prompts per step = completions per process and accumulation step x processes x steps / G, as TRL's generation batch
-            completions = self.per_device_train_batch_size * processes
-            if self.per_device_train_batch_size < 1 or completions % self.num_generations:
-                raise ConfigError(f"per_device_train_batch_size: {self.per_device_train_batch_size} completions x {self.world_size} process(es) "
-                                  f"x {self.gradient_accumulation_steps} accumulation step(s) is not a multiple of num_generations "
-                                  f"({self.num_generations}); make it one")
-            prompts = completions // self.num_generations
-            if self.prompts_per_step not in (None, prompts) and (given is None or "prompts_per_step" in given):
-                raise ConfigError(f"per_device_train_batch_size: it makes {prompts} prompts per step, but prompts_per_step is "
-                                  f"{self.prompts_per_step}; set one of them")
-            self.prompts_per_step = prompts
-        elif (self.prompts_per_step * self.num_generations) % processes == 0:
-            # prompts_per_step given, the batch size not: the batch size it makes, so that the config reads consistently
-            self.per_device_train_batch_size = self.prompts_per_step * self.num_generations // processes
 
     @property
     def world_size(self) -> int:

@@ -1,16 +1,20 @@
-"""The options of TRL 1.20's ``GRPOConfig`` (its ``TrainingArguments`` included) that grpo-lm does not implement, with TRL's defaults.
+"""TRL 1.20's ``GRPOConfig`` beside ours: the options grpo-lm does not implement, TRL's spellings of our values, the TRL
+names that set ours, and the defaults that are not TRL's.
 
-A TRL script passes them by habit. Given at TRL's default value, which changes nothing in TRL, or
-at a value in :data:`SAME_HERE`, which describes what grpo-lm does anyway, such an option is
+A TRL script passes the unimplemented options (:data:`UNIMPLEMENTED`) by habit. Given at TRL's default value, which changes
+nothing in TRL, or at a value in :data:`SAME_HERE`, which describes what grpo-lm does anyway, such an option is
 accepted and dropped. Any other value stops with a one-line :class:`ConfigError` that names it, so
 no setting is ever silently ignored. The names and defaults were read off
 ``dataclasses.fields(trl.GRPOConfig)`` of trl 1.20.0; the options grpo-lm implements (see
-:mod:`grpo_lm.config`) are left out.
+:mod:`grpo_lm.config`) are left out. :func:`normalise_trl_values` and :func:`resolve_trl_names` run in every
+``GRPOConfig``'s ``__post_init__``.
 """
 
 from __future__ import annotations
 
 from typing import Any
+
+from grpo_lm.errors import ConfigError
 
 TRL_VERSION = "1.20.0"
 
@@ -194,3 +198,56 @@ def _same(value: Any, expected: Any) -> bool:
         return bool(value == expected)
     except Exception:  # noqa: BLE001 - a value without a plain equality (a tensor, an object) is not TRL's default
         return False
+
+
+TRL_DEFAULT_EXCEPTIONS: dict[str, str] = {
+    "bf16": "TRL's None means bfloat16 autocast unless fp16 is set, even on a CPU (a TRL user there writes bf16=False); grpo-lm "
+            "is a CPU-first project where bfloat16 autocast is slower and less exact, so it is off unless asked for",
+    "gradient_checkpointing": "TRL's None turns activation checkpointing on; here it is off (False), since it costs a forward "
+                              "pass per backward and sends the model off fast_decoder, and the models this project trains fit without it",
+}
+"""GRPOConfig options whose default is not TRL 1.20's, each with the reason (tests/test_trl_defaults.py allows only these)."""
+
+
+def normalise_trl_values(cfg: Any) -> None:
+    """TRL's spellings of values that mean ours: scale_rewards true/false, report_to as a list or "none"."""
+    if isinstance(cfg.scale_rewards, bool):
+        cfg.scale_rewards = "group" if cfg.scale_rewards else "none"
+    if isinstance(cfg.report_to, (list, tuple)):
+        trackers = [t for t in cfg.report_to if t != "none"]
+        if len(trackers) > 1:
+            raise ConfigError(f"report_to: one tracker at a time, got {', '.join(trackers)}")
+        cfg.report_to = trackers[0] if trackers else "none"
+    if cfg.report_to == "all":
+        raise ConfigError("report_to: 'all' is not taken here; name one tracker: tensorboard, wandb or trackio")
+
+
+def resolve_trl_names(cfg: Any) -> None:
+    """Turn TRL's names into ours where they overlap: batch size, warm-up ratio, checkpointing; refuse the two given at odds."""
+    if cfg.activation_checkpointing is not None:
+        cfg.gradient_checkpointing = cfg.activation_checkpointing
+    if cfg.warmup_ratio is not None:
+        if not 0 <= cfg.warmup_ratio < 1:
+            raise ConfigError(f"warmup_ratio: must be in [0, 1), got {cfg.warmup_ratio}")
+        if cfg.warmup_steps not in (0, cfg.warmup_ratio):
+            raise ConfigError("warmup_ratio: set warmup_ratio or warmup_steps, not both")
+        cfg.warmup_steps = cfg.warmup_ratio
+    if cfg.num_train_epochs is not None and cfg.num_train_epochs <= 0:
+        raise ConfigError(f"num_train_epochs: must be > 0, got {cfg.num_train_epochs}")
+    given = getattr(cfg, "_given", None)
+    processes = cfg.world_size * cfg.gradient_accumulation_steps
+    if cfg.prompts_per_step is None or given is None or "per_device_train_batch_size" in given:
+        # prompts per step = completions per process and accumulation step x processes x steps / G, as TRL's generation batch
+        completions = cfg.per_device_train_batch_size * processes
+        if cfg.per_device_train_batch_size < 1 or completions % cfg.num_generations:
+            raise ConfigError(f"per_device_train_batch_size: {cfg.per_device_train_batch_size} completions x {cfg.world_size} process(es) "
+                              f"x {cfg.gradient_accumulation_steps} accumulation step(s) is not a multiple of num_generations "
+                              f"({cfg.num_generations}); make it one")
+        prompts = completions // cfg.num_generations
+        if cfg.prompts_per_step not in (None, prompts) and (given is None or "prompts_per_step" in given):
+            raise ConfigError(f"per_device_train_batch_size: it makes {prompts} prompts per step, but prompts_per_step is "
+                              f"{cfg.prompts_per_step}; set one of them")
+        cfg.prompts_per_step = prompts
+    elif (cfg.prompts_per_step * cfg.num_generations) % processes == 0:
+        # prompts_per_step given, the batch size not: the batch size it makes, so that the config reads consistently
+        cfg.per_device_train_batch_size = cfg.prompts_per_step * cfg.num_generations // processes

@@ -238,17 +238,17 @@ def run_ours(spec: dict[str, Any]) -> dict[str, Any]:
     trainer = GRPOTrainer(args=ours_config(args, spec["seed"], spec["model_path"], run_dir))
     # Record the prompt stream the trainer draws (observing only): TRL is then fed exactly these rows, in this order.
     drawn: list[dict[str, Any]] = []
-    draw = trainer.next_prompts
+    draw = trainer.sampler.next_prompts
 
     def recording(n: int) -> list[dict[str, Any]]:
         rows = draw(n)
         drawn.extend(rows)
         return rows
 
-    trainer.next_prompts = recording  # type: ignore[method-assign]
-    import grpo_lm.lm.trainer as trainer_module
+    trainer.sampler.next_prompts = recording  # type: ignore[method-assign]
+    import grpo_lm.lm.rollouts as rollouts_module
 
-    generate = clock_sampling(trainer_module, "sample", args.batch_size, lambda a, k: len(a[2]))  # sample(model, tokenizer, prompts, ...)
+    generate = clock_sampling(rollouts_module, "sample", args.batch_size, lambda a, k: len(a[2]))  # sample(model, tokenizer, prompts, ...)
     start = time.perf_counter()
     summary = trainer.train()
     wall = time.perf_counter() - start
@@ -425,7 +425,9 @@ def run_profile(spec: dict[str, Any]) -> dict[str, Any]:
     import torch.nn.functional as F
     from torch.profiler import ProfilerActivity, profile
 
+    import grpo_lm.lm.rollouts as rollouts_module
     import grpo_lm.lm.trainer as trainer_module
+    import grpo_lm.lm.update as update_module
     from grpo_lm.lm.evaluation import evaluate
     from grpo_lm.lm.generation import completion_mask, sample
 
@@ -440,12 +442,12 @@ def run_profile(spec: dict[str, Any]) -> dict[str, Any]:
 
     # 2. Our step, phase by phase: timers around the trainer's calls (the trainer itself is unchanged).
     timer = PhaseTimer()
-    trainer_module.sample = timer.wrap(trainer_module.sample, "generation")
-    trainer_module.policy_loss = timer.wrap(trainer_module.policy_loss, "forward")
-    trainer.logprobs = timer.wrap(trainer.logprobs, lambda: "forward" if torch.is_grad_enabled() else "logprob_recompute")
+    rollouts_module.sample = timer.wrap(rollouts_module.sample, "generation")
+    update_module.policy_loss = timer.wrap(update_module.policy_loss, "forward")
+    trainer.updater.logprobs = timer.wrap(trainer.updater.logprobs, lambda: "forward" if torch.is_grad_enabled() else "logprob_recompute")
     trainer.accelerator.backward = timer.wrap(trainer.accelerator.backward, "backward")
     trainer.accelerator.clip_grad_norm_ = timer.wrap(trainer.accelerator.clip_grad_norm_, "optimizer")
-    trainer.optimizer.step = timer.wrap(trainer.optimizer.step, "optimizer")
+    trainer.updater.optimizer.step = timer.wrap(trainer.updater.optimizer.step, "optimizer")
     # torch's scheduler notices the wrapped step and warns that it may be called out of order; it is not.
     warnings.filterwarnings("ignore", message="Seems like `optimizer.step\\(\\)` has been overridden")
     totals: dict[str, float] = defaultdict(float)
@@ -461,7 +463,9 @@ def run_profile(spec: dict[str, Any]) -> dict[str, Any]:
         losses = trainer.optimize(rollout, batch["advantages"])
         t2 = time.perf_counter()
         trainer.step += 1
-        trainer.step_metrics(rollout, batch, losses, t2 - t0)
+        trainer.run_log.step_metrics(batch, losses, step=trainer.step, completions_sampled=trainer.sampler.completions_sampled,
+                                     num_tokens=trainer.num_tokens, learning_rate=float(trainer.updater.scheduler.get_last_lr()[0]),
+                                     step_time=t2 - t0, peak_mb=peak_memory_mb(trainer.accelerator.device))
         t3 = time.perf_counter()
         totals["generate_and_score"] += t1 - t0
         totals["optimize"] += t2 - t1
@@ -497,7 +501,7 @@ def run_profile(spec: dict[str, Any]) -> dict[str, Any]:
     top_ops = [{"op": e.key, "self_cpu_ms_per_step": e.self_cpu_time_total / 1e3 / 2, "calls_per_step": e.count / 2} for e in ops]
 
     # 4. Generation on one step's batch: raw model.generate and our sample() as the trainer calls it (prefill shared per group).
-    rows = trainer.next_prompts(args.prompts_per_step)
+    rows = trainer.sampler.next_prompts(args.prompts_per_step)
     prompts = [r["prompt"] for r in rows for _ in range(args.num_generations)]
     tokenizer.padding_side = "left"
     enc = tokenizer(prompts, return_tensors="pt", padding=True, add_special_tokens=False)
@@ -515,7 +519,7 @@ def run_profile(spec: dict[str, Any]) -> dict[str, Any]:
     raw = time_generation(model, raw_generate, args.generate_repeats)
     ours_sample = time_generation(
         model, lambda: int(sample(model, tokenizer, prompts, max_completion_length=args.max_completion_length,
-                                  group_size=trainer.prompt_group_size, fast=trainer.fast).completion_mask.sum()),
+                                  group_size=trainer.sampler.prompt_group_size, fast=trainer.sampler.fast).completion_mask.sum()),
         args.generate_repeats)
 
     # 5. The roofline: FLOPs per generated token at the mean attended context of the rollouts.

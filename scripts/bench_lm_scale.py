@@ -160,7 +160,8 @@ def run_ours(spec: dict[str, Any]) -> dict[str, Any]:
     trainer.train()
     metrics = [json.loads(line) for line in (Path(spec["run_dir"]) / "metrics.jsonl").read_text().splitlines()]
     return {"step_seconds": [m["step_time"] for m in metrics], "peak_rss_mb": metrics[-1]["memory/peak_mb"],
-            "completion_tokens": [m["completions/mean_length"] * batch for m in metrics], "forward": "fast_decoder" if trainer.fast else "own"}
+            "completion_tokens": [m["completions/mean_length"] * batch for m in metrics],
+            "forward": "fast_decoder" if trainer.sampler.fast else "own"}
 
 
 def run_trl(spec: dict[str, Any]) -> dict[str, Any]:

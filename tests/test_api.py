@@ -71,7 +71,7 @@ def test_trl_script_trains_a_chat_model_on_conversations(tmp_path, tiny_chat_mod
 
     tokenizer = AutoTokenizer.from_pretrained(out / "final")
     assert tokenizer.chat_template and AutoModelForCausalLM.from_pretrained(out / "final") is not None
-    rollout, _ = trainer.sample_groups(chat_rows(1))
+    rollout, _ = trainer.sampler.sample_groups(chat_rows(1), step=0)
     assert tokenizer.decode(rollout.prompt_ids[0][rollout.prompt_mask[0].bool()]).endswith("<|im_start|>assistant\n")
 
 
@@ -224,9 +224,9 @@ def test_bf16_is_mixed_precision_with_float32_weights(tmp_path, tiny_model_dir, 
     rows = [{"prompt": f"{i}+1=", "answer": str(i + 1)} for i in range(40)]
     trainer = GRPOTrainer(model=str(tiny_model_dir), reward_funcs=completion_length, args=trl_config(tmp_path / "run", bf16=True, fast_decoder=fast),
                           train_dataset=Dataset.from_list(rows), log=lambda *_: None)
-    rollout, _ = trainer.sample_groups(rows[:2])
+    rollout, _ = trainer.sampler.sample_groups(rows[:2], step=0)
     with torch.no_grad():
-        mixed, _ = trainer.logprobs(trainer.model, rollout, slice(None))
+        mixed, _ = trainer.updater.logprobs(trainer.model, rollout, slice(None))
         full, _ = token_logprobs(trainer.model, rollout.prompt_ids, rollout.prompt_mask, rollout.completion_ids, rollout.completion_mask,
                                  group_size=4, fast=fast)
     assert all(p.dtype == torch.float32 for p in trainer.model.parameters())

@@ -12,7 +12,8 @@ import torch
 
 import grpo_lm.advantages
 import grpo_lm.classic.trainer as classic_trainer
-import grpo_lm.lm.trainer as lm_trainer
+import grpo_lm.lm.rollouts as lm_rollouts
+import grpo_lm.lm.update as lm_update
 import grpo_lm.losses
 from grpo_lm.argparsing import parse_args
 from grpo_lm.classic.config import ClassicConfig
@@ -152,8 +153,8 @@ def test_step_collector_resets_at_episode_ends_and_keeps_the_final_observation()
 
 
 def test_both_modes_use_the_one_advantage_and_loss_functions():
-    assert classic_trainer.group_advantages is grpo_lm.advantages.group_advantages is lm_trainer.group_advantages
-    assert classic_trainer.policy_loss is grpo_lm.losses.policy_loss is lm_trainer.policy_loss
+    assert classic_trainer.group_advantages is grpo_lm.advantages.group_advantages is lm_rollouts.group_advantages
+    assert classic_trainer.policy_loss is grpo_lm.losses.policy_loss is lm_update.policy_loss
 
 
 def test_classic_grpo_calls_the_shared_core(tmp_path, monkeypatch):

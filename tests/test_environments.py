@@ -143,7 +143,7 @@ def test_an_episode_batch_masks_observations_and_groups_through_the_shared_core(
     assert torch.allclose(batch["advantages"], group_advantages(env_rewards, 4, scale="group"))
     losses = trainer.optimize(rollout, batch["advantages"], batch["shards"])
     with torch.no_grad():
-        _, entropy = trainer.logprobs(trainer.model, rollout, slice(0, 8), with_entropy=True)
+        _, entropy = trainer.updater.logprobs(trainer.model, rollout, slice(0, 8), with_entropy=True)
     m = rollout.completion_mask.float()
     assert losses["entropy"] == pytest.approx(float((entropy * m).sum() / m.sum()), rel=1e-4)
 

@@ -22,7 +22,7 @@ import torch
 from support import OLD_DEFAULTS, broken_policy_loss, quiet, snapshot, write
 from transformers import AutoModelForCausalLM, AutoTokenizer
 
-import grpo_lm.lm.trainer as trainer_module
+import grpo_lm.lm.update as update_module
 from grpo_lm.checkpoints import StopSignals, load_trainer_state, rng_state, save_checkpoint, set_rng_state
 from grpo_lm.cli import main
 from grpo_lm.config import GRPOConfig
@@ -169,15 +169,15 @@ def test_nonfinite_update_is_skipped_and_counted(kind, tiny_model_dir, sevens_js
     assert batch["advantages"].abs().sum() > 0
     before = {k: v.clone() for k, v in trainer.model.state_dict().items()}
     with monkeypatch.context() as m:
-        m.setattr(trainer_module, "policy_loss", broken_policy_loss(trainer_module.policy_loss, kind))
+        m.setattr(update_module, "policy_loss", broken_policy_loss(update_module.policy_loss, kind))
         losses = trainer.optimize(rollout, batch["advantages"])
-    assert losses["nonfinite_skipped"] == 1 and trainer.nonfinite_streak == 1
+    assert losses["nonfinite_skipped"] == 1 and trainer.updater.nonfinite_streak == 1
     assert all(torch.equal(before[k], v) for k, v in trainer.model.state_dict().items())  # no update, no NaN written
-    assert trainer.scheduler.last_epoch == 0 and not trainer.optimizer.state_dict()["state"]
+    assert trainer.updater.scheduler.last_epoch == 0 and not trainer.updater.optimizer.state_dict()["state"]
     assert all(p.grad is None for p in trainer.model.parameters())
     # The same batch with the fault gone is a real update, and the streak is over.
     losses = trainer.optimize(rollout, batch["advantages"])
-    assert losses["nonfinite_skipped"] == 0 and trainer.nonfinite_streak == 0
+    assert losses["nonfinite_skipped"] == 0 and trainer.updater.nonfinite_streak == 0
     assert not all(torch.equal(before[k], v) for k, v in trainer.model.state_dict().items())
 
 
@@ -188,7 +188,7 @@ def test_nonfinite_streak_stops_the_run_with_its_checkpoint(tiny_model_dir, seve
             "--max_steps", "8", "--num_eval_prompts", "4", "--eval_strategy", "no", "--save_steps", "2", "--max_nonfinite_steps", "2",
             "--logging_steps", "1"]
     with monkeypatch.context() as m:
-        m.setattr(trainer_module, "policy_loss", broken_policy_loss(trainer_module.policy_loss, "loss", from_call=3))  # steps 3 and 4 are NaN
+        m.setattr(update_module, "policy_loss", broken_policy_loss(update_module.policy_loss, "loss", from_call=3))  # steps 3 and 4 are NaN
         assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1] == (f"grpo-lm train: error: max_nonfinite_steps: 2 optimizer updates in a row (through step 4) had a NaN or inf loss "

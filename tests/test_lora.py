@@ -50,13 +50,13 @@ def test_base_weights_frozen_and_adapter_trained(adapter_run, tiny_model_dir):
     lora_b = [p for n, p in model.named_parameters() if "lora_B" in n]
     assert lora_targets(model) == LLAMA_LINEAR  # all-linear on a Llama: every projection, not the tied output head
     assert lora_b and all(p.abs().max() > 0 for p in lora_b)  # peft starts B at 0; training moved every one
-    assert trainer.ref_model is None  # beta > 0, yet no second copy of the model
+    assert trainer.updater.ref_model is None  # beta > 0, yet no second copy of the model
 
 
 def test_reference_log_probs_are_the_base_models(adapter_run, tiny_model_dir):
     trainer, _ = adapter_run
     rollout, _ = trainer.generate_and_score()
-    ref = trainer.reference_logprobs(rollout, [slice(0, 7), slice(7, None)])
+    ref = trainer.updater.reference_logprobs(rollout, [slice(0, 7), slice(7, None)])
     base = AutoModelForCausalLM.from_pretrained(tiny_model_dir)
     args = (rollout.prompt_ids, rollout.prompt_mask, rollout.completion_ids, rollout.completion_mask)
     with torch.no_grad():

@@ -12,8 +12,8 @@ from support import OLD_DEFAULTS
 from grpo_lm.advantages import group_advantages
 from grpo_lm.cli import main
 from grpo_lm.errors import ConfigError, RewardFunctionError
+from grpo_lm.lm.run_log import frac_pos_adv_incorrect
 from grpo_lm.lm.scoring import RewardSet
-from grpo_lm.lm.trainer import frac_pos_adv_incorrect
 from reward_fns import REWARD_FUNCS, load_reward_func
 
 STATE = {"step": 0, "epoch": 0.0}

@@ -6,6 +6,7 @@ import pytest
 
 from grpo_lm.errors import ConfigError
 from grpo_lm.lm.tasks import TASKS, builtin_task_data, get_task, load_user_data
+from grpo_lm.presets import TASK_SETTINGS, task_presets
 
 
 @pytest.mark.parametrize("name", sorted(TASKS))
@@ -27,6 +28,13 @@ def test_addition_answers_are_sums():
 def test_addition_chat_asks_the_addition_pairs_as_a_user_message():
     plain, chat = builtin_task_data("addition")["test"][0], builtin_task_data("addition_chat")["test"][0]
     assert chat["prompt"] == [{"role": "user", "content": f"What is {plain['prompt'][:-1]}?"}] and chat["answer"] == plain["answer"]
+
+
+def test_every_builtin_task_has_its_preset_settings_and_no_other_name_does():
+    assert set(TASK_SETTINGS) == set(TASKS)
+    assert task_presets({"task": "tool_addition"}, "addition")["max_turns"] == 3  # the task's own, over the shared preset
+    assert task_presets({}, "addition")["max_completion_length"] == 8 and task_presets({"task": "nope"}, "addition") == {}
+    assert "prompts_per_step" not in task_presets({"per_device_train_batch_size": 8}, "addition")  # its TRL alias was given
 
 
 def test_unknown_task_lists_the_valid_ones():

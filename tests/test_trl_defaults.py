@@ -8,9 +8,9 @@ import dataclasses
 import pytest
 
 from grpo_lm.argparsing import parse_args
-from grpo_lm.config import TRL_DEFAULT_EXCEPTIONS, GRPOConfig
-from grpo_lm.lm.tasks import BUILTIN_PRESET
-from grpo_lm.trl_options import UNIMPLEMENTED
+from grpo_lm.config import GRPOConfig
+from grpo_lm.presets import BUILTIN_PRESET
+from grpo_lm.trl_options import TRL_DEFAULT_EXCEPTIONS, UNIMPLEMENTED
 
 
 def default(f: dataclasses.Field) -> object:

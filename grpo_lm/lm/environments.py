@@ -398,6 +398,11 @@ class Episodes:
         """Each whole transcript as one text (model turns and observations, as the model read them)."""
         return ["".join(t["text"] for t in turns) for turns in self.turns]
 
+    def counts(self) -> torch.Tensor:
+        """[B, 3] model turns, tool calls and tool errors of each episode."""
+        return torch.tensor([[sum(t["role"] == "model" for t in ts), c, e]
+                             for ts, c, e in zip(self.turns, self.tool_calls, self.tool_errors)], dtype=torch.float32)
+
 
 def _observation_messages(obs: Observation, tool_turn: bool) -> list[dict[str, Any]]:
     """A chat run's observation as messages: text becomes one ``tool`` message after a tool-call turn, else a ``user`` one."""

@@ -1,9 +1,9 @@
-"""Held-out evaluation: greedy completions, exact-match accuracy and mean reward."""
+"""Held-out evaluation: greedy completions (or episodes), exact-match accuracy and mean reward."""
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from transformers import PreTrainedModel, PreTrainedTokenizerBase
@@ -12,6 +12,9 @@ from grpo_lm.lm.chat import reward_completions
 from grpo_lm.lm.generation import sample
 from grpo_lm.lm.scoring import RewardSet
 from grpo_lm.lm.tasks import is_correct
+
+if TYPE_CHECKING:  # for the type alone: the built-in model's warm start imports this module, which stays below the sampler
+    from grpo_lm.lm.rollouts import Sampler
 
 
 @torch.no_grad()
@@ -54,4 +57,29 @@ def evaluate(
     if rewards is not None:
         out["reward_mean"] = reward_sum / len(rows)
         out.update({f"rewards/{name}/mean": sum(v) / len(v) if v else None for name, v in per_func.items()})
+    return out
+
+
+def evaluate_episodes(sampler: Sampler, policy: Any, rows: Sequence[dict], batch_size: int = 256) -> dict[str, float]:
+    """Held-out greedy episodes in ``sampler``'s environment: accuracy (the last turn against the answer), the mean episode
+    reward and the turn and tool counts."""
+    correct, reward, counts = 0.0, 0.0, torch.zeros(3)
+    scored: dict[str, list[float]] = {name: [] for name in sampler.rewards.names}
+    for start in range(0, len(rows), batch_size):
+        chunk = rows[start:start + batch_size]
+        episodes = sampler.episodes(policy, chunk, greedy=True)
+        prompts = [r["prompt"] for r in chunk]
+        columns = {k: [r[k] for r in chunk] for k in chunk[0] if k != "prompt"}
+        total, values = sampler.episode_rewards(episodes, prompts, columns, {"step": -1})
+        reward += float(total.nansum())
+        for name in scored:
+            scored[name] += [v for v in values[name] if v is not None]
+        counts += episodes.counts().sum(dim=0)
+        if sampler.has_answers:
+            correct += sum(is_correct(t, r["answer"]) for t, r in zip(episodes.rollout.texts, chunk))
+    n = len(rows)
+    out = {"accuracy": correct / n} if sampler.has_answers else {}
+    means = (counts / n).tolist()
+    out.update({"reward_mean": reward / n, "turns/mean": means[0], "tool_calls/mean": means[1], "tool_errors/mean": means[2]})
+    out.update({f"rewards/{name}/mean": sum(v) / len(v) if v else None for name, v in scored.items()})
     return out

@@ -19,24 +19,12 @@ import random
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from datasets import Dataset, DatasetDict
 
 from grpo_lm.errors import ConfigError
 from grpo_lm.lm.chat import check_prompt, is_conversational
 from reward_fns.correctness import normalize
-
-BUILTIN_PRESET: tuple[tuple[str, Any], ...] = (
-    ("learning_rate", 1e-4), ("lr_scheduler_type", "constant_with_warmup"), ("warmup_steps", 10), ("loss_type", "grpo"),
-    ("max_completion_length", 8), ("prompts_per_step", 16), ("max_steps", 800), ("seed", 0),
-    ("eval_strategy", "steps"), ("eval_steps", 100), ("logging_steps", 1), ("save_steps", 200), ("save_total_limit", 2),
-    ("use_bias_correction_kl", False),
-)
-"""What every built-in task trains with unless the user sets it (before its own ``Task.settings``): the values the project's
-figures were measured with, where the defaults are now TRL's. Held-out evaluation is cheap here (500 prompts of 8 tokens on a
-1M-parameter model), so it is on, every 100 steps; the KL recipes (reversal, guess_number) were tuned without TRL's
-bias-corrected KL. How it applies, from the command line and from Python: :mod:`grpo_lm.config`."""
 
 
 @dataclass(frozen=True)
@@ -50,9 +38,6 @@ class Task:
     default_rewards: tuple[str, ...]
     environment: str | None = None
     """The environment that plays the task's episodes (:mod:`grpo_lm.lm.environments`); None: single-turn."""
-    settings: tuple[tuple[str, Any], ...] = ()
-    """Options the task needs beyond :data:`BUILTIN_PRESET`, taken unless the user sets them (the preset's max_completion_length
-    of 8 cannot hold a tool call; guess_number needs a KL term): ``(name, value)`` pairs."""
 
 
 def has_answers(data: DatasetDict) -> bool:
@@ -178,23 +163,11 @@ TASKS: dict[str, Task] = {
         Task("reversal", "rev:w= for lowercase words of 3-6 letters, answered reversed", _reversal_rows, ("exact_match",)),
         Task("sorting", "sort:d= for 4-6 digits, answered sorted; graded per-character credit", _sorting_rows, ("char_credit",)),
         Task("sums_chat", "'What is 3 + 4? Reply with the number only.' and three rephrasings, single-digit pairs, for a pretrained "
-             "chat model (configs/smollm2_sums.yaml); 50 pairs held out whole", _sums_chat_rows, ("numeric_match", "format_regex"),
-             # format_regex's own default asks for <answer> tags; this task asks for the bare number.
-             settings=(("reward_kwargs", {"format_regex": {"pattern": r"\s*-?\d+\s*", "full_match": True}}),
-                       ("max_completion_length", 16))),
+             "chat model (configs/smollm2_sums.yaml); 50 pairs held out whole", _sums_chat_rows, ("numeric_match", "format_regex")),
         Task("tool_addition", "a+b= for 3-4 digit a, b, with an add tool (<tool>add(a,b)</tool>); warm-started on a third of tool-use "
-             "demonstrations", _tool_addition_rows, (), environment="tool_addition",
-             # 100 steps, as configs/tool_addition.yaml: a step plays 128 episodes of up to 3 turns, so 800 would take ~20 minutes.
-             # Warm start at 3e-4: at 1e-3 it had not reached its target after 610 steps (4.6 min); 3e-4 did at step 260.
-             settings=(("max_turns", 3), ("max_completion_length", 32), ("max_transcript_length", 96), ("max_steps", 100),
-                       ("warmstart_learning_rate", 3e-4))),
+             "demonstrations", _tool_addition_rows, (), environment="tool_addition"),
         Task("guess_number", "guess lo-hi: a hidden number in 8-16, told higher; or lower; after each guess; reward falls with the turns",
-             _guess_number_rows, (), environment="guess_number",
-             # A warm start that keeps its guesses inside the range, and a KL term: without them the entropy and the solved
-             # rate collapsed within 200 steps (docs/environments.md).
-             settings=(("max_turns", 6), ("max_completion_length", 4), ("max_transcript_length", 72),
-                       # 100 steps keep a first run within 5 minutes (200, configs/guess_number.yaml's, took 427 s on 2 cores).
-                       ("warmstart_target_accuracy", 0.45), ("beta", 0.04), ("max_steps", 100))),
+             _guess_number_rows, (), environment="guess_number"),
     )
 }
 

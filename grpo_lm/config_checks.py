@@ -1,0 +1,138 @@
+"""The checks every config gets, wherever it was built (flags, YAML or Python): option names, field types, ranges and the
+rules across fields. Each failure is one :class:`ConfigError` line that names the field and the fix."""
+
+from __future__ import annotations
+
+import functools
+import typing
+from dataclasses import MISSING, fields
+from typing import Any
+
+from grpo_lm.argparsing import coerce, unknown_option
+from grpo_lm.errors import ConfigError
+from grpo_lm.trl_options import is_trl_default
+
+LORA_FIELDS = ("lora_r", "lora_alpha", "lora_dropout", "lora_target_modules", "merge_adapter_on_save")
+"""GRPOConfig options that only mean something with use_peft; setting one without it is refused rather than ignored."""
+
+
+def checked_options(cls: type) -> type:
+    """Wrap a config dataclass's ``__init__``: options by keyword only; a TRL-only option at TRL's default is dropped, and
+    any other unknown name (or a TRL-only option set to something else) raises :func:`unknown_option`'s ConfigError.
+    The names passed are kept as ``_given`` (not a field), for the built-in preset."""
+    init = cls.__init__
+    names = [f.name for f in fields(cls) if f.init]
+
+    @functools.wraps(init)
+    def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+        if args:
+            raise ConfigError(f"{cls.__name__}: give options by name, e.g. {cls.__name__}(output_dir='runs/x')")
+        for key in [k for k in kwargs if k not in names]:
+            if is_trl_default(key, kwargs[key]):
+                del kwargs[key]
+            else:
+                raise unknown_option(key, names, cls.__name__)
+        # The options passed by name: the built-in task's preset (GRPOConfig.apply_presets) fills in only the others.
+        object.__setattr__(self, "_given", frozenset(kwargs))
+        init(self, **kwargs)
+
+    cls.__init__ = __init__  # type: ignore[method-assign]
+    return cls
+
+
+def check_field_types(cfg: Any) -> None:
+    """Coerce every field to its annotated type, as YAML and flags are, so a config built in Python gets the same one-line errors."""
+    hints = typing.get_type_hints(type(cfg))
+    for f in fields(cfg):
+        setattr(cfg, f.name, coerce(f.name, getattr(cfg, f.name), hints[f.name]))
+
+
+def check_grpo_options(cfg: Any) -> None:
+    """GRPOConfig's ranges and cross-field rules, after its fields have their types and TRL's names are resolved."""
+    for name in ("num_generations", "prompts_per_step", "num_iterations", "max_nonfinite_steps", "gradient_accumulation_steps",
+                 "logging_steps"):
+        if getattr(cfg, name) < 1:
+            raise ConfigError(f"{name}: must be >= 1, got {getattr(cfg, name)}")
+    for name in ("max_completions", "eval_steps", "save_steps", "log_completions_steps", "warmup_steps", "micro_batch_size",
+                 "save_total_limit", "num_completions_to_log"):
+        if getattr(cfg, name) is not None and getattr(cfg, name) < 0:
+            raise ConfigError(f"{name}: must be >= 0, got {getattr(cfg, name)}")
+    if cfg.max_turns < 1:
+        raise ConfigError(f"max_turns: must be >= 1 (model turns per episode), got {cfg.max_turns}")
+    if cfg.max_transcript_length < 1:
+        raise ConfigError(f"max_transcript_length: must be >= 1, got {cfg.max_transcript_length}")
+    if not cfg.tool_timeout > 0:
+        raise ConfigError(f"tool_timeout: must be > 0 seconds, got {cfg.tool_timeout}")
+    if cfg.eval_steps is not None and cfg.eval_steps >= 1 and not float(cfg.eval_steps).is_integer():
+        raise ConfigError(f"eval_steps: a count of steps (>= 1) must be whole, or a fraction in (0, 1); got {cfg.eval_steps}")
+    if cfg.max_steps < 1 and cfg.max_steps != -1:
+        raise ConfigError(f"max_steps: must be >= 1, or -1 to train for num_train_epochs; got {cfg.max_steps}")
+    if cfg.warmup_steps >= 1 and not float(cfg.warmup_steps).is_integer():
+        raise ConfigError(f"warmup_steps: a count of updates (>= 1) must be whole, or a fraction in (0, 1); got {cfg.warmup_steps}")
+    for name in ("adam_beta1", "adam_beta2"):
+        if not 0 <= getattr(cfg, name) < 1:
+            raise ConfigError(f"{name}: must be in [0, 1), got {getattr(cfg, name)}")
+    if cfg.adam_epsilon <= 0:
+        raise ConfigError(f"adam_epsilon: must be > 0, got {cfg.adam_epsilon}")
+    if cfg.num_completions_to_print is not None and cfg.num_completions_to_print < 1:
+        raise ConfigError(f"num_completions_to_print: must be >= 1 or null (all), got {cfg.num_completions_to_print}")
+    if cfg.num_generations < 2:
+        raise ConfigError(f"num_generations: a group needs at least 2 completions, got {cfg.num_generations}")
+    if cfg.learning_rate <= 0:
+        raise ConfigError(f"learning_rate: must be > 0, got {cfg.learning_rate}")
+    if cfg.epsilon <= 0:
+        raise ConfigError(f"epsilon: must be > 0, got {cfg.epsilon}")
+    if cfg.epsilon_high is not None and cfg.epsilon_high <= 0:
+        raise ConfigError(f"epsilon_high: must be > 0 or null, got {cfg.epsilon_high}")
+    if cfg.beta < 0:
+        raise ConfigError(f"beta: must be >= 0, got {cfg.beta}")
+    if cfg.max_grad_norm < 0:
+        raise ConfigError(f"max_grad_norm: must be >= 0, got {cfg.max_grad_norm}")
+    if cfg.loss_type == "reg_grpo" and cfg.importance_sampling_level != "token":
+        raise ConfigError("importance_sampling_level: sequence is GSPO's clipped ratio; reg_grpo has no clip, so leave it at token")
+    if cfg.loss_type == "reg_grpo" and cfg.micro_batch_size % cfg.num_generations:
+        raise ConfigError(f"micro_batch_size: reg_grpo standardises within groups, so it must be a multiple of num_generations "
+                          f"({cfg.num_generations})")
+    if cfg.baseline != "group_mean" and cfg.scale_rewards == "group":
+        raise ConfigError(f"baseline: '{cfg.baseline}' does not centre each group, so a group's std may be 0; set scale_rewards to batch or none")
+    if cfg.baseline != "group_mean" and cfg.corpo_threshold is not None:
+        raise ConfigError("corpo_threshold: CoRPO defines its own baseline; leave baseline at group_mean")
+    if not 0 < cfg.baseline_ema_decay < 1:
+        raise ConfigError(f"baseline_ema_decay: must be in (0, 1), got {cfg.baseline_ema_decay}")
+    if cfg.max_dynamic_sampling_rounds < 0:
+        raise ConfigError(f"max_dynamic_sampling_rounds: must be >= 0, got {cfg.max_dynamic_sampling_rounds}")
+    if cfg.corpo_threshold is not None and cfg.scale_rewards != "none":
+        raise ConfigError("corpo_threshold: CoRPO's advantage is R - max(group mean, threshold), unscaled; also set scale_rewards: none")
+    if cfg.logprob_chunk_size is not None and cfg.logprob_chunk_size < 0:
+        raise ConfigError(f"logprob_chunk_size: must be >= 0 (0 = unchunked) or null (automatic), got {cfg.logprob_chunk_size}")
+    if cfg.lora_r < 1:
+        raise ConfigError(f"lora_r: must be >= 1, got {cfg.lora_r}")
+    if cfg.lora_alpha <= 0:
+        raise ConfigError(f"lora_alpha: must be > 0, got {cfg.lora_alpha}")
+    if not 0 <= cfg.lora_dropout < 1:
+        raise ConfigError(f"lora_dropout: must be in [0, 1), got {cfg.lora_dropout}")
+    if not cfg.use_peft:
+        for f in (f for f in fields(cfg) if f.name in LORA_FIELDS):
+            default = f.default_factory() if f.default is MISSING else f.default  # type: ignore[misc]
+            if getattr(cfg, f.name) != default:
+                raise ConfigError(f"{f.name}: applies only to a LoRA run; also set use_peft: true, or leave {f.name} out")
+    if cfg.prompts_per_step % cfg.gradient_accumulation_steps:
+        raise ConfigError(f"gradient_accumulation_steps: must divide prompts_per_step ({cfg.prompts_per_step}), "
+                          f"got {cfg.gradient_accumulation_steps}")
+    if cfg.dynamic_sampling and cfg.gradient_accumulation_steps > 1:
+        raise ConfigError("dynamic_sampling: refills the whole batch in rounds, so it needs gradient_accumulation_steps: 1")
+    if cfg.resume and cfg.overwrite:
+        raise ConfigError("resume and overwrite: choose one")
+    check_fsdp(cfg)
+
+
+def check_fsdp(cfg: Any) -> None:
+    """fsdp: TRL's space-separated options, of which FSDP2 here takes full_shard or shard_grad_op (and auto_wrap)."""
+    words = (cfg.fsdp or "").split()
+    if not words:
+        return
+    modes = [w for w in words if w in ("full_shard", "shard_grad_op")]
+    other = [w for w in words if w not in ("full_shard", "shard_grad_op", "auto_wrap")]
+    if other or len(modes) != 1:
+        raise ConfigError(f"fsdp: {cfg.fsdp!r}; give full_shard or shard_grad_op (optionally with auto_wrap): offload and hybrid "
+                          "sharding are not implemented")

@@ -1,0 +1,119 @@
+"""TRL's ``GRPOTrainer`` arguments beyond the config, turned into what the run needs: ``model`` (a path or a loaded model),
+``peft_config``, ``reward_funcs`` (a loaded reward set), and ``tools`` / ``environment_factory`` (an environment class). Each refuses, in one line
+naming the argument, what it cannot take, before anything is written.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from peft import LoraConfig
+from transformers import PreTrainedModel
+
+from grpo_lm.config import GRPOConfig
+from grpo_lm.errors import ConfigError, EnvironmentFailure
+from grpo_lm.lm.environments import Environment, FactoryEnvironment, ToolEnvironment, factory_environment, function_tools, load_environment
+from grpo_lm.lm.preparation import environment_spec
+from grpo_lm.lm.preparation import reward_names as default_reward_names
+from grpo_lm.lm.scoring import RewardSet
+
+RewardFuncs = str | Callable[..., Any] | list[str | Callable[..., Any]]
+"""What ``reward_funcs`` takes: a registered name or spec, a callable, or a list of them."""
+
+
+def model_argument(cfg: GRPOConfig, model: str | PreTrainedModel | None) -> PreTrainedModel | None:
+    """A path or hub id becomes ``model_name_or_path``; a loaded model is returned to be trained as it is."""
+    if model is None:
+        return None
+    if isinstance(model, (str, Path)):
+        cfg.model_name_or_path = str(model)
+        return None
+    if not isinstance(model, PreTrainedModel):
+        raise ConfigError(f"model: expected a path, a hub id or a transformers PreTrainedModel, got {type(model).__name__}")
+    cfg.model_name_or_path = str(getattr(model, "name_or_path", "") or type(model).__name__)
+    return model
+
+
+def peft_argument(cfg: GRPOConfig, peft_config: LoraConfig | None) -> LoraConfig | None:
+    """A ``peft_config`` turns on ``use_peft`` and is the adapter's config; its numbers are written into the config's LoRA fields."""
+    if peft_config is None:
+        return None
+    if not isinstance(peft_config, LoraConfig):
+        raise ConfigError(f"peft_config: expected a peft.LoraConfig, got {type(peft_config).__name__}")
+    defaults = GRPOConfig()
+    lora_fields = ("lora_r", "lora_alpha", "lora_dropout", "lora_target_modules")
+    if cfg.use_peft and any(getattr(cfg, name) != getattr(defaults, name) for name in lora_fields):
+        raise ConfigError("peft_config: the config's lora_* options are set too; give the adapter in one place")
+    targets = peft_config.target_modules
+    cfg.use_peft, cfg.lora_r, cfg.lora_alpha, cfg.lora_dropout = True, peft_config.r, peft_config.lora_alpha, peft_config.lora_dropout
+    cfg.lora_target_modules = sorted(targets) if isinstance(targets, (list, set, tuple)) else []
+    return peft_config
+
+
+def reward_entries(cfg: GRPOConfig, reward_funcs: RewardFuncs | None) -> list[Any]:
+    """The reward functions to load: the API's, else the config's names, else the task's default."""
+    if reward_funcs is None:
+        return default_reward_names(cfg)
+    if cfg.reward_funcs:
+        raise ConfigError("reward_funcs: given both to the trainer and in the config; give them in one place")
+    return list(reward_funcs) if isinstance(reward_funcs, (list, tuple)) else [reward_funcs]
+
+
+def build_environment(cfg: GRPOConfig, reward_names: Sequence[str], tools: Sequence[Callable[..., Any]] | None,
+                      environment_factory: Callable[[], Any] | None
+                      ) -> tuple[str | None, Callable[[], Environment] | None, list[dict[str, Any]] | None]:
+    """The episodes' environment (its name and class) and its tools' schemas, or (None, None, None) for single-turn; what it
+    cannot run with is refused. TRL's ``tools=`` and ``environment_factory=`` are wrapped as :class:`ToolEnvironment`\\ s.
+    ``reward_names`` are the loaded reward functions' (an environment of tools needs one to score its final answer)."""
+    spec = environment_spec(cfg)
+    if (tools or environment_factory is not None) and cfg.environment:
+        raise ConfigError(f"environment: '{cfg.environment}' is set, and tools= or environment_factory= is given too; give the "
+                          "environment in one place")
+    if isinstance(environment_factory, Mapping):
+        raise ConfigError("environment_factory: a dict of factories (an environment chosen per row) is not implemented; give one "
+                          "factory, or one environment class that reads the row in reset")
+    if tools is not None and not isinstance(tools, (list, tuple)):
+        raise ConfigError(f"tools: expected a list of functions, got {type(tools).__name__}")
+    if environment_factory is not None:
+        name, cls = getattr(environment_factory, "__name__", type(environment_factory).__name__), factory_environment(
+            environment_factory, tools or ())
+    elif tools:
+        if not reward_names:
+            raise ConfigError("tools: the final answer is scored by the reward functions, and none is given; pass reward_funcs")
+        name, cls = "tools", function_tools(tools)
+    elif spec is None:
+        return None, None, None
+    else:
+        name, cls = load_environment(spec)
+        # The CLI's rule for a task's settings (none with dataset_name), asked of this config; a named environment brings none.
+        needed = 0 if cfg.environment else cfg.presets({"task": cfg.task, "dataset_name": cfg.dataset_name}).get("max_completion_length", 0)
+        if cfg.max_completion_length < needed:  # the CLI presets it; a Python config can leave the global 8
+            raise ConfigError(f"max_completion_length: {cfg.max_completion_length} is too short for a turn of the {cfg.task} task, "
+                              f"which needs {needed} (a tool call is longer than its answer); set max_completion_length={needed}, "
+                              f"or train with --config configs/{cfg.task}.yaml")
+    if isinstance(cls, type) and issubclass(cls, ToolEnvironment):  # the config's limit holds for every tool, a plug-in's too
+        cls = type(cls.__name__, (cls,), {"tool_timeout": cfg.tool_timeout, "__module__": cls.__module__})
+    if cfg.dynamic_sampling:
+        raise ConfigError("dynamic_sampling: not implemented with an environment; switch one of them off")
+    try:  # one instance now, so that a tool that cannot be described is refused before the output directory is touched
+        probe = cls()
+    except ConfigError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - user code; named
+        raise EnvironmentFailure(f"environment '{name}' raised {type(exc).__name__} when constructed: {exc}; fix the environment") from None
+    if isinstance(probe, FactoryEnvironment) and not reward_names and not callable(getattr(probe.env, "get_reward", None)):
+        raise ConfigError(f"environment_factory: its {type(probe.env).__name__} has no get_reward method and no reward_funcs are "
+                          "given, so nothing scores an episode; add get_reward() or pass reward_funcs")
+    schemas = probe.schemas if isinstance(probe, ToolEnvironment) and probe.schemas else None
+    return name, cls, schemas
+
+
+def load_rewards(cfg: GRPOConfig, reward_funcs: RewardFuncs | None, *, given_env: bool) -> tuple[RewardSet, list[Any]]:
+    """The reward set, and what summary.json's config records as reward_funcs: the specs that ran (the task's default ones
+    included), a Python callable by its name. With TRL's ``tools`` or ``environment_factory`` (``given_env``) and no reward
+    functions anywhere, the environment owns the reward, as a named one does."""
+    entries = [] if reward_funcs is None and given_env and not cfg.reward_funcs else reward_entries(cfg, reward_funcs)
+    rewards = RewardSet.from_specs(entries, cfg.reward_weights, cfg.reward_kwargs)
+    return rewards, [e if isinstance(e, str) else name for e, name in zip(entries, rewards.names)]

@@ -1,0 +1,168 @@
+"""The update of one GRPO step: per-token log-probs under the policy and the reference, then ``num_iterations``
+optimizer updates over micro-batches, through the shared loss (:func:`grpo_lm.losses.policy_loss`).
+
+:class:`Updater` owns the optimizer, the scheduler and the run of skipped non-finite updates (``nonfinite_streak``);
+it is handed one step's rollout and advantages and returns the loss statistics. It never samples.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from accelerate import Accelerator
+from transformers import get_scheduler
+
+from grpo_lm.config import GRPOConfig
+from grpo_lm.lm import distributed as dist
+from grpo_lm.lm import fsdp
+from grpo_lm.lm.generation import Rollout, token_logprobs
+from grpo_lm.losses import policy_loss
+
+
+class Updater:
+    """The optimiser side of :class:`grpo_lm.lm.trainer.GRPOTrainer`.
+
+    Args:
+        cfg: the run's config (loss, clipping, KL and micro-batch options).
+        accelerator: the run's processes: gradient sums and the device.
+        model: the policy (sharded under FSDP2, a peft model under LoRA).
+        ref_model: the frozen reference, or None (beta 0, or LoRA's adapter switched off).
+        optimizer, scheduler: over ``trainable``, the parameters that train.
+        autocast: a fresh autocast context (bf16, or disabled) per call.
+        sharded: whether FSDP2 shards the model.
+        fast: whether scoring runs through fast_decoder.
+        prompt_group_size: rows that share one prompt forward.
+    """
+
+    def __init__(self, cfg: GRPOConfig, accelerator: Accelerator, model: Any, ref_model: Any, optimizer: torch.optim.Optimizer,
+                 scheduler: Any, trainable: list[torch.nn.Parameter], autocast: Callable[[], contextlib.AbstractContextManager[Any]],
+                 *, sharded: bool, fast: bool, prompt_group_size: int) -> None:
+        self.cfg, self.accelerator, self.model, self.ref_model = cfg, accelerator, model, ref_model
+        self.optimizer, self.scheduler, self.trainable, self.autocast = optimizer, scheduler, trainable, autocast
+        self.sharded, self.fast, self.prompt_group_size = sharded, fast, prompt_group_size
+        self.nonfinite_streak = 0  # optimizer updates skipped in a row for a NaN or inf loss or gradient
+
+    def optimize(self, rollout: Rollout, advantages: torch.Tensor, shards: list[slice] | None = None) -> dict[str, float]:
+        """``num_iterations`` optimizer updates on this process's rows of one step; returns the loss statistics.
+
+        ``advantages`` [b] are this process's rows; ``shards`` (default: one) its accumulation
+        steps, each one forward/backward (or several, of ``micro_batch_size``). The loss is
+        normalised by the whole step's sequences and tokens, over all processes, so the shards'
+        losses sum to the step's and the gradients are summed, not averaged.
+
+        An update whose loss or gradient norm is NaN or inf is skipped, scheduler included, as
+        with a mixed-precision overflow: one bad batch must not write NaN into every parameter.
+        ``nonfinite_skipped`` counts the skipped updates and ``nonfinite_streak`` the run of them.
+        """
+        cfg, acc = self.cfg, self.accelerator
+        b_local = rollout.completion_ids.shape[0]
+        b = b_local * acc.num_processes
+        mb = cfg.micro_batch_size or b_local
+        slices = [slice(s, min(s + mb, sh.stop)) for sh in (shards or [slice(0, b_local)]) for s in range(sh.start, sh.stop, mb)]
+        n_tokens = int(dist.sum_over_processes(acc, {"n": float(rollout.completion_mask.sum())})["n"])
+
+        def logps(model: Any, sl: slice, entropy: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+            return self.logprobs(model, rollout, sl, with_entropy=entropy)
+
+        policy = self.model
+        with torch.no_grad():
+            # On-policy (mu = 1) the old policy *is* the current one: ratio = exp(logp - logp.detach()) = 1,
+            # so there is nothing to recompute. Off-policy, the old log-probs are taken once, before any update.
+            old = torch.cat([logps(policy, sl)[0] for sl in slices]) if cfg.num_iterations > 1 else None
+            ref = self.reference_logprobs(rollout, slices) if cfg.beta > 0 else None
+        totals: dict[str, float] = {"loss": 0.0, "approx_kl": 0.0, "clip_ratio/low_mean": 0.0, "clip_ratio/high_mean": 0.0,
+                                    "clip_ratio/region_mean": 0.0, "kl": 0.0, "entropy": 0.0, "grad_norm": 0.0,
+                                    "nonfinite_skipped": 0.0}
+        if not self.model.training:  # transformers' train() walks every module and its kernel hooks: 2 ms a call on the tiny model
+            self.model.train()
+        for it in range(cfg.num_iterations):
+            finite_loss = True
+            for sl in slices:
+                logp, entropy = logps(policy, sl, entropy=it == 0)
+                out = policy_loss(
+                    logp, old[sl] if old is not None else logp.detach(), advantages[sl], rollout.completion_mask[sl],
+                    loss_type=cfg.loss_type, epsilon=cfg.epsilon, epsilon_high=cfg.epsilon_high, beta=cfg.beta,
+                    importance_sampling_level=cfg.importance_sampling_level, group_size=cfg.num_generations,
+                    ref_logp=ref[sl] if ref is not None else None, max_completion_length=cfg.max_completion_length,
+                    num_sequences=b, num_tokens=n_tokens, bias_correction_kl=cfg.use_bias_correction_kl,
+                )
+                finite_loss = finite_loss and bool(torch.isfinite(out.loss.detach()))
+                acc.backward(out.loss)
+                # Token-weighted means over the whole batch and all iterations.
+                w = float(rollout.completion_mask[sl].sum()) / max(n_tokens, 1) / cfg.num_iterations
+                totals["loss"] += float(out.loss.detach()) / cfg.num_iterations
+                totals["approx_kl"] += out.approx_kl * w
+                totals["clip_ratio/low_mean"] += out.clip_low * w
+                totals["clip_ratio/high_mean"] += out.clip_high * w
+                totals["clip_ratio/region_mean"] += out.clip_region * w
+                totals["kl"] += (out.kl or 0.0) * w
+                if entropy is not None:
+                    m = rollout.completion_mask[sl].float()
+                    totals["entropy"] += float((entropy * m).sum()) / max(n_tokens, 1)
+            if not self.sharded:
+                dist.all_reduce_gradients(acc, self.trainable)
+            finite_loss = not dist.any_process(acc, not finite_loss)
+            max_norm = cfg.max_grad_norm if cfg.max_grad_norm > 0 else float("inf")
+            grad_norm = None
+            if finite_loss:
+                grad_norm = fsdp.clip_grad_norm(self.trainable, max_norm) if self.sharded else acc.clip_grad_norm_(self.model.parameters(), max_norm)
+            grad_norm = float("nan") if grad_norm is None else float(grad_norm)
+            totals["grad_norm"] += grad_norm / cfg.num_iterations
+            if finite_loss and math.isfinite(grad_norm):
+                self.optimizer.step()
+                self.scheduler.step()
+                self.nonfinite_streak = 0
+            else:
+                totals["nonfinite_skipped"] += 1
+                self.nonfinite_streak += 1
+            self.optimizer.zero_grad(set_to_none=True)
+        # Each process summed its rows' shares of the step's token means; the step's are their sums.
+        shared = {k: totals.pop(k) for k in ("loss", "approx_kl", "clip_ratio/low_mean", "clip_ratio/high_mean",
+                                              "clip_ratio/region_mean", "kl", "entropy")}
+        totals.update(dist.sum_over_processes(acc, shared))
+        if cfg.beta == 0:
+            del totals["kl"]
+        return totals
+
+    def logprobs(self, model: Any, rollout: Rollout, sl: slice, with_entropy: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Per-token log-probs [b, T] (and entropies) of rows ``sl`` of the rollout under ``model``."""
+        def score() -> tuple[torch.Tensor, torch.Tensor | None]:
+            with self.autocast():
+                # The attention covers an episode's environment tokens too; the loss, KL and entropy take completion_mask alone.
+                return token_logprobs(model, rollout.prompt_ids[sl], rollout.prompt_mask[sl], rollout.completion_ids[sl],
+                                      rollout.attend_mask[sl], temperature=self.cfg.temperature, with_entropy=with_entropy,
+                                      chunk_size=self.cfg.logprob_chunk_size, group_size=self.prompt_group_size, fast=self.fast)
+
+        return fsdp.scoring(model, score) if self.sharded else score()
+
+    @torch.no_grad()
+    def reference_logprobs(self, rollout: Rollout, slices: list[slice]) -> torch.Tensor:
+        """Log-probs [B, T] under the reference: the frozen copy, or under LoRA the base model (adapter off, eval mode, as the copy)."""
+        if self.ref_model is not None:
+            return torch.cat([self.logprobs(self.ref_model, rollout, sl)[0] for sl in slices])
+        policy = self.accelerator.unwrap_model(self.model)
+        was_training = policy.training
+        policy.eval()
+        try:
+            with policy.disable_adapter():
+                return torch.cat([self.logprobs(policy, rollout, sl)[0] for sl in slices])
+        finally:
+            policy.train(was_training)
+
+
+def build_optimizer(cfg: GRPOConfig, trainable: list[torch.nn.Parameter], *, fused: bool) -> tuple[torch.optim.Optimizer, Any]:
+    """AdamW over ``trainable`` and its learning-rate schedule, which counts optimizer updates (max_steps x num_iterations).
+
+    torch's fused AdamW (TRL's default too) is one kernel for all tensors: 0.8 ms against 4.3 ms for the built-in model's 38
+    on this 2-core CPU. FSDP2 keeps the for-each kernel (``fused`` False), whose path over its sharded parameters is the
+    tested one. The scheduler stays ours, not accelerate's: its wrapper steps once per process per update.
+    """
+    optimizer = torch.optim.AdamW(trainable, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, betas=(cfg.adam_beta1, cfg.adam_beta2),
+                                  eps=cfg.adam_epsilon, fused=fused or None)
+    scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.num_warmup_updates(),
+                              num_training_steps=cfg.max_steps * cfg.num_iterations)
+    return optimizer, scheduler
