@@ -59,9 +59,6 @@ DEFAULT_NUM_EVAL_PROMPTS = 500
 """Held-out prompts scored at each evaluation when num_eval_prompts is not given."""
 
 
-
-
-
 @dataclass
 class ModelConfig:
     """Which model to load, and where."""
@@ -256,7 +253,7 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     """Divide centred rewards by the std of each group (GRPO), of the whole batch, or not at all (Dr. GRPO)."""
     unbiased_std: bool = False
     """Use the sample std (1/(G-1), as TRL) instead of the population std (1/G, as the overview)."""
-    loss_type: Literal["grpo", "dapo", "dr_grpo", "reg_grpo"] = "dapo"
+    loss_type: Literal[LOSS_TYPES] = "dapo"  # type: ignore[valid-type]  # the names grpo_lm.losses implements, read at run time
     """TRL's default dapo = clipped surrogate, token mean over the batch; grpo = mean of per-sequence token means (the built-in tasks' preset); dr_grpo = token sum / (sequences * max_completion_length); reg_grpo = Reg-GRPO's squared error between group-standardised sequence log-ratios and advantages, no clip."""
     importance_sampling_level: Literal["token", "sequence"] = "token"
     """token = per-token ratios (GRPO); sequence = GSPO's sequence ratio exp(mean token log-ratio), clipped per sequence."""
@@ -386,7 +383,7 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
         resolve_trl_names(self)
         check_grpo_options(self)
         object.__setattr__(self, "_resolved", {f.name: copy.deepcopy(getattr(self, f.name)) for f in fields(self)})  # see apply_presets
-        assert self.scale_rewards in SCALES and self.loss_type in LOSS_TYPES and self.baseline in BASELINES
+        assert self.scale_rewards in SCALES and self.baseline in BASELINES
 
     @property
     def world_size(self) -> int:

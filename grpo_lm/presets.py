@@ -34,6 +34,7 @@ BUILTIN_PRESET: tuple[tuple[str, Any], ...] = (
 is cheap here (500 prompts of 8 tokens on a 1M-parameter model), so it is on, every 100 steps; the KL recipes (reversal,
 guess_number) were tuned without TRL's bias-corrected KL."""
 
+
 TASK_SETTINGS: dict[str, tuple[tuple[str, Any], ...]] = {
     "addition": (),
     "addition_chat": (),
@@ -53,6 +54,7 @@ TASK_SETTINGS: dict[str, tuple[tuple[str, Any], ...]] = {
 }
 """Options a built-in task needs beyond :data:`BUILTIN_PRESET` (the preset's max_completion_length of 8 cannot hold a tool
 call; guess_number needs a KL term), as ``(name, value)`` pairs. Every built-in task has an entry."""
+
 
 PRESET_ALIASES: dict[str, tuple[str, ...]] = {
     "prompts_per_step": ("per_device_train_batch_size",),

@@ -18,6 +18,7 @@ from grpo_lm.errors import ConfigError
 
 TRL_VERSION = "1.20.0"
 
+
 UNIMPLEMENTED: dict[str, Any] = {
     'lr_scheduler_kwargs': None,
     'optim': 'adamw_torch_fused',
@@ -167,11 +168,13 @@ UNIMPLEMENTED: dict[str, Any] = {
 }
 """TRL option name -> its default in TRL."""
 
+
 SAME_HERE: dict[str, tuple[Any, ...]] = {
     "gradient_checkpointing_kwargs": ({"use_reentrant": False},),  # gradient_checkpointing is always non-reentrant here
     "optim": ("adamw_torch",),  # AdamW's maths; the fused kernel only changes float rounding
 }
 """Values of unimplemented TRL options, other than TRL's default, that describe what grpo-lm does anyway."""
+
 
 UNIMPLEMENTED_VALUES: dict[str, tuple[str, ...]] = {"loss_type": ("bnpo", "cispo", "sapo", "luspo", "vespo")}
 """Values of options grpo-lm implements that name a TRL variant it does not."""

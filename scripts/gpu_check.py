@@ -164,10 +164,11 @@ def compare_fast_path(model: Any, tokenizer: Any, prompts: list[str], seeds: int
     """Sampled tokens under each seed (fast against generate) and the largest log-prob difference on those samples."""
     import torch
 
-    from grpo_lm.lm import fast_decoder
-    from grpo_lm.lm.generation import sample, token_logprobs
+    from grpo_lm.lm import fast_weights
+    from grpo_lm.lm.generation import sample
+    from grpo_lm.lm.logprobs import token_logprobs
 
-    reason = fast_decoder.unsupported_reason(model)
+    reason = fast_weights.unsupported_reason(model)
     if reason is not None:
         raise RuntimeError(f"fast_decoder does not cover this model: {reason}")
     tokens_equal, rows_equal, diffs, means = [], [], [], []

@@ -30,7 +30,7 @@ CHILD = r"""
 import json, resource, sys
 import psutil, torch
 from transformers import LlamaConfig, LlamaForCausalLM, Qwen2Config, Qwen2ForCausalLM
-from grpo_lm.lm.generation import auto_chunk_size, token_logprobs
+from grpo_lm.lm.logprobs import auto_chunk_size, token_logprobs
 
 shape, chunk, batch, length, prompt = json.loads(sys.argv[1])
 arch = shape.pop("arch")

@@ -17,7 +17,8 @@ import pytest
 import torch
 
 from grpo_lm.errors import RewardFunctionError
-from grpo_lm.lm.generation import Rollout, token_logprobs
+from grpo_lm.lm.generation import Rollout
+from grpo_lm.lm.logprobs import token_logprobs
 from reward_fns.registry import REWARD_FUNCS, register
 
 CRASHED: list[bool] = []  # clear it before a run that should crash at step 3

@@ -219,7 +219,7 @@ def test_bf16_is_mixed_precision_with_float32_weights(tmp_path, tiny_model_dir, 
     """TRL's bf16: the forwards run under bfloat16 autocast (log-probs move by bf16 rounding) while the weights stay float32."""
     import torch
 
-    from grpo_lm.lm.generation import token_logprobs
+    from grpo_lm.lm.logprobs import token_logprobs
 
     rows = [{"prompt": f"{i}+1=", "answer": str(i + 1)} for i in range(40)]
     trainer = GRPOTrainer(model=str(tiny_model_dir), reward_funcs=completion_length, args=trl_config(tmp_path / "run", bf16=True, fast_decoder=fast),

@@ -90,7 +90,8 @@ def test_one_update_has_trls_loss_and_gradient(tmp_path, tiny_model_dir, loss_ty
     from transformers import AutoModelForCausalLM
 
     from grpo_lm.advantages import group_advantages
-    from grpo_lm.lm.generation import sample, token_logprobs
+    from grpo_lm.lm.generation import sample
+    from grpo_lm.lm.logprobs import token_logprobs
     from grpo_lm.losses import policy_loss
 
     tokenizer = build_tokenizer()
@@ -222,7 +223,8 @@ def test_one_conversational_update_has_trls_loss_and_gradient(tmp_path, tiny_cha
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
     from grpo_lm.advantages import group_advantages
-    from grpo_lm.lm.generation import sample, token_logprobs
+    from grpo_lm.lm.generation import sample
+    from grpo_lm.lm.logprobs import token_logprobs
     from grpo_lm.losses import policy_loss
 
     tokenizer = AutoTokenizer.from_pretrained(tiny_chat_model_dir)

@@ -21,7 +21,8 @@ from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError
 from grpo_lm.lm import environments, generation
 from grpo_lm.lm.chat import render_conversation
-from grpo_lm.lm.environments import ChatEpisodes, ToolEnvironment, add, describe_tool, parse_tool_calls, run_episodes
+from grpo_lm.lm.environments import ToolEnvironment, add, describe_tool, parse_tool_calls
+from grpo_lm.lm.episodes import ChatEpisodes, run_episodes
 from grpo_lm.lm.models import load_model_and_tokenizer
 from grpo_lm.lm.trainer import GRPOTrainer
 from grpo_lm.outputs import read_jsonl

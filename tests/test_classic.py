@@ -20,7 +20,8 @@ from grpo_lm.classic.config import ClassicConfig
 from grpo_lm.classic.policy import Policy
 from grpo_lm.classic.returns import discounted_return, gae, hybrid_advantages
 from grpo_lm.classic.rollout import EpisodeCollector, StepCollector, make_env
-from grpo_lm.classic.trainer import ClassicTrainer, ReturnTracker
+from grpo_lm.classic.run_log import ReturnTracker
+from grpo_lm.classic.trainer import ClassicTrainer
 from grpo_lm.cli import main
 from grpo_lm.errors import ConfigError
 from grpo_lm.outputs import read_jsonl

@@ -21,8 +21,10 @@ from grpo_lm.advantages import group_advantages
 from grpo_lm.checkpoints import list_checkpoints
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError
-from grpo_lm.lm.environments import ToolEnvironment, call_tool, describe_tool, load_environment, run_episodes
-from grpo_lm.lm.generation import position_ids_from_mask, token_logprobs
+from grpo_lm.lm.environments import ToolEnvironment, call_tool, describe_tool, load_environment
+from grpo_lm.lm.episodes import run_episodes
+from grpo_lm.lm.generation import position_ids_from_mask
+from grpo_lm.lm.logprobs import token_logprobs
 from grpo_lm.lm.models import load_model_and_tokenizer
 from grpo_lm.lm.trainer import GRPOTrainer
 from grpo_lm.losses import policy_loss

@@ -24,8 +24,9 @@ from transformers import (
 )
 
 from grpo_lm.config import GRPOConfig
-from grpo_lm.lm import fast_decoder
-from grpo_lm.lm.generation import sample, token_logprobs
+from grpo_lm.lm import fast_kernels, fast_weights
+from grpo_lm.lm.generation import sample
+from grpo_lm.lm.logprobs import token_logprobs
 from grpo_lm.lm.tiny_model import build_tokenizer
 from grpo_lm.lm.trainer import GRPOTrainer
 
@@ -78,7 +79,7 @@ ARCHITECTURES = {
 def model_and_tokenizer(request, tiny_model_dir):
     tok = AutoTokenizer.from_pretrained(tiny_model_dir)
     model = AutoModelForCausalLM.from_pretrained(tiny_model_dir) if request.param == "builtin" else ARCHITECTURES[request.param]()
-    assert fast_decoder.unsupported_reason(model) is None
+    assert fast_weights.unsupported_reason(model) is None
     return model.eval(), tok
 
 
@@ -130,13 +131,13 @@ def test_bfloat16_runs_and_agrees_to_bfloat16_rounding(tiny_model_dir):
     (lambda: GPT2LMHeadModel(GPT2Config(n_layer=1, n_embd=32, n_head=2, vocab_size=98)), "GPT2LMHeadModel"),
 ])
 def test_what_it_does_not_cover_is_named(make, reason):
-    assert reason in fast_decoder.unsupported_reason(make())
+    assert reason in fast_weights.unsupported_reason(make())
 
 
 def test_a_generation_config_that_only_generate_applies_is_refused():
     model = gqa_llama()
     model.generation_config.repetition_penalty = 1.3
-    assert "generation_config.repetition_penalty" in fast_decoder.unsupported_reason(model)
+    assert "generation_config.repetition_penalty" in fast_weights.unsupported_reason(model)
 
 
 LORA_TARGETS = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]
@@ -167,7 +168,7 @@ def test_a_lora_adapter_scores_samples_and_takes_gradients_as_peft(arch, targets
     reference under use_peft) it is the base model again."""
     peft_model = with_lora(ARCHITECTURES[arch](), target_modules=targets)
     tok = build_tokenizer()
-    assert fast_decoder.unsupported_reason(peft_model) is None
+    assert fast_weights.unsupported_reason(peft_model) is None
     torch.manual_seed(0)
     r = sample(peft_model, tok, PROMPTS, max_completion_length=6)
     ref = adapter_scores(peft_model, r, group_size=group_size)
@@ -200,7 +201,7 @@ def test_a_lora_adapter_scores_samples_and_takes_gradients_as_peft(arch, targets
     ({"target_modules": ["q_proj", "lm_head"]}, "output head"),
 ])
 def test_an_adapter_the_fast_path_does_not_cover_is_named(overrides, reason):
-    assert reason in fast_decoder.unsupported_reason(with_lora(gqa_llama(), **overrides))
+    assert reason in fast_weights.unsupported_reason(with_lora(gqa_llama(), **overrides))
 
 
 def kept_in(lines: list[str]):
@@ -289,7 +290,7 @@ def test_chunked_scoring_on_the_fast_path_is_the_unchunked(model_and_tokenizer, 
 def test_scoring_chunks_by_itself_past_the_logits_budget(fast):
     """A 50,000-token vocabulary and 16 x 24 completion tokens make 77 MB of float32 logits, past the 64 MiB budget: the default
     (chunk_size None) then keeps no vocabulary-sized tensor for the backward, and gives the unchunked values and gradients."""
-    from grpo_lm.lm.generation import LOGITS_BUDGET_BYTES, auto_chunk_size
+    from grpo_lm.lm.logprobs import LOGITS_BUDGET_BYTES, auto_chunk_size
 
     vocab, b, t = 50_000, 16, 24
     assert b * t * vocab * 4 > LOGITS_BUDGET_BYTES and auto_chunk_size(b, t, vocab) == 20
@@ -366,8 +367,8 @@ def test_swiglu_down_backward_is_the_derivative_of_its_forward():
     gate_up = torch.randn(5, 2 * 3, dtype=torch.float64, requires_grad=True)
     down = torch.randn(4, 3, dtype=torch.float64, requires_grad=True)
     bias = torch.randn(4, dtype=torch.float64, requires_grad=True)
-    assert torch.autograd.gradcheck(fast_decoder.SwiGLUDown.apply, (gate_up, down, bias))
-    assert torch.autograd.gradcheck(lambda g, d: fast_decoder.SwiGLUDown.apply(g, d, None), (gate_up, down))
+    assert torch.autograd.gradcheck(fast_kernels.SwiGLUDown.apply, (gate_up, down, bias))
+    assert torch.autograd.gradcheck(lambda g, d: fast_kernels.SwiGLUDown.apply(g, d, None), (gate_up, down))
 
 
 @pytest.mark.parametrize("keys", [1, 7, 15, 16, 40])  # both sides of SHORT_KEYS, where torch's own kernel takes over
@@ -378,7 +379,7 @@ def test_key_softmax_is_torchs_softmax_in_value_and_gradient(keys):
     scores[..., 0] = float("-inf") if keys > 1 else 0.0
     weights = torch.randn(6, 2, 3, keys)
     ours, theirs = scores.clone().requires_grad_(), scores.clone().requires_grad_()
-    (fast_decoder.key_softmax(ours) * weights).sum().backward()
+    (fast_kernels.key_softmax(ours) * weights).sum().backward()
     (torch.softmax(theirs, dim=-1, dtype=torch.float32) * weights).sum().backward()
-    torch.testing.assert_close(fast_decoder.key_softmax(scores), torch.softmax(scores, dim=-1), atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(fast_kernels.key_softmax(scores), torch.softmax(scores, dim=-1), atol=1e-6, rtol=1e-5)
     torch.testing.assert_close(ours.grad, theirs.grad, atol=1e-6, rtol=1e-5)

@@ -4,15 +4,8 @@ import torch
 from support import assert_same_scores, scores_and_grads
 from transformers import AutoModelForCausalLM, AutoTokenizer
 
-from grpo_lm.lm.generation import (
-    Rollout,
-    completion_mask,
-    position_ids_from_mask,
-    prompts_in_groups,
-    sample,
-    select_rollouts,
-    token_logprobs,
-)
+from grpo_lm.lm.generation import Rollout, completion_mask, position_ids_from_mask, prompts_in_groups, sample, select_rollouts
+from grpo_lm.lm.logprobs import token_logprobs
 
 
 def load(path):

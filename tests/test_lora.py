@@ -11,7 +11,7 @@ from transformers import AutoModelForCausalLM
 from grpo_lm.checkpoints import list_checkpoints
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError
-from grpo_lm.lm.generation import token_logprobs
+from grpo_lm.lm.logprobs import token_logprobs
 from grpo_lm.lm.trainer import GRPOTrainer
 
 LLAMA_LINEAR = ["down_proj", "gate_proj", "k_proj", "o_proj", "q_proj", "up_proj", "v_proj"]

@@ -8,7 +8,7 @@ from support import OLD_DEFAULTS, largest_saved
 from transformers import AutoModelForCausalLM
 
 from grpo_lm.config import GRPOConfig
-from grpo_lm.lm.generation import token_logprobs
+from grpo_lm.lm.logprobs import token_logprobs
 from grpo_lm.lm.models import add_lora_adapter, enable_gradient_checkpointing
 from grpo_lm.lm.trainer import GRPOTrainer
 

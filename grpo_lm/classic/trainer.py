@@ -18,20 +18,14 @@ What differs per algorithm is only where the advantage comes from:
 * ``hybrid_grpo``: GRPO's episodes and group signal plus PPO's critic (see
   :func:`grpo_lm.classic.returns.hybrid_advantages`).
 
-Reliability is LM mode's: a checkpoint every ``save_steps`` updates (written atomically, loaded
-with ``weights_only=True``) holds everything the next update depends on, so ``--resume`` after a
-kill continues exactly; SIGINT and SIGTERM save one at the end of the update in progress, then
-stop; an optimizer step with a NaN or inf loss or gradient is skipped, and ``max_nonfinite_steps``
-updates in a row with one stop the run with its checkpoints intact.
+Reliability is LM mode's: checkpoints every ``save_steps`` updates that resume exactly, a checkpoint on SIGINT and
+SIGTERM, and non-finite updates skipped (``max_nonfinite_steps`` in a row stop the run).
 
-Departure from the classic-control study's code (Oliveira et al., arXiv 2511.03527), on purpose:
-its episode mode weights each step by the discounted reward-to-go from that step minus the
-baseline; here, by default and as in the project's overview and in LM mode, the whole episode's
-discounted return is the one number that is normalised within the group, constant over the
-episode. ``return_type="reward_to_go"`` (opt-in) takes the reward-to-go instead, but with a
-baseline per time step: step t of an episode is normalised against step t of the group's other
-episodes still running then, not against whole-episode returns (the study's mix of the two was
-slower on CartPole here; see the README's classic-control section).
+Departure from the classic-control study's code (Oliveira et al., arXiv 2511.03527), on purpose: its episode mode
+weights each step by the discounted reward-to-go minus the baseline; here, by default and as in LM mode, the whole
+episode's discounted return is the one number normalised within the group. ``return_type="reward_to_go"`` (opt-in)
+takes the reward-to-go, with a baseline per time step (step t against step t of the group's episodes still running;
+the study's mix of the two was slower on CartPole here).
 """
 
 from __future__ import annotations
@@ -39,7 +33,6 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections import deque
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -60,48 +53,17 @@ from grpo_lm.classic.config import ClassicConfig
 from grpo_lm.classic.policy import Critic, policy_for
 from grpo_lm.classic.returns import discounted_return, gae, hybrid_advantages, reward_to_go
 from grpo_lm.classic.rollout import EpisodeBatch, EpisodeCollector, StepCollector
+from grpo_lm.classic.run_log import RETURN_WINDOW, ReturnTracker, plot_learning_curve
 from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
 from grpo_lm.launch import require_single_process
 from grpo_lm.losses import policy_loss
-from grpo_lm.outputs import JsonlWriter, moving_average, read_jsonl, write_json
+from grpo_lm.outputs import JsonlWriter, read_jsonl, write_json
 from grpo_lm.trackers import TRACKER_DIRS, Tracker, check_tracker, start_tracker
 
 RUN_FILES = ("metrics.jsonl", "summary.json", "learning_curve.png", "config.json")
-RETURN_WINDOW = 20
 # Options that shape the networks, the environments or the batches: a checkpoint only fits a run
 # that has the same ones, so --resume with another value is refused rather than half-loaded.
 RESUME_FIELDS = ("env_id", "algo", "hidden_sizes", "num_generations", "num_groups", "group_by", "num_envs", "normalize_observation")
-
-
-class ReturnTracker:
-    """Finished episodes in order, the mean of the last 20, and when it first reached the threshold."""
-
-    def __init__(self, threshold: float | None, window: int = RETURN_WINDOW):
-        self.threshold, self.window = threshold, window
-        self.recent: deque[float] = deque(maxlen=window)
-        self.history: list[tuple[int, float, int]] = []  # (env step at its end, return, length)
-        self.steps_to_threshold: int | None = None
-
-    def add(self, env_step: int, episode_return: float, length: int) -> None:
-        self.history.append((env_step, episode_return, length))
-        self.recent.append(episode_return)
-        if (self.steps_to_threshold is None and self.threshold is not None and len(self.recent) == self.window
-                and sum(self.recent) / self.window >= self.threshold):
-            self.steps_to_threshold = env_step
-
-    @property
-    def recent_mean(self) -> float:
-        return sum(self.recent) / len(self.recent) if self.recent else float("nan")
-
-    def state_dict(self) -> dict[str, Any]:
-        """Every finished episode so far (the learning curve and the summary are drawn from all of them)."""
-        return {"history": list(self.history), "steps_to_threshold": self.steps_to_threshold}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict`; the window of recent returns is the tail of the history."""
-        self.history = [(int(s), float(r), int(n)) for s, r, n in state["history"]]
-        self.recent = deque((r for _, r, _ in self.history[-self.window:]), maxlen=self.window)
-        self.steps_to_threshold = state["steps_to_threshold"]
 
 
 class ClassicTrainer:
@@ -441,33 +403,3 @@ class ClassicTrainer:
                  f"threshold {self.threshold} {'reached at ' + str(hit) + ' env steps' if hit else 'not reached'}; "
                  f"{self.env_steps} steps in {wall_seconds:.0f} s ({summary['sps']:.0f} steps/s). Outputs in {self.output_dir}/")
         return summary
-
-
-def plot_learning_curve(rows: list[dict[str, Any]], episodes: list[tuple[int, float, int]], path: Path, *,
-                        threshold: float | None, title: str) -> None:
-    """Episode returns against env steps (each episode, and the mean of the last 20), beside the update's approx KL."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_r, ax_k) = plt.subplots(1, 2, figsize=(10, 3.8))
-    if episodes:
-        steps = [s for s, _, _ in episodes]
-        returns = [r for _, r, _ in episodes]
-        ax_r.plot(steps, returns, ".", ms=2, alpha=0.25, color="tab:blue", label="episode return")
-        ax_r.plot(steps, moving_average(returns, RETURN_WINDOW), lw=1.8, color="tab:blue", label=f"mean of last {RETURN_WINDOW}")
-    if threshold is not None:
-        ax_r.axhline(threshold, ls="--", color="tab:red", lw=1, label=f"threshold {threshold:g}")
-    ax_r.set_xlabel("environment steps")
-    ax_r.set_title("return")
-    ax_r.legend(loc="lower right", fontsize=8)
-    ax_k.plot([r["env_steps"] for r in rows], [r.get("approx_kl") for r in rows], lw=1, color="tab:purple")
-    ax_k.set_xlabel("environment steps")
-    ax_k.set_title("approx KL per update")
-    ax_k.grid(alpha=0.3)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-

@@ -15,9 +15,9 @@ from datasets import Dataset, DatasetDict
 from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
 from grpo_lm.errors import ConfigError
-from grpo_lm.lm import fast_decoder
+from grpo_lm.lm import fast_weights
 from grpo_lm.lm.chat import check_chat_template, check_chat_tools, is_conversational, render_prompts
-from grpo_lm.lm.environments import ChatEpisodes
+from grpo_lm.lm.episodes import ChatEpisodes
 from grpo_lm.lm.models import load_model_and_tokenizer, load_tokenizer, ready_tokenizer, resolve_model_path
 from grpo_lm.lm.tasks import builtin_task_data, get_task, has_answers, load_user_data, prepare_splits
 from grpo_lm.lm.tiny_model import BUILTIN_TINY
@@ -142,4 +142,4 @@ def forward_reason(cfg: Any, model: Any, sharded: bool) -> str | None:
     """Why sampling and scoring cannot run through fast_decoder, or None when they do (``fast_decoder`` on, and a model it covers)."""
     return ("fast_decoder is off" if not cfg.fast_decoder else "gradient_checkpointing" if cfg.gradient_checkpointing
             else "fsdp: its layers must gather their parameters in their own forwards" if sharded
-            else fast_decoder.unsupported_reason(model))
+            else fast_weights.unsupported_reason(model))

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import torch
@@ -23,7 +23,8 @@ from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import RewardFunctionError
 from grpo_lm.lm import distributed as dist
 from grpo_lm.lm.chat import reward_completions
-from grpo_lm.lm.environments import ChatEpisodes, Environment, Episodes, run_episodes
+from grpo_lm.lm.environments import Environment
+from grpo_lm.lm.episodes import ChatEpisodes, Episodes, run_episodes
 from grpo_lm.lm.generation import Rollout, sample, select_rollouts
 from grpo_lm.lm.scoring import RewardSet
 from grpo_lm.lm.tasks import is_correct
@@ -60,6 +61,16 @@ class Sampler:
         self.completions_sampled = 0
         self.ema = EMABaseline(cfg.baseline_ema_decay) if cfg.baseline == "ema" else None
         self._perm_cache: dict[int, list[int]] = {}
+
+    def state_dict(self) -> dict[str, Any]:
+        """What a checkpoint keeps of the rollout: the stream's position, the completions sampled and the EMA baseline."""
+        return {"prompts_consumed": self.prompts_consumed, "completions_sampled": self.completions_sampled,
+                "ema": self.ema.state_dict() if self.ema is not None else None}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        self.prompts_consumed, self.completions_sampled = state["prompts_consumed"], state["completions_sampled"]
+        if self.ema is not None:
+            self.ema.load_state_dict(state["ema"])
 
     def next_prompts(self, n: int) -> list[dict[str, Any]]:
         """The next ``n`` rows of the seeded, per-epoch shuffled train stream; resume needs only the position."""

@@ -19,7 +19,7 @@ from grpo_lm.advantages import group_stats
 from grpo_lm.config import GRPOConfig
 from grpo_lm.lm.chat import render_prompts
 from grpo_lm.lm.generation import Rollout
-from grpo_lm.outputs import JsonlWriter
+from grpo_lm.outputs import JsonlWriter, plot_training_curves, write_json
 from grpo_lm.trackers import Tracker
 
 
@@ -55,7 +55,7 @@ class RunLog:
 
     def __init__(self, cfg: GRPOConfig, output_dir: Path, tokenizer: PreTrainedTokenizerBase, reward_names: Sequence[str], *,
                  has_answers: bool, own_rewards: bool, is_main: bool, log: Callable[..., Any]) -> None:
-        self.cfg, self.tokenizer, self.reward_names = cfg, tokenizer, list(reward_names)
+        self.cfg, self.output_dir, self.tokenizer, self.reward_names = cfg, output_dir, tokenizer, list(reward_names)
         self.has_answers, self.own_rewards, self.is_main, self.log = has_answers, own_rewards, is_main, log
         self.metrics = JsonlWriter(output_dir / "metrics.jsonl")
         self.completions_log = JsonlWriter(output_dir / "completions.jsonl")
@@ -174,6 +174,21 @@ class RunLog:
             return f"{self.headline_metric.removesuffix('_mean')} {fmt(scores.get(self.headline_metric))}"
         text = "rewards " + ", ".join(f"{name} {fmt(scores.get(f'rewards/{name}/mean'))}" for name in self.reward_names)
         return text + (f"; accuracy (exact match) {fmt(scores.get('accuracy'))}" if self.has_answers else "")
+
+    @staticmethod
+    def last_scores(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
+        """The held-out scores of the last metrics row that has them (its ``eval/`` keys, unprefixed), or None."""
+        return next(({k[len("eval/"):]: v for k, v in r.items() if k.startswith("eval/")}
+                     for r in reversed(rows) if any(k.startswith("eval/") for k in r)), None)
+
+    def write_summary(self, summary: dict[str, Any], rows: list[dict[str, Any]], title: str) -> None:
+        """summary.json, the training-curves plot and the run's last log line (main process)."""
+        write_json(self.output_dir / "summary.json", summary)
+        plot_training_curves(rows, self.output_dir / "training_curves.png", initial_eval=summary["initial_eval"], title=title,
+                             rewards_first=self.own_rewards)
+        done = (f"{summary['steps']} steps, {summary['completions_sampled']} completions, {summary['wall_seconds']:.0f} s. "
+                f"Outputs in {self.output_dir}/")
+        self.log(self.final_line(rows, summary["initial_eval"], summary["final_eval"], summary["num_eval_prompts"], done))
 
     def final_line(self, rows: list[dict[str, Any]], initial_eval: dict[str, Any] | None, final_eval: dict[str, Any] | None,
                    n: int, done: str) -> str:

@@ -1,37 +1,21 @@
 """The LM-mode GRPO loop: sample G completions per prompt, score, normalise in the group, update.
 
-:class:`GRPOTrainer` has TRL's signature, ``GRPOTrainer(model, reward_funcs, args=GRPOConfig(...),
-train_dataset=..., eval_dataset=..., processing_class=..., peft_config=...)``, and the CLI's
-``grpo-lm train`` is this same class given a config alone: there is one trainer. A conversational
-dataset (prompts as message lists) is rendered with the tokenizer's chat template, and rewards
-then get TRL's conversational ``prompts`` and ``completions`` (:mod:`grpo_lm.lm.chat`). With an environment (a named
-one, or TRL's ``tools=`` / ``environment_factory=``) each completion is a multi-turn episode
-(:mod:`grpo_lm.lm.environments`), through the chat template for conversational prompts.
+:class:`GRPOTrainer` has TRL's signature, and the CLI's ``grpo-lm train`` is this same class given a config alone: there
+is one trainer. It is the conductor: it wires the parts and runs the loop (sample -> score -> advantages -> update ->
+log -> checkpoint). The parts live in modules named for what they do: TRL's arguments (:mod:`~grpo_lm.lm.trl_arguments`),
+preparation (:mod:`~grpo_lm.lm.preparation`), the rollout (:mod:`~grpo_lm.lm.rollouts`), the update
+(:mod:`~grpo_lm.lm.update`), evaluation (:mod:`~grpo_lm.lm.evaluation`) and the run's outputs (:mod:`~grpo_lm.lm.run_log`).
+The maths is shared with classic-control mode: :mod:`grpo_lm.advantages` and :mod:`grpo_lm.losses`.
 
-The trainer is the conductor: it wires the parts and runs the loop, sample -> score -> advantages -> update -> log ->
-checkpoint. The parts each live in a module named for what they do: the TRL arguments (:mod:`grpo_lm.lm.trl_arguments`),
-model and data preparation (:mod:`grpo_lm.lm.preparation`), the rollout (:mod:`grpo_lm.lm.rollouts`), the update
-(:mod:`grpo_lm.lm.update`), evaluation (:mod:`grpo_lm.lm.evaluation`) and the run's outputs (:mod:`grpo_lm.lm.run_log`).
-The maths is shared with classic-control mode: advantages in :mod:`grpo_lm.advantages`, the loss in :mod:`grpo_lm.losses`.
-
-One *step* is one generation round over ``prompts_per_step`` prompts (N*G completions), followed
-by ``num_iterations`` optimizer updates on that batch. Departures from TRL's GRPOTrainer, on purpose: a step is a
-generation round, not an optimizer update, so ``max_steps`` counts rounds; micro-batching (``micro_batch_size``) splits
-only the forward/backward, and the loss normalisers are those of the whole round, so it never changes the update.
-
-Data parallel (``torchrun`` or ``accelerate launch`` with N processes) splits each step's prompts
-into shards of whole groups, gathers the rewards before any group statistic, and sums the
-gradients once per update: :mod:`grpo_lm.lm.distributed`. The main process alone evaluates and
-writes metrics, completions, checkpoints and the final model.
-
-With ``use_peft`` the policy is a LoRA adapter (peft) on the frozen model: the optimizer holds only
-the adapter's weights, checkpoints save only the adapter, and the KL reference is the same model
-with the adapter switched off, so LoRA never stores a second copy of the model.
-
-Faults stop the run with its checkpoints intact: a reward function that misbehaves, or
-``max_nonfinite_steps`` optimizer updates in a row with a NaN or inf loss or gradient (each one is
-skipped, so the parameters never take a non-finite value). SIGINT and SIGTERM save a checkpoint
-at the end of the step in progress, then stop.
+One *step* is one generation round over ``prompts_per_step`` prompts (N*G completions), followed by ``num_iterations``
+optimizer updates on that batch. Departures from TRL's GRPOTrainer, on purpose: ``max_steps`` counts generation rounds,
+not optimizer updates; micro-batching splits only the forward/backward, with the whole round's loss normalisers, so it
+never changes the update. Under data parallel the processes split each step's prompts into shards of whole groups and
+gather the rewards before any group statistic (:mod:`grpo_lm.lm.distributed`); the main process alone evaluates and
+writes. With ``use_peft`` the policy is a LoRA adapter on the frozen model, and the KL reference is the same model with
+the adapter off. Faults stop the run with its checkpoints intact: a reward function that misbehaves, or
+``max_nonfinite_steps`` updates in a row with a non-finite loss or gradient (each one skipped). SIGINT and SIGTERM save
+a checkpoint at the end of the step in progress, then stop.
 """
 
 from __future__ import annotations
@@ -60,7 +44,6 @@ from grpo_lm.checkpoints import (
     check_run_dir,
     last_checkpoint_note,
     load_model_weights,
-    load_scheduler_state,
     prepare_run_dir,
     resume_checkpoint,
     save_checkpoint,
@@ -71,7 +54,7 @@ from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
 from grpo_lm.launch import process_state
 from grpo_lm.lm import distributed as dist
 from grpo_lm.lm import fsdp
-from grpo_lm.lm.environments import ChatEpisodes
+from grpo_lm.lm.episodes import ChatEpisodes
 from grpo_lm.lm.evaluation import evaluate, evaluate_episodes
 from grpo_lm.lm.generation import Rollout
 from grpo_lm.lm.models import add_lora_adapter, enable_gradient_checkpointing, load_adapter_weights
@@ -81,7 +64,7 @@ from grpo_lm.lm.run_log import RunLog
 from grpo_lm.lm.tasks import has_answers, overlapping_prompts
 from grpo_lm.lm.trl_arguments import RewardFuncs, build_environment, load_rewards, model_argument, peft_argument
 from grpo_lm.lm.update import Updater, build_optimizer
-from grpo_lm.outputs import peak_memory_mb, plot_training_curves, read_jsonl, write_json
+from grpo_lm.outputs import peak_memory_mb, read_jsonl
 from grpo_lm.trackers import TRACKER_DIRS, check_tracker, start_tracker
 
 RUN_MARKERS = ("metrics.jsonl", "summary.json", "final")
@@ -90,9 +73,8 @@ RUN_MARKERS = ("metrics.jsonl", "summary.json", "final")
 class GRPOTrainer:
     """GRPO on a causal LM, with TRL's signature; ``.train()`` runs it and returns the summary.
 
-    Every argument may be left out, so that a config alone describes a run, as ``grpo-lm train``
-    gives it: ``model`` is then ``args.model_name_or_path``, ``reward_funcs`` is ``args.reward_funcs``
-    (or the task's default), and the data is ``args.dataset_name`` (or ``args.task``).
+    Every argument may be left out, so that a config alone describes a run, as ``grpo-lm train`` gives it: ``model`` is then
+    ``args.model_name_or_path``, ``reward_funcs`` ``args.reward_funcs`` (or the task's), the data ``args.dataset_name`` (or ``task``).
 
     Args:
         model: a local path or hub id, or a loaded ``PreTrainedModel``.
@@ -109,8 +91,7 @@ class GRPOTrainer:
             objects as ``environments`` (:class:`grpo_lm.lm.environments.FactoryEnvironment`).
         log: where progress lines go.
 
-    The parts, once built: ``sampler`` (:class:`~grpo_lm.lm.rollouts.Sampler`), ``updater``
-    (:class:`~grpo_lm.lm.update.Updater`) and ``run_log`` (:class:`~grpo_lm.lm.run_log.RunLog`).
+    The parts, once built: ``sampler`` (:class:`~grpo_lm.lm.rollouts.Sampler`), ``updater`` and ``run_log``.
     """
 
     def __init__(self, model: str | PreTrainedModel | None = None, reward_funcs: RewardFuncs | None = None, args: GRPOConfig | None = None,
@@ -246,33 +227,24 @@ class GRPOTrainer:
 
     def _restore(self) -> None:
         assert self.resume_from is not None and self.resume_state is not None
-        state, sampler, updater = self.resume_state, self.sampler, self.updater
+        state = self.resume_state
         if self.sharded:
-            fsdp.load_checkpoint(self.resume_from, self.model, updater.optimizer)
+            fsdp.load_checkpoint(self.resume_from, self.model, self.updater.optimizer)
         else:
-            updater.optimizer.load_state_dict(state["optimizer"])
-        load_scheduler_state(updater.scheduler, state["scheduler"])
-        self.step = state["step"]
-        sampler.prompts_consumed = state["prompts_consumed"]
-        if sampler.ema is not None:
-            sampler.ema.load_state_dict(state["ema"])
-        sampler.completions_sampled = state["completions_sampled"]
-        self.num_tokens = state["num_tokens"]
-        updater.nonfinite_streak = state["nonfinite_streak"]
-        self.initial_eval = state["initial_eval"]
+            self.updater.optimizer.load_state_dict(state["optimizer"])
+        self.updater.load_state_dict(state)
+        self.sampler.load_state_dict(state)
+        self.step, self.num_tokens, self.initial_eval = state["step"], state["num_tokens"], state["initial_eval"]
         set_rng_state(state["rng"])
 
     def _checkpoint(self) -> Path:
         self.run_log.write_metrics(self.step)  # a resumed run starts after this step, so no row of it may wait unwritten
-        sampler, updater = self.sampler, self.updater
-        state = {"scheduler": updater.scheduler.state_dict(), "step": self.step,
-                 "prompts_consumed": sampler.prompts_consumed, "ema": sampler.ema.state_dict() if sampler.ema is not None else None,
-                 "completions_sampled": sampler.completions_sampled, "num_tokens": self.num_tokens,
-                 "nonfinite_streak": updater.nonfinite_streak, "initial_eval": self.initial_eval}
+        state = {"step": self.step, "num_tokens": self.num_tokens, "initial_eval": self.initial_eval,
+                 **self.sampler.state_dict(), **self.updater.state_dict()}
+        optimizer = self.updater.optimizer
         if self.sharded:
-            return fsdp.save_checkpoint(self.output_dir, self.step, self.model, updater.optimizer, state, self.cfg.save_total_limit or 0,
-                                        self.is_main)
-        state["optimizer"] = updater.optimizer.state_dict()
+            return fsdp.save_checkpoint(self.output_dir, self.step, self.model, optimizer, state, self.cfg.save_total_limit or 0, self.is_main)
+        state["optimizer"] = optimizer.state_dict()
         path = self.output_dir / f"checkpoint-{self.step}"
         if self.is_main:
             path = save_checkpoint(self.output_dir, self.step, self.accelerator.unwrap_model(self.model), self.tokenizer, state,
@@ -409,9 +381,7 @@ class GRPOTrainer:
     def _write_final(self, wall_seconds: float, state_dict: dict[str, torch.Tensor] | None) -> dict[str, Any]:
         cfg = self.cfg
         rows = read_jsonl(self.output_dir / "metrics.jsonl")
-        final_eval = next((
-            {k[len("eval/"):]: v for k, v in r.items() if k.startswith("eval/")} for r in reversed(rows) if any(k.startswith("eval/") for k in r)
-        ), None) or (self.evaluate() if cfg.evaluates else None)
+        final_eval = RunLog.last_scores(rows) or (self.evaluate() if cfg.evaluates else None)
         policy = self.accelerator.unwrap_model(self.model)
         if cfg.use_peft and cfg.merge_adapter_on_save:
             # Training is over, so the adapter can be folded into the base weights in place (no copy):
@@ -426,9 +396,5 @@ class GRPOTrainer:
             "model": self.model_path, "rewards": self.rewards.names, "data": self.data_name, "headline": self.run_log.headline_metric,
             "config": self.run_config(),
         }
-        write_json(self.output_dir / "summary.json", summary)
-        plot_training_curves(rows, self.output_dir / "training_curves.png", initial_eval=self.initial_eval,
-                             title=f"GRPO on {self.data_name}, seed {cfg.seed}", rewards_first=self.run_log.own_rewards)
-        done = f"{self.step} steps, {self.sampler.completions_sampled} completions, {wall_seconds:.0f} s. Outputs in {self.output_dir}/"
-        self.log(self.run_log.final_line(rows, self.initial_eval, final_eval, len(self.eval_rows), done))
+        self.run_log.write_summary(summary, rows, f"GRPO on {self.data_name}, seed {cfg.seed}")
         return summary

@@ -9,17 +9,19 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import torch
 from accelerate import Accelerator
 from transformers import get_scheduler
 
+from grpo_lm.checkpoints import load_scheduler_state
 from grpo_lm.config import GRPOConfig
 from grpo_lm.lm import distributed as dist
 from grpo_lm.lm import fsdp
-from grpo_lm.lm.generation import Rollout, token_logprobs
+from grpo_lm.lm.generation import Rollout
+from grpo_lm.lm.logprobs import token_logprobs
 from grpo_lm.losses import policy_loss
 
 
@@ -45,6 +47,14 @@ class Updater:
         self.optimizer, self.scheduler, self.trainable, self.autocast = optimizer, scheduler, trainable, autocast
         self.sharded, self.fast, self.prompt_group_size = sharded, fast, prompt_group_size
         self.nonfinite_streak = 0  # optimizer updates skipped in a row for a NaN or inf loss or gradient
+
+    def state_dict(self) -> dict[str, Any]:
+        """What a checkpoint keeps of the update beside the optimizer (whose state FSDP2 shards): the schedule and the streak."""
+        return {"scheduler": self.scheduler.state_dict(), "nonfinite_streak": self.nonfinite_streak}
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        load_scheduler_state(self.scheduler, state["scheduler"])
+        self.nonfinite_streak = state["nonfinite_streak"]
 
     def optimize(self, rollout: Rollout, advantages: torch.Tensor, shards: list[slice] | None = None) -> dict[str, float]:
         """``num_iterations`` optimizer updates on this process's rows of one step; returns the loss statistics.
