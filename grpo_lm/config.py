@@ -1,41 +1,23 @@
-"""Every option of ``grpo-lm train``, ``eval`` and ``generate``.
+"""Every option of ``grpo-lm train``, ``eval`` and ``generate``, each field with the one-line docstring that is its ``--help``.
 
-The options shared by the commands live in small base dataclasses (model, task, rewards, sampling),
-so a name means the same thing everywhere and is documented once; each command's config combines
-the ones it reads, so its ``--help`` lists only those. A ``# --- Title ---`` comment heads each
-section of fields; ``--help`` lists the options in those sections.
+The options shared by the commands live in small base dataclasses (model, task, rewards, sampling), so a name means the
+same thing everywhere and is documented once; each command's config combines the ones it reads. A ``# --- Title ---``
+comment heads each section of fields, as ``--help`` lists them.
 
-The names follow TRL's ``GRPOConfig`` (and its ``TrainingArguments``) wherever the concept is the
-same, with TRL's meaning, so a TRL script's config carries over: ``per_device_train_batch_size``,
-``num_train_epochs``, ``warmup_ratio``, ``logging_steps``, ``use_cpu``, ``bf16`` and the rest are
-fields here beside the project's own names (``prompts_per_step``, ``dtype``, ``device``). A TRL
-option that grpo-lm does not implement is refused with one line naming it, unless it is given at
-TRL's default (see :mod:`grpo_lm.trl_options`); an unknown name is refused with a suggestion.
-Configs built in Python are checked like YAML and flags: every value is coerced to its field's
-type or refused with a :class:`ConfigError`.
+The names follow TRL's ``GRPOConfig`` (and its ``TrainingArguments``) wherever the concept is the same, with TRL's
+meaning, beside the project's own (``prompts_per_step``, ``dtype``, ``device``). Every option that TRL 1.20 also has
+defaults to TRL's value (``learning_rate`` 1e-6, ``loss_type`` dapo, ``seed`` 42, 3 epochs, ...), but for
+:data:`grpo_lm.trl_options.TRL_DEFAULT_EXCEPTIONS`, each with its reason; ``tests/test_trl_defaults.py`` compares them.
+A TRL option that grpo-lm does not implement is refused in one line unless given at TRL's default. Configs built in
+Python are checked like YAML and flags: every value is coerced to its field's type or refused with a ConfigError.
+There is no prompt-length cap unless ``max_prompt_length`` is given.
 
-**Defaults.** Every option that TRL 1.20's ``GRPOConfig`` also has defaults to TRL's value, so a
-TRL script that leans on its defaults trains the same thing here (``learning_rate`` 1e-6,
-``loss_type`` dapo, ``lr_scheduler_type`` linear, ``seed`` 42, 3 epochs, ``max_completion_length``
-512, ``logging_steps`` 10, ...). The few exceptions, each with its reason, are
-:data:`grpo_lm.trl_options.TRL_DEFAULT_EXCEPTIONS`; ``tests/test_trl_defaults.py`` compares every
-shared field with ``trl.GRPOConfig``'s.
-There is no prompt-length cap unless ``max_prompt_length`` is given: the model's context is the limit.
-
-**The built-in tasks' preset.** The built-in tasks keep the values they were tuned with (learning rate
-1e-4, 8 tokens, the overview's ``grpo`` loss, seed 0, 800 steps, ...), applied to every option the user
-did not set: :mod:`grpo_lm.presets` gives the values and the rule, on the command line and in Python.
-The algorithmic variants (Dr. GRPO, GSPO, CoRPO, Reg-GRPO, ...) are opt-in.
-
-**Where the rest lives.** The checks every config gets (names, types, ranges, cross-field rules) are
-:mod:`grpo_lm.config_checks`; TRL's spellings, names and refused options, :mod:`grpo_lm.trl_options`.
-
-**Evaluation.** ``eval_strategy`` (``no`` | ``steps`` | ``epoch``) and ``eval_steps`` have TRL's
-meaning; grpo-lm's evaluation is greedy on ``num_eval_prompts`` held-out prompts (500 by default),
-before the first step and after the last as well as at each ``eval_strategy`` point. It runs when
-``eval_strategy`` is not ``no`` or ``num_eval_prompts`` is given (then before and after only), and
-the built-in preset turns it on (every 100 steps). A run with no evaluation writes ``initial_eval``
-and ``final_eval`` as null and says so in its last line.
+The built-in tasks keep the values they were tuned with (learning rate 1e-4, 8 tokens, the ``grpo`` loss, seed 0, 800
+steps, ...), applied to every option the user did not set: :mod:`grpo_lm.presets`. Held-out evaluation
+(``eval_strategy``, ``eval_steps`` as TRL's) is greedy on ``num_eval_prompts`` prompts, before the first step and after
+the last as well as at each ``eval_strategy`` point; it runs when ``eval_strategy`` is not ``no`` or ``num_eval_prompts``
+is given, and the built-in preset turns it on. The checks live in :mod:`grpo_lm.config_checks`; TRL's spellings and
+names in :mod:`grpo_lm.trl_options`.
 """
 
 from __future__ import annotations
@@ -43,17 +25,24 @@ from __future__ import annotations
 import copy
 import math
 import os
-import typing
 from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
 from grpo_lm.advantages import BASELINES, SCALES
 from grpo_lm.argparsing import coerce
-from grpo_lm.config_checks import check_field_types, check_grpo_options, checked_options
+from grpo_lm.config_checks import (
+    check_field_types,
+    check_grpo_options,
+    check_model_options,
+    check_reward_options,
+    check_sampling_options,
+    check_task_options,
+    checked_options,
+)
 from grpo_lm.errors import ConfigError
 from grpo_lm.losses import LOSS_TYPES
-from grpo_lm.presets import task_presets
-from grpo_lm.trl_options import normalise_trl_values, resolve_trl_names
+from grpo_lm.presets import apply_task_presets, task_presets
+from grpo_lm.trl_options import normalise_trl_values, resolve_trl_names, take_trl_model_options
 
 DEFAULT_NUM_EVAL_PROMPTS = 500
 """Held-out prompts scored at each evaluation when num_eval_prompts is not given."""
@@ -91,38 +80,10 @@ class ModelConfig:
     """AdamW learning rate of the built-in model's warm start (tool_addition's preset 3e-4: at 1e-3 its warm start did not reach the target within 5 minutes)."""
 
     def __post_init__(self) -> None:
-        self._take_model_init_kwargs()
-        if self.use_cpu:
-            if self.device == "cuda":
-                raise ConfigError("use_cpu: contradicts device: cuda; set one of them")
-            self.device = "cpu"
-        if not 0 <= self.seed < 2**32:
-            raise ConfigError(f"seed: must be in [0, 2**32 - 1] (NumPy's seed range), got {self.seed}")
-        if self.warmstart_max_steps < 1:
-            raise ConfigError(f"warmstart_max_steps: must be >= 1, got {self.warmstart_max_steps}")
-        if not self.warmstart_learning_rate > 0:
-            raise ConfigError(f"warmstart_learning_rate: must be > 0, got {self.warmstart_learning_rate}")
-        if not 0 < self.warmstart_target_accuracy <= 1:
-            raise ConfigError(f"warmstart_target_accuracy: must be in (0, 1], got {self.warmstart_target_accuracy}")
+        take_trl_model_options(self)
+        check_model_options(self)
 
 
-    def _take_model_init_kwargs(self) -> None:
-        """Move model_init_kwargs' dtype (a torch.dtype or its name) and trust_remote_code into their fields."""
-        kwargs = dict(self.model_init_kwargs or {})
-        for key in ("dtype", "torch_dtype"):
-            if key in kwargs:
-                name = str(kwargs.pop(key)).removeprefix("torch.")
-                if name not in typing.get_args(typing.get_type_hints(ModelConfig)["dtype"]):
-                    raise ConfigError(f"model_init_kwargs: {key} {name!r} is not taken here; give float32, bfloat16 or float16")
-                self.dtype = name  # type: ignore[assignment]
-        if "trust_remote_code" in kwargs:
-            self.trust_remote_code = bool(kwargs.pop("trust_remote_code"))
-        if "gguf_file" in kwargs:
-            self.gguf_file = str(kwargs.pop("gguf_file"))
-        if kwargs:
-            raise ConfigError(f"model_init_kwargs: {', '.join(map(repr, kwargs))} not taken here (only dtype, trust_remote_code and "
-                              "gguf_file); remove it")
-        self.model_init_kwargs = {}  # taken: the values now live in their own fields
 
 
 @dataclass
@@ -170,14 +131,7 @@ class TaskConfig:
         if kwargs:
             raise ConfigError(f"generation_kwargs: {', '.join(map(repr, kwargs))} not taken here (only min_new_tokens); remove it")
         self.generation_kwargs = {}  # taken: the value now lives in min_completion_length
-        for name in ("max_completion_length", "max_prompt_length", "min_completion_length"):
-            if getattr(self, name) is not None and getattr(self, name) < 1:
-                raise ConfigError(f"{name}: must be >= 1, got {getattr(self, name)}")
-        if self.min_completion_length > self.max_completion_length:
-            raise ConfigError(f"min_completion_length: {self.min_completion_length} is more than max_completion_length "
-                              f"({self.max_completion_length}); lower it")
-        if not 0 < self.eval_fraction < 1:
-            raise ConfigError(f"eval_fraction: must be in (0, 1), got {self.eval_fraction}")
+        check_task_options(self)
 
 
 @dataclass
@@ -193,12 +147,7 @@ class RewardConfig:
     """Factory parameters per reward_funcs entry, e.g. {"numeric_match": {"tolerance": 0.5}} (JSON on the command line)."""
 
     def __post_init__(self) -> None:
-        if getattr(self, "num_eval_prompts", None) is not None and self.num_eval_prompts < 1:  # type: ignore[attr-defined]
-            raise ConfigError(f"num_eval_prompts: must be >= 1, got {self.num_eval_prompts}")  # type: ignore[attr-defined]
-        if self.reward_weights is not None and self.reward_funcs and len(self.reward_weights) != len(self.reward_funcs):
-            raise ConfigError(
-                f"reward_weights: {len(self.reward_weights)} weights for {len(self.reward_funcs)} reward_funcs; give one per function"
-            )
+        check_reward_options(self)
 
 
 @dataclass
@@ -214,12 +163,7 @@ class SamplingConfig:
     """Keep only the k most likely tokens when sampling; 0 turns it off."""
 
     def __post_init__(self) -> None:
-        if self.temperature <= 0:
-            raise ConfigError(f"temperature: must be > 0 (use greedy decoding instead), got {self.temperature}")
-        if not 0 < self.top_p <= 1:
-            raise ConfigError(f"top_p: must be in (0, 1], got {self.top_p}")
-        if self.top_k < 0:
-            raise ConfigError(f"top_k: must be >= 0, got {self.top_k}")
+        check_sampling_options(self)
 
 
 @checked_options
@@ -391,21 +335,9 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
         return int(os.environ.get("WORLD_SIZE", "1"))
 
     def apply_presets(self) -> None:
-        """The API's half of the preset rule (module docstring): give every option not passed by name its built-in task
-        preset value, then check the config again. The trainer calls it when the data is a built-in task."""
-        given = getattr(self, "_given", None)
-        if given is None:  # not built through __init__ (copy.copy and the like keep _given): every value counts as given
-            return
-        hints = typing.get_type_hints(type(self))
-        # An option set on the object after it was built (cfg.max_steps = 10) counts as given too.
-        resolved = getattr(self, "_resolved", {})
-        given = given | {name for name, value in resolved.items() if getattr(self, name) != value}
-        preset = self.presets({name: getattr(self, name) for name in given})
-        for key, value in preset.items():
-            if key in hints:
-                setattr(self, key, coerce(key, value, hints[key]))
-        object.__setattr__(self, "_given", frozenset(given))
-        self.__post_init__()
+        """The API's half of the preset rule: every option not passed by name takes its built-in task preset value, then the
+        config is checked again (:func:`grpo_lm.presets.apply_task_presets`). The trainer calls it when the data is a built-in task."""
+        apply_task_presets(self)
 
     @property
     def evaluates(self) -> bool:

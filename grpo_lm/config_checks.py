@@ -136,3 +136,47 @@ def check_fsdp(cfg: Any) -> None:
     if other or len(modes) != 1:
         raise ConfigError(f"fsdp: {cfg.fsdp!r}; give full_shard or shard_grad_op (optionally with auto_wrap): offload and hybrid "
                           "sharding are not implemented")
+
+
+def check_model_options(cfg: Any) -> None:
+    """The model options' ranges: seed and the built-in model's warm start."""
+    if not 0 <= cfg.seed < 2**32:
+        raise ConfigError(f"seed: must be in [0, 2**32 - 1] (NumPy's seed range), got {cfg.seed}")
+    if cfg.warmstart_max_steps < 1:
+        raise ConfigError(f"warmstart_max_steps: must be >= 1, got {cfg.warmstart_max_steps}")
+    if not cfg.warmstart_learning_rate > 0:
+        raise ConfigError(f"warmstart_learning_rate: must be > 0, got {cfg.warmstart_learning_rate}")
+    if not 0 < cfg.warmstart_target_accuracy <= 1:
+        raise ConfigError(f"warmstart_target_accuracy: must be in (0, 1], got {cfg.warmstart_target_accuracy}")
+
+
+def check_task_options(cfg: Any) -> None:
+    """The lengths and the held-out fraction."""
+    for name in ("max_completion_length", "max_prompt_length", "min_completion_length"):
+        if getattr(cfg, name) is not None and getattr(cfg, name) < 1:
+            raise ConfigError(f"{name}: must be >= 1, got {getattr(cfg, name)}")
+    if cfg.min_completion_length > cfg.max_completion_length:
+        raise ConfigError(f"min_completion_length: {cfg.min_completion_length} is more than max_completion_length "
+                          f"({cfg.max_completion_length}); lower it")
+    if not 0 < cfg.eval_fraction < 1:
+        raise ConfigError(f"eval_fraction: must be in (0, 1), got {cfg.eval_fraction}")
+
+
+def check_reward_options(cfg: Any) -> None:
+    """num_eval_prompts (where the command has it) and one weight per reward function."""
+    if getattr(cfg, "num_eval_prompts", None) is not None and cfg.num_eval_prompts < 1:  # type: ignore[attr-defined]
+        raise ConfigError(f"num_eval_prompts: must be >= 1, got {cfg.num_eval_prompts}")  # type: ignore[attr-defined]
+    if cfg.reward_weights is not None and cfg.reward_funcs and len(cfg.reward_weights) != len(cfg.reward_funcs):
+        raise ConfigError(
+            f"reward_weights: {len(cfg.reward_weights)} weights for {len(cfg.reward_funcs)} reward_funcs; give one per function"
+        )
+
+
+def check_sampling_options(cfg: Any) -> None:
+    """temperature, top_p and top_k."""
+    if cfg.temperature <= 0:
+        raise ConfigError(f"temperature: must be > 0 (use greedy decoding instead), got {cfg.temperature}")
+    if not 0 < cfg.top_p <= 1:
+        raise ConfigError(f"top_p: must be in (0, 1], got {cfg.top_p}")
+    if cfg.top_k < 0:
+        raise ConfigError(f"top_k: must be >= 0, got {cfg.top_k}")

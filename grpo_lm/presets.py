@@ -11,7 +11,7 @@ option the user did not set, in the same order on both paths:
   which is :func:`task_presets`;
 - Python: ``GRPOConfig(...)`` itself holds TRL's defaults (the data is not known yet); it remembers
   which options were passed by name, and :class:`grpo_lm.GRPOTrainer` applies the preset to the
-  others (``GRPOConfig.apply_presets``) when the data is a built-in task, never with
+  others (``GRPOConfig.apply_presets``, :func:`apply_task_presets`) when the data is a built-in task, never with
   ``train_dataset`` or ``dataset_name``. A preset value is also skipped where the user gave the TRL
   option it would contradict (:data:`PRESET_ALIASES`).
 
@@ -22,7 +22,10 @@ trains with TRL's defaults. This module is plain data: the tasks themselves are 
 
 from __future__ import annotations
 
+import typing
 from typing import Any
+
+from grpo_lm.argparsing import coerce
 
 BUILTIN_PRESET: tuple[tuple[str, Any], ...] = (
     ("learning_rate", 1e-4), ("lr_scheduler_type", "constant_with_warmup"), ("warmup_steps", 10), ("loss_type", "grpo"),
@@ -72,3 +75,20 @@ def task_presets(values: dict[str, Any], default_task: str) -> dict[str, Any]:
         return {}
     preset = {**dict(BUILTIN_PRESET), **dict(settings)}
     return {k: v for k, v in preset.items() if k not in values and not any(alias in values for alias in PRESET_ALIASES.get(k, ()))}
+
+
+def apply_task_presets(cfg: Any) -> None:
+    """Give every option of ``cfg`` (a ``GRPOConfig``) not passed by name its built-in task preset value, then run its checks
+    again. An option set on the object after it was built (``cfg.max_steps = 10``) counts as given too."""
+    given = getattr(cfg, "_given", None)
+    if given is None:  # not built through __init__ (copy.copy and the like keep _given): every value counts as given
+        return
+    hints = typing.get_type_hints(type(cfg))
+    resolved = getattr(cfg, "_resolved", {})
+    given = given | {name for name, value in resolved.items() if getattr(cfg, name) != value}
+    preset = cfg.presets({name: getattr(cfg, name) for name in given})
+    for key, value in preset.items():
+        if key in hints:
+            setattr(cfg, key, coerce(key, value, hints[key]))
+    object.__setattr__(cfg, "_given", frozenset(given))
+    cfg.__post_init__()

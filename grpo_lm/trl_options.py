@@ -12,6 +12,7 @@ no setting is ever silently ignored. The names and defaults were read off
 
 from __future__ import annotations
 
+import typing
 from typing import Any
 
 from grpo_lm.errors import ConfigError
@@ -254,3 +255,27 @@ def resolve_trl_names(cfg: Any) -> None:
     elif (cfg.prompts_per_step * cfg.num_generations) % processes == 0:
         # prompts_per_step given, the batch size not: the batch size it makes, so that the config reads consistently
         cfg.per_device_train_batch_size = cfg.prompts_per_step * cfg.num_generations // processes
+
+
+def take_trl_model_options(cfg: Any) -> None:
+    """TRL's model options into ours: model_init_kwargs' dtype (a torch.dtype or its name), trust_remote_code and
+    gguf_file into their fields (other keys refused), and use_cpu into device: cpu."""
+    kwargs = dict(cfg.model_init_kwargs or {})
+    for key in ("dtype", "torch_dtype"):
+        if key in kwargs:
+            name = str(kwargs.pop(key)).removeprefix("torch.")
+            if name not in typing.get_args(typing.get_type_hints(type(cfg))["dtype"]):
+                raise ConfigError(f"model_init_kwargs: {key} {name!r} is not taken here; give float32, bfloat16 or float16")
+            cfg.dtype = name  # type: ignore[assignment]
+    if "trust_remote_code" in kwargs:
+        cfg.trust_remote_code = bool(kwargs.pop("trust_remote_code"))
+    if "gguf_file" in kwargs:
+        cfg.gguf_file = str(kwargs.pop("gguf_file"))
+    if kwargs:
+        raise ConfigError(f"model_init_kwargs: {', '.join(map(repr, kwargs))} not taken here (only dtype, trust_remote_code and "
+                          "gguf_file); remove it")
+    cfg.model_init_kwargs = {}  # taken: the values now live in their own fields
+    if cfg.use_cpu:
+        if cfg.device == "cuda":
+            raise ConfigError("use_cpu: contradicts device: cuda; set one of them")
+        cfg.device = "cpu"

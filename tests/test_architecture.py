@@ -10,7 +10,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 LINE_BAR = 400
 # Over the bar today (issue 29): each may not grow past its size.
-OVER_THE_BAR = {"grpo_lm.config": 486, "grpo_lm.classic.trainer": 405}
+OVER_THE_BAR = {"grpo_lm.config": 418, "grpo_lm.classic.trainer": 405}
 # The pure maths and the foundations, which the modes build on and which import neither mode.
 FOUNDATIONS = ("grpo_lm.advantages", "grpo_lm.losses", "grpo_lm.errors", "grpo_lm.outputs", "grpo_lm.trackers", "grpo_lm.checkpoints",
                "grpo_lm.launch", "grpo_lm.argparsing", "grpo_lm.trl_options", "grpo_lm.presets", "grpo_lm.config_checks", "grpo_lm.config")
