@@ -19,7 +19,7 @@ run: $(VENV)/.installed
 	$(BIN)/grpo-lm train $(ARGS)
 
 test: $(VENV)/.installed
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 
 slow-test: $(VENV)/.installed
 	$(BIN)/python -m pytest -q -m slow

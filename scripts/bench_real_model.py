@@ -215,6 +215,9 @@ def markdown(results: dict[str, Any]) -> str:
     for mode in a["modes"]:
         met = ", ".join(f"{k} {'met' if v else '**not met**'}" for k, v in results[mode]["targets"].items())
         lines.append(f"- {mode}: {met}")
+    if a["steps"] < 50:  # too short for the held-out figures to mean anything
+        lines += ["", f"After {a['steps']} steps held-out accuracy is still noise on both sides; the held-out target is judged on "
+                      "50-step pairs, seed by seed: [real_model_heldout.md](real_model_heldout.md) (`scripts/pool_real_model.py`)."]
     lines += ["", "## Runs", "", "| mode | pair | side | seed | train s | completions/s | peak RSS MB | held-out before -> after | "
               "train reward first 5 -> last 5 |",
               "|---|---|---|---|---|---|---|---|---|"]
