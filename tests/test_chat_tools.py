@@ -19,7 +19,7 @@ from support import OLD_DEFAULTS
 
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError
-from grpo_lm.lm import environments, generation
+from grpo_lm.lm import episodes, generation
 from grpo_lm.lm.chat import render_conversation
 from grpo_lm.lm.environments import ToolEnvironment, add, describe_tool, parse_tool_calls
 from grpo_lm.lm.episodes import ChatEpisodes, run_episodes
@@ -83,7 +83,7 @@ def script(monkeypatch: pytest.MonkeyPatch, turns: list[str]) -> None:
         width = max(map(len, rows))
         return generation._rollout(tokenizer, enc, torch.tensor([r + [tokenizer.pad_token_id] * (width - len(r)) for r in rows]))
 
-    monkeypatch.setattr(environments, "sample_encoded", sample)
+    monkeypatch.setattr(episodes, "sample_encoded", sample)
 
 
 def runs_of_ones(mask: torch.Tensor) -> list[tuple[int, int]]:

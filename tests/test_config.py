@@ -91,6 +91,8 @@ def test_a_python_config_too_short_for_the_tasks_turns_is_refused_in_one_line(tm
         (["--learning_rate", "inf"], None, "learning_rate: expected a finite number, got 'inf'"),
         ([], "epsilon: .nan\n", "epsilon: expected a finite number, got nan"),
         ([], "max_nonfinite_steps: 0\n", "max_nonfinite_steps: must be >= 1, got 0"),
+        ([], "gradient_accumulation_steps: 0\n", "gradient_accumulation_steps: must be >= 1, got 0"),  # a divisor: once a ZeroDivisionError
+        (["--num_generations", "0"], None, "num_generations: a group needs at least 2 completions, got 0"),
         (["--seed", str(2**32)], None, "seed: must be in [0, 2**32 - 1]"),
         ([], "seed: " + "9" * 5000 + "\n", "malformed YAML: Exceeds the limit"),
         ([], "task: caf\xe9\n".encode("latin-1"), "not UTF-8 text (byte 9); save it as UTF-8"),
