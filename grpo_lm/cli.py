@@ -21,8 +21,9 @@ from collections.abc import Callable
 from typing import Any
 
 from grpo_lm.argparsing import parse_args
-from grpo_lm.config import EvalConfig, GenerateConfig, GRPOConfig
+from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError, TrainingInterrupted
+from grpo_lm.inference_config import EvalConfig, GenerateConfig
 from grpo_lm.launch import require_single_process
 
 USAGE = __doc__.split("\n\n")[1]

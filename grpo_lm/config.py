@@ -1,4 +1,5 @@
-"""Every option of ``grpo-lm train``, ``eval`` and ``generate``, each field with the one-line docstring that is its ``--help``.
+"""Every option of ``grpo-lm train``, each field with the one-line docstring that is its ``--help`` (``eval``'s and
+``generate``'s, which share the base classes here, are :mod:`grpo_lm.inference_config`).
 
 The options shared by the commands live in small base dataclasses (model, task, rewards, sampling), so a name means the
 same thing everywhere and is documented once; each command's config combines the ones it reads. A ``# --- Title ---``
@@ -31,6 +32,7 @@ from typing import Any, Literal
 from grpo_lm.advantages import BASELINES, SCALES
 from grpo_lm.argparsing import coerce
 from grpo_lm.config_checks import (
+    check_batch_shape,
     check_field_types,
     check_grpo_options,
     check_model_options,
@@ -324,6 +326,7 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
         TaskConfig.__post_init__(self)
         RewardConfig.__post_init__(self)
         SamplingConfig.__post_init__(self)
+        check_batch_shape(self)  # before resolve_trl_names, which divides by both
         resolve_trl_names(self)
         check_grpo_options(self)
         object.__setattr__(self, "_resolved", {f.name: copy.deepcopy(getattr(self, f.name)) for f in fields(self)})  # see apply_presets
@@ -374,45 +377,3 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
         """Completions per generation step, N * G."""
         assert self.prompts_per_step is not None
         return self.prompts_per_step * self.num_generations
-
-
-@checked_options
-@dataclass
-class EvalConfig(RewardConfig, TaskConfig, ModelConfig):
-    """Options of ``grpo-lm eval``: greedy accuracy of a model on a task's held-out split."""
-
-    # --- output ---
-    num_eval_prompts: int = DEFAULT_NUM_EVAL_PROMPTS
-    """Held-out prompts scored, greedily (the first N of the held-out split)."""
-    output_json: str | None = None
-    """Also write the results to this JSON file."""
-
-    def __post_init__(self) -> None:
-        check_field_types(self)
-        ModelConfig.__post_init__(self)
-        TaskConfig.__post_init__(self)
-        RewardConfig.__post_init__(self)
-
-
-@checked_options
-@dataclass
-class GenerateConfig(SamplingConfig, TaskConfig, ModelConfig):
-    """Options of ``grpo-lm generate``: print completions for some prompts."""
-
-    # --- prompts and decoding ---
-    prompts: list[str] = field(default_factory=list)
-    """Prompts to complete (comma-separated on the command line); empty takes the first num_prompts held-out prompts of the task."""
-    num_prompts: int = 5
-    """Held-out prompts to show when no prompts are given."""
-    num_samples: int = 1
-    """Completions per prompt; with greedy decoding they would all be equal, so above 1 they are sampled."""
-    greedy: bool = True
-    """Greedy decoding; false samples with temperature, top_p and top_k."""
-
-    def __post_init__(self) -> None:
-        check_field_types(self)
-        ModelConfig.__post_init__(self)
-        TaskConfig.__post_init__(self)
-        SamplingConfig.__post_init__(self)
-        if self.num_samples < 1 or self.num_prompts < 1:
-            raise ConfigError("num_samples and num_prompts: must be >= 1")

@@ -47,10 +47,17 @@ def check_field_types(cfg: Any) -> None:
         setattr(cfg, f.name, coerce(f.name, getattr(cfg, f.name), hints[f.name]))
 
 
+def check_batch_shape(cfg: Any) -> None:
+    """The group size and the accumulation steps, which the TRL batch-size mapping divides by: checked before it runs."""
+    if cfg.gradient_accumulation_steps < 1:
+        raise ConfigError(f"gradient_accumulation_steps: must be >= 1, got {cfg.gradient_accumulation_steps}")
+    if cfg.num_generations < 2:
+        raise ConfigError(f"num_generations: a group needs at least 2 completions, got {cfg.num_generations}")
+
+
 def check_grpo_options(cfg: Any) -> None:
     """GRPOConfig's ranges and cross-field rules, after its fields have their types and TRL's names are resolved."""
-    for name in ("num_generations", "prompts_per_step", "num_iterations", "max_nonfinite_steps", "gradient_accumulation_steps",
-                 "logging_steps"):
+    for name in ("prompts_per_step", "num_iterations", "max_nonfinite_steps", "logging_steps"):
         if getattr(cfg, name) < 1:
             raise ConfigError(f"{name}: must be >= 1, got {getattr(cfg, name)}")
     for name in ("max_completions", "eval_steps", "save_steps", "log_completions_steps", "warmup_steps", "micro_batch_size",
@@ -76,8 +83,6 @@ def check_grpo_options(cfg: Any) -> None:
         raise ConfigError(f"adam_epsilon: must be > 0, got {cfg.adam_epsilon}")
     if cfg.num_completions_to_print is not None and cfg.num_completions_to_print < 1:
         raise ConfigError(f"num_completions_to_print: must be >= 1 or null (all), got {cfg.num_completions_to_print}")
-    if cfg.num_generations < 2:
-        raise ConfigError(f"num_generations: a group needs at least 2 completions, got {cfg.num_generations}")
     if cfg.learning_rate <= 0:
         raise ConfigError(f"learning_rate: must be > 0, got {cfg.learning_rate}")
     if cfg.epsilon <= 0:

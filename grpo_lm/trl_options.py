@@ -238,11 +238,6 @@ def resolve_trl_names(cfg: Any) -> None:
         cfg.warmup_steps = cfg.warmup_ratio
     if cfg.num_train_epochs is not None and cfg.num_train_epochs <= 0:
         raise ConfigError(f"num_train_epochs: must be > 0, got {cfg.num_train_epochs}")
-    # Both divide below; checked here, with the messages of config_checks, so that a 0 is one line and not a ZeroDivisionError.
-    if cfg.gradient_accumulation_steps < 1:
-        raise ConfigError(f"gradient_accumulation_steps: must be >= 1, got {cfg.gradient_accumulation_steps}")
-    if cfg.num_generations < 2:
-        raise ConfigError(f"num_generations: a group needs at least 2 completions, got {cfg.num_generations}")
     given = getattr(cfg, "_given", None)
     processes = cfg.world_size * cfg.gradient_accumulation_steps
     if cfg.prompts_per_step is None or given is None or "per_device_train_batch_size" in given:

@@ -1,6 +1,5 @@
 """The layers of docs/architecture.md, checked from the source: no import circle, no import that runs back up, and no
-module over the size bar. The modules still over it are listed with their size now: they may shrink, never grow, and a
-new one fails."""
+module over the size bar."""
 
 from __future__ import annotations
 
@@ -9,11 +8,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 LINE_BAR = 400
-# Over the bar today (issue 29): each may not grow past its size.
-OVER_THE_BAR = {"grpo_lm.config": 418, "grpo_lm.classic.trainer": 405}
 # The pure maths and the foundations, which the modes build on and which import neither mode.
 FOUNDATIONS = ("grpo_lm.advantages", "grpo_lm.losses", "grpo_lm.errors", "grpo_lm.outputs", "grpo_lm.trackers", "grpo_lm.checkpoints",
-               "grpo_lm.launch", "grpo_lm.argparsing", "grpo_lm.trl_options", "grpo_lm.presets", "grpo_lm.config_checks", "grpo_lm.config")
+               "grpo_lm.launch", "grpo_lm.argparsing", "grpo_lm.trl_options", "grpo_lm.presets", "grpo_lm.config_checks", "grpo_lm.config",
+               "grpo_lm.inference_config")
 
 
 def module_name(path: Path) -> str:
@@ -79,12 +77,8 @@ def test_imports_run_down_the_layers():
                 assert not dep.startswith(("grpo_lm.lm", "grpo_lm.cli")), f"{name} imports {dep}"
 
 
-def test_no_module_is_over_the_bar_and_none_over_it_grows():
+def test_no_module_is_over_the_bar():
     for pkg in ("grpo_lm", "reward_fns"):
         for path in sorted((ROOT / pkg).rglob("*.py")):
-            name, lines = module_name(path), len(path.read_text().splitlines())
-            assert lines <= OVER_THE_BAR.get(name, LINE_BAR), (
-                f"{path.relative_to(ROOT)} has {lines} lines, over {OVER_THE_BAR.get(name, LINE_BAR)}: split it by concern")
-    for name in OVER_THE_BAR:
-        path = ROOT / Path(*name.split(".")).with_suffix(".py")
-        assert len(path.read_text().splitlines()) > LINE_BAR, f"{name} is under the bar now: drop it from OVER_THE_BAR"
+            lines = len(path.read_text().splitlines())
+            assert lines <= LINE_BAR, f"{path.relative_to(ROOT)} has {lines} lines, over {LINE_BAR}: split it by concern"

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import grpo_lm.advantages
+import grpo_lm.classic.signals as classic_signals
 import grpo_lm.classic.trainer as classic_trainer
 import grpo_lm.lm.rollouts as lm_rollouts
 import grpo_lm.lm.update as lm_update
@@ -154,7 +155,7 @@ def test_step_collector_resets_at_episode_ends_and_keeps_the_final_observation()
 
 
 def test_both_modes_use_the_one_advantage_and_loss_functions():
-    assert classic_trainer.group_advantages is grpo_lm.advantages.group_advantages is lm_rollouts.group_advantages
+    assert classic_signals.group_advantages is grpo_lm.advantages.group_advantages is lm_rollouts.group_advantages
     assert classic_trainer.policy_loss is grpo_lm.losses.policy_loss is lm_update.policy_loss
 
 
@@ -170,7 +171,7 @@ def test_classic_grpo_calls_the_shared_core(tmp_path, monkeypatch):
         calls["loss"] += 1
         return real_loss(*args, **kwargs)
 
-    monkeypatch.setattr(classic_trainer, "group_advantages", spy_adv)
+    monkeypatch.setattr(classic_signals, "group_advantages", spy_adv)
     monkeypatch.setattr(classic_trainer, "policy_loss", spy_loss)
     trainer, _ = run(tmp_path, total_timesteps=300, num_generations=4, num_iterations=2, num_minibatches=2)
     updates = len(read_jsonl(trainer.output_dir / "metrics.jsonl"))

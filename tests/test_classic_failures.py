@@ -20,6 +20,7 @@ import grpo_lm.classic.trainer as trainer_module
 from grpo_lm.argparsing import field_docs
 from grpo_lm.checkpoints import list_checkpoints, load_trainer_state
 from grpo_lm.classic.config import ClassicConfig
+from grpo_lm.classic.signals import group_signal
 from grpo_lm.classic.trainer import ClassicTrainer
 from grpo_lm.cli import main
 from grpo_lm.outputs import read_jsonl
@@ -132,7 +133,7 @@ def test_nonfinite_optimizer_step_is_skipped_and_counted(kind, tmp_path, monkeyp
     trainer = ClassicTrainer(ClassicConfig(output_dir=str(tmp_path / "run"), progress=False, num_generations=4, algo="hybrid_grpo"),
                              log=quiet)
     batch = trainer.collector.collect(trainer.policy, trainer.generator)
-    adv, _ = trainer.group_signal(batch)
+    adv, _ = group_signal(batch, trainer.cfg, trainer.ema, trainer.generator)
     args = (batch.obs, batch.actions, batch.logp, adv[batch.episode_index])
     before = [p.detach().clone() for p in trainer.params]
     with monkeypatch.context() as m:

@@ -15,8 +15,9 @@ from hypothesis import strategies as st
 
 from grpo_lm.argparsing import field_docs, parse_args
 from grpo_lm.cli import main
-from grpo_lm.config import EvalConfig, GenerateConfig, GRPOConfig
+from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError
+from grpo_lm.inference_config import EvalConfig, GenerateConfig
 
 
 def parse(argv):

@@ -14,7 +14,8 @@ import pytest
 from grpo_lm.argparsing import field_sections
 from grpo_lm.classic.config import ClassicConfig
 from grpo_lm.cli import main
-from grpo_lm.config import EvalConfig, GenerateConfig, GRPOConfig
+from grpo_lm.config import GRPOConfig
+from grpo_lm.inference_config import EvalConfig, GenerateConfig
 
 CONFIGS = {"train": GRPOConfig, "eval": EvalConfig, "generate": GenerateConfig, "classic": ClassicConfig}
 

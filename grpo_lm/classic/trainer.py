@@ -39,7 +39,7 @@ from typing import Any
 
 import torch
 
-from grpo_lm.advantages import EMABaseline, group_advantages, group_stats
+from grpo_lm.advantages import EMABaseline
 from grpo_lm.checkpoints import (
     StopSignals,
     check_run_dir,
@@ -51,9 +51,10 @@ from grpo_lm.checkpoints import (
 )
 from grpo_lm.classic.config import ClassicConfig
 from grpo_lm.classic.policy import Critic, policy_for
-from grpo_lm.classic.returns import discounted_return, gae, hybrid_advantages, reward_to_go
-from grpo_lm.classic.rollout import EpisodeBatch, EpisodeCollector, StepCollector
+from grpo_lm.classic.returns import gae, hybrid_advantages
+from grpo_lm.classic.rollout import EpisodeCollector, StepCollector
 from grpo_lm.classic.run_log import RETURN_WINDOW, ReturnTracker, plot_learning_curve
+from grpo_lm.classic.signals import episode_critic_targets, group_signal
 from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
 from grpo_lm.launch import require_single_process
 from grpo_lm.losses import policy_loss
@@ -169,49 +170,6 @@ class ClassicTrainer:
                      "randomness other than their seeded RNG), so they go on from the replayed one and the run will differ "
                      "from an uninterrupted one")
 
-    # ----------------------------------------------------------------- advantages, per algorithm
-
-    def group_signal(self, batch: EpisodeBatch) -> tuple[torch.Tensor, dict[str, float]]:
-        """[S] advantages of the update's steps from the shared core (contiguous groups of G episodes)."""
-        cfg = self.cfg
-        g = cfg.num_generations
-        returns = torch.tensor([discounted_return(batch.episode_rewards(k), cfg.gamma) for k in range(batch.lengths.numel())])  # [E]
-        if cfg.return_type == "reward_to_go":
-            to_go, exists = reward_to_go(batch.rewards, batch.lengths, cfg.gamma)  # [E, T] each
-            # One group per (group of G episodes, time step t), whose members are the episodes
-            # still running at t. Flattening time-major ([T, E] -> [T*E]) keeps each group's G
-            # episodes contiguous, the layout group_advantages takes.
-            adv = group_advantages(to_go.T.reshape(-1), g, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std,
-                                   mask=exists.T.reshape(-1))
-            step_adv = adv.view(exists.shape[1], exists.shape[0]).T[exists]  # [S], storage order
-        else:
-            ema_value = self.ema.baseline_for(float(returns.mean())) if cfg.baseline == "ema" else None
-            adv = group_advantages(returns, g, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std,
-                                   baseline=cfg.baseline, ema_value=ema_value, generator=self.generator)
-            step_adv = adv[batch.episode_index]  # [S], constant over each episode
-        self.ema.update(float(returns.mean()))
-        _, std = group_stats(returns, g)
-        stats = {"discounted_return": float(returns.mean()),
-                 "frac_reward_zero_std": float((std.view(-1, g)[:, 0] == 0).float().mean())}
-        return step_adv, stats
-
-    def episode_critic_targets(self, batch: EpisodeBatch) -> tuple[torch.Tensor, torch.Tensor]:
-        """GAE advantages [S] and old values [S] over whole episodes (Hybrid GRPO's critic term)."""
-        assert self.critic is not None
-        with torch.no_grad():
-            values = self.critic(batch.obs)  # [S]
-            final_values = self.critic(batch.final_obs)  # [E]
-        last = batch.starts + batch.lengths - 1  # [E] index of each episode's last step
-        next_values = torch.roll(values, -1)  # inside an episode, V(s_{t+1}) is the next row
-        next_values[last] = final_values
-        episode_end = torch.zeros_like(values)
-        episode_end[last] = 1.0
-        terminated = torch.zeros_like(values)
-        terminated[last] = batch.terminated.float()
-        adv = gae(batch.rewards[:, None], values[:, None], next_values[:, None], terminated[:, None], episode_end[:, None],
-                  gamma=self.cfg.gamma, gae_lambda=self.cfg.gae_lambda)[:, 0]
-        return adv, values
-
     # ----------------------------------------------------------------- optimisation, shared
 
     def optimize(self, obs: torch.Tensor, actions: torch.Tensor, old_logp: torch.Tensor, advantages: torch.Tensor,
@@ -273,9 +231,9 @@ class ClassicTrainer:
         """GRPO or Hybrid GRPO: collect the groups' episodes, score them, optimise. Returns (stats, env steps)."""
         assert isinstance(self.collector, EpisodeCollector)
         batch = self.collector.collect(self.policy, self.generator)
-        step_adv, stats = self.group_signal(batch)
+        step_adv, stats = group_signal(batch, self.cfg, self.ema, self.generator)
         if self.cfg.algo == "hybrid_grpo":
-            critic_adv, values = self.episode_critic_targets(batch)
+            critic_adv, values = episode_critic_targets(batch, self.critic, self.cfg)
             stats |= self.optimize(batch.obs, batch.actions, batch.logp, hybrid_advantages(step_adv, critic_adv),
                                    value_targets=critic_adv + values, old_values=values)
         else:
