@@ -3,7 +3,7 @@ sampling, this process's shards and their merge, and the group advantages of the
 
 :class:`Sampler` owns what a checkpoint must restore of it (``prompts_consumed``, ``completions_sampled``, the EMA
 baseline) and is told the step. It sees the policy only through ``policy_view``, which yields the model as generation
-needs it (whole, under FSDP2), so it knows nothing of optimisers or sharding.
+needs it (whole, under FSDP2), so it knows nothing of optimisers or of how the model is sharded.
 """
 
 from __future__ import annotations
