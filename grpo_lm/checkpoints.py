@@ -48,6 +48,8 @@ import torch
 from grpo_lm.errors import ConfigError
 
 CHECKPOINT_RE = re.compile(r"^checkpoint-(\d+)$")
+FLAGS = {"resume": "--resume", "overwrite": "--overwrite"}
+"""How the messages below name the resume and overwrite options: the command line's flags, unless given the Python API's names."""
 
 
 class UnreadableCheckpoint(Exception):
@@ -221,27 +223,30 @@ def load_model_weights(model: Any, directory: Path, load_adapter: Callable[[Any,
     model.load_state_dict(loaded.state_dict())
 
 
-def load_scheduler_state(scheduler: torch.optim.lr_scheduler.LambdaLR, state: dict[str, Any]) -> None:
+def load_scheduler_state(scheduler: torch.optim.lr_scheduler.LRScheduler, state: dict[str, Any]) -> None:
     """Restore a learning-rate schedule's position, and set the rate that this run's schedule gives there.
 
     The schedule is this run's, built from its max_steps, not the saved run's (as transformers' Trainer
     does on resume): a run continued to a larger max_steps goes on as a run planned that long would from
     the same update. The saved rate is the old schedule's, so it is replaced; under the same max_steps
-    (a crash, a signal) the two are equal.
+    (a crash, a signal) the two are equal. A schedule of the user's own (Trainer's ``optimizers``) that is not a
+    ``LambdaLR`` is restored as saved, its rate with the optimizer's state.
     """
     scheduler.load_state_dict(state)
+    if not isinstance(scheduler, torch.optim.lr_scheduler.LambdaLR):
+        return
     for group, base, fn in zip(scheduler.optimizer.param_groups, scheduler.base_lrs, scheduler.lr_lambdas):
         group["lr"] = base * fn(scheduler.last_epoch)
 
 
 def resume_checkpoint(output_dir: Path, load_files: Callable[[Path], None] | None = None,
-                      log: Callable[[str], Any] = print) -> tuple[Path, dict[str, Any]]:
+                      log: Callable[[str], Any] = print, names: dict[str, str] = FLAGS) -> tuple[Path, dict[str, Any]]:
     """The newest checkpoint in ``output_dir`` that reads in full, and its trainer state.
 
     ``load_files`` loads the rest of a checkpoint (LM mode's weights) and raises :class:`UnreadableCheckpoint` if it
     cannot. Newer checkpoints that could not be read are named in one warning line; when none can be read, a
     ConfigError names each. Nothing is deleted: a damaged checkpoint stays for the user to inspect, until the
-    resumed run saves that step again.
+    resumed run saves that step again. ``names``: how the message names the options (:data:`FLAGS`).
     """
     problems: list[str] = []
     for checkpoint in reversed(checkpoint_dirs(output_dir)):
@@ -256,7 +261,7 @@ def resume_checkpoint(output_dir: Path, load_files: Callable[[Path], None] | Non
             log(f"warning: resume: {'; '.join(problems)}; falling back to {checkpoint}")
         return checkpoint, state
     raise ConfigError(f"resume: {'; '.join(problems)}; no checkpoint in '{output_dir}' can be read, so there is nothing to resume "
-                      "from: restore one, or use --overwrite to start again")
+                      f"from: restore one, or use {names['overwrite']} to start again")
 
 
 class StopSignals:
@@ -301,14 +306,35 @@ class StopSignals:
         self._previous = {}
 
 
-def check_run_dir(out: Path, *, markers: tuple[str, ...], resume: bool, overwrite: bool) -> None:
+def given_checkpoint(output_dir: Path, path: str | Path, load_files: Callable[[Path], None] | None = None) -> tuple[Path, dict[str, Any]]:
+    """Trainer's ``resume_from_checkpoint`` path: that ``checkpoint-<step>`` of ``output_dir`` and its trainer state, read in
+    full (``load_files`` as :func:`resume_checkpoint`'s), or one ConfigError naming it. A checkpoint of another directory is
+    refused: the run's metrics and completions before it are in its own."""
+    checkpoint = Path(path)
+    if not checkpoint.is_dir() or not CHECKPOINT_RE.match(checkpoint.name):
+        raise ConfigError(f"resume_from_checkpoint: '{path}' is not a checkpoint-<step> directory")
+    if checkpoint.resolve().parent != output_dir.resolve():
+        raise ConfigError(f"resume_from_checkpoint: '{path}' is not a checkpoint of output_dir '{output_dir}'; a run resumes in its own "
+                          "directory, so set output_dir to the checkpoint's")
+    try:
+        state = load_trainer_state(checkpoint)
+        if load_files is not None:
+            load_files(checkpoint)
+    except UnreadableCheckpoint as exc:
+        raise ConfigError(f"resume_from_checkpoint: {exc}; give another checkpoint, or True for the newest that reads") from None
+    return output_dir / checkpoint.name, state
+
+
+def check_run_dir(out: Path, *, markers: tuple[str, ...], resume: bool, overwrite: bool, names: dict[str, str] = FLAGS) -> None:
     """Refuse ``out``, leaving it untouched, when it holds a run (one of ``markers`` or a checkpoint) and
-    neither resume nor overwrite was asked for, or when resume was asked for and there is no checkpoint."""
+    neither resume nor overwrite was asked for, or when resume was asked for and there is no checkpoint.
+    ``names``: how the messages name the two options (:data:`FLAGS`, or the Python API's)."""
     if resume and not checkpoint_dirs(out):
-        raise ConfigError(f"resume: '{out}' has no checkpoint to resume from; drop --resume to start a new run")
+        raise ConfigError(f"resume: '{out}' has no checkpoint to resume from; drop {names['resume']} to start a new run")
     holds_run = out.is_dir() and (any((out / m).exists() for m in markers) or bool(checkpoint_dirs(out)))
     if holds_run and not resume and not overwrite:
-        raise ConfigError(f"output_dir: '{out}' already holds a run; pass --resume to continue it or --overwrite to replace it")
+        raise ConfigError(f"output_dir: '{out}' already holds a run; pass {names['resume']} to continue it or {names['overwrite']} "
+                          "to replace it")
 
 
 def prepare_run_dir(out: Path, *, own: tuple[str, ...], overwrite: bool) -> None:

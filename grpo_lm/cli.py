@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from grpo_lm.argparsing import parse_args
@@ -31,9 +32,14 @@ USAGE = __doc__.split("\n\n")[1]
 
 def train(argv: list[str]) -> int:
     cfg = parse_args(GRPOConfig, argv, "grpo-lm train", "Fine-tune a causal LM with GRPO.")
-    from grpo_lm.lm.trainer import GRPOTrainer
+    from grpo_lm.checkpoints import FLAGS, check_run_dir
+    from grpo_lm.lm.trainer import RUN_MARKERS, GRPOTrainer
 
-    GRPOTrainer(args=cfg).train()  # the Python API's trainer, given the config alone
+    if cfg.output_dir is not None:  # refused before the model loads, in the command line's words
+        check_run_dir(Path(cfg.output_dir), markers=RUN_MARKERS, resume=cfg.resume, overwrite=cfg.overwrite)
+    trainer = GRPOTrainer(args=cfg)  # the Python API's trainer, given the config alone
+    trainer.option_names = FLAGS  # its messages name --resume and --overwrite, not the Python arguments
+    trainer.train()
     return 0
 
 

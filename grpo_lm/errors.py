@@ -18,6 +18,10 @@ class EnvironmentFailure(ConfigError):
     """An LM-mode environment's reset or step raised; the message names the environment, the row and the turn."""
 
 
+class CallbackError(ConfigError):
+    """A ``TrainerCallback`` given as ``callbacks=`` raised; the message names its class and the event, and the step."""
+
+
 class NonFiniteLossError(ConfigError):
     """Too many optimizer updates in a row had a NaN or inf loss or gradient, so each was skipped.
 

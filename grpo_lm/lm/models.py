@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from pathlib import Path
 
@@ -195,3 +196,16 @@ def load_adapter_weights(model: PeftModel, directory: Path) -> None:
     if missing or result.unexpected_keys:
         raise ConfigError(f"resume: the adapter in '{directory}' does not match this run's LoRA options "
                           f"({len(missing)} missing, {len(result.unexpected_keys)} unexpected weights); resume with the options it was trained with")
+
+
+def save_policy(policy: PreTrainedModel | PeftModel, tokenizer: PreTrainedTokenizerBase, directory: Path, *, merge: bool,
+                state_dict: dict[str, torch.Tensor] | None = None, in_place: bool = False) -> PreTrainedModel | PeftModel:
+    """Write ``policy`` and ``tokenizer`` to ``directory`` as a run's final/ holds them, and return the model written: the
+    model (``state_dict``: its full weights, assembled from FSDP2's shards), or under LoRA its adapter, or with ``merge`` the
+    adapter folded into a plain model that loads without peft. The merge is done in place when ``in_place`` (training is
+    over: no copy of the model), else on a copy, so that the policy keeps its adapter and can go on training."""
+    if merge and isinstance(policy, PeftModel):
+        policy = (policy if in_place else copy.deepcopy(policy)).merge_and_unload()
+    policy.save_pretrained(directory, state_dict=state_dict)
+    tokenizer.save_pretrained(directory)
+    return policy

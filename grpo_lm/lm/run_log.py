@@ -61,6 +61,7 @@ class RunLog:
         self.completions_log = JsonlWriter(output_dir / "completions.jsonl")
         self.tracker = Tracker()  # report_to's, started by the trainer's train()
         self._unlogged: list[dict[str, Any]] = []  # metrics rows of the steps since the last written one (logging_steps)
+        self.on_write: Callable[[dict[str, Any]], Any] = lambda row: None  # told each row written, on every process (callbacks' on_log)
 
     def step_metrics(self, batch: dict[str, Any], losses: dict[str, float], *, step: int, completions_sampled: int, num_tokens: int,
                      learning_rate: float, step_time: float, peak_mb: float) -> dict[str, Any]:
@@ -111,9 +112,10 @@ class RunLog:
 
     def write_metrics(self, step: int) -> None:
         """Write the steps since the last row as one row of metrics.jsonl (and the tracker): each metric's mean over them,
-        the counters and held-out scores as they stand at the last one, and memory's peak."""
+        the counters and held-out scores as they stand at the last one, and memory's peak. Only the main process writes; every
+        process's ``on_write`` is told the row."""
         rows, self._unlogged = self._unlogged, []
-        if not rows or not self.is_main:
+        if not rows:
             return
         row = dict(rows[-1])
         for key in row:
@@ -121,8 +123,10 @@ class RunLog:
             if key in ("step", "completions_sampled", "num_tokens") or key.startswith("eval/") or len(values) < 2:
                 continue
             row[key] = max(values) if key == "memory/peak_mb" else sum(values) / len(values)
-        self.metrics.write(row)
-        self.tracker.log(row, step=step)
+        if self.is_main:
+            self.metrics.write(row)
+            self.tracker.log(row, step=step)
+        self.on_write(row)
 
     def completion_rows(self, batch: dict[str, Any], rollout: Rollout, n: int, step: int) -> list[dict[str, Any]]:
         """``n`` completions of this process's batch, two per group from the first groups (so several prompts show, each beside a

@@ -42,6 +42,7 @@ from transformers import PreTrainedModel, PreTrainedTokenizerBase
 from grpo_lm.checkpoints import (
     StopSignals,
     check_run_dir,
+    given_checkpoint,
     last_checkpoint_note,
     load_model_weights,
     prepare_run_dir,
@@ -54,20 +55,23 @@ from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
 from grpo_lm.launch import process_state
 from grpo_lm.lm import distributed as dist
 from grpo_lm.lm import fsdp
+from grpo_lm.lm.callbacks import Callbacks, check_callbacks
 from grpo_lm.lm.episodes import ChatEpisodes
 from grpo_lm.lm.evaluation import evaluate, evaluate_episodes
 from grpo_lm.lm.generation import Rollout
-from grpo_lm.lm.models import add_lora_adapter, enable_gradient_checkpointing, load_adapter_weights
+from grpo_lm.lm.models import add_lora_adapter, enable_gradient_checkpointing, load_adapter_weights, save_policy
 from grpo_lm.lm.preparation import check_episodes_and_prompts, check_parallel_layout, forward_reason, load_data, prepare_model
 from grpo_lm.lm.rollouts import Sampler
 from grpo_lm.lm.run_log import RunLog
 from grpo_lm.lm.tasks import has_answers, overlapping_prompts
-from grpo_lm.lm.trl_arguments import RewardFuncs, build_environment, load_rewards, model_argument, peft_argument
+from grpo_lm.lm.trl_arguments import RewardFuncs, build_environment, load_rewards, model_argument, optimizers_argument, peft_argument
 from grpo_lm.lm.update import Updater, build_optimizer
 from grpo_lm.outputs import peak_memory_mb, read_jsonl
 from grpo_lm.trackers import TRACKER_DIRS, check_tracker, start_tracker
 
 RUN_MARKERS = ("metrics.jsonl", "summary.json", "final")
+PYTHON_NAMES = {"resume": "GRPOConfig(resume=True) or train(resume_from_checkpoint=True)", "overwrite": "GRPOConfig(overwrite=True)"}
+"""How the trainer's messages name the resume and overwrite options (``option_names``); the CLI names its flags instead."""
 
 
 class GRPOTrainer:
@@ -89,15 +93,20 @@ class GRPOTrainer:
         environment_factory: TRL's ``environment_factory``: makes one object per episode, whose public methods are its tools,
             ``reset(**row)`` returns text for the prompt, and an optional ``get_reward()`` scores the episode; rewards get the
             objects as ``environments`` (:class:`grpo_lm.lm.environments.FactoryEnvironment`).
+        callbacks: ``transformers.TrainerCallback`` instances or classes, called as Trainer calls them (:mod:`grpo_lm.lm.callbacks`).
+        optimizers: Trainer's ``(optimizer, scheduler)``, over the parameters of the loaded ``model``; either may be None.
         log: where progress lines go.
 
-    The parts, once built: ``sampler`` (:class:`~grpo_lm.lm.rollouts.Sampler`), ``updater`` and ``run_log``.
+    The parts, once built: ``sampler`` (:class:`~grpo_lm.lm.rollouts.Sampler`), ``updater`` and ``run_log``; ``state`` is the
+    run's ``transformers.TrainerState`` (``log_history``: the metrics rows written), and ``model`` the policy, after ``train()``
+    the trained model (with merge_adapter_on_save, the merged one, as final/ holds it).
     """
 
     def __init__(self, model: str | PreTrainedModel | None = None, reward_funcs: RewardFuncs | None = None, args: GRPOConfig | None = None,
                  train_dataset: Dataset | None = None, eval_dataset: Dataset | None = None,
                  processing_class: PreTrainedTokenizerBase | None = None, peft_config: LoraConfig | None = None,
-                 tools: Sequence[Callable[..., Any]] | None = None, environment_factory: Callable[[], Any] | None = None, log: Any = print):
+                 tools: Sequence[Callable[..., Any]] | None = None, environment_factory: Callable[[], Any] | None = None,
+                 callbacks: Sequence[Any] | None = None, optimizers: tuple[Any, Any] = (None, None), log: Any = print):
         cfg = args if args is not None else GRPOConfig()
         if not isinstance(cfg, GRPOConfig):
             raise ConfigError(f"args: expected a grpo_lm.GRPOConfig, got {type(cfg).__module__}.{type(cfg).__name__}; "
@@ -116,6 +125,7 @@ class GRPOTrainer:
         self.reshard = fsdp.sharding(cfg.fsdp)  # FSDP2's reshard_after_forward, None when the model is not sharded
         self.sharded = self.reshard is not None
         num_shards = check_parallel_layout(cfg, state.num_processes, self.sharded)
+        self.given_callbacks, self.given_optimizers = check_callbacks(callbacks), optimizers_argument(cfg, optimizers, given_model, self.sharded)
         # Everything that can be checked is checked before the output directory is touched: an error
         # never leaves a half-made run, nor deletes the run that --overwrite would have replaced.
         check_tracker(cfg.report_to)
@@ -157,15 +167,6 @@ class GRPOTrainer:
             model = add_lora_adapter(model, r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout,
                                      target_modules=cfg.lora_target_modules, config=self.peft_config)
 
-        # The newest checkpoint whose state and weights both read (its weights are then the model's), after the
-        # reference was copied from the starting policy and the adapter added. A sharded run's weights are its DCP
-        # shards, which load with the optimizer once the model is sharded (_restore).
-        def load_weights(checkpoint: Path) -> None:
-            fsdp.check_checkpoint_kind(checkpoint, self.sharded)
-            if not self.sharded:
-                load_model_weights(model, checkpoint / "model", load_adapter_weights if cfg.use_peft else None)
-
-        self.resume_from, self.resume_state = resume_checkpoint(self.output_dir, load_weights, self.log) if cfg.resume else (None, None)
         prompt_group_size = cfg.num_generations if cfg.share_prompt_forward else 1
         reason = forward_reason(cfg, model, self.sharded)
         self.log("forward: grpo_lm fast_decoder" if reason is None else f"forward: the model's own ({reason})")
@@ -176,7 +177,7 @@ class GRPOTrainer:
                 ref_model = fsdp.shard(ref_model, device, self.reshard)
         # Only the trainable parameters: all of them, or under LoRA the adapter's.
         trainable = [p for p in model.parameters() if p.requires_grad]
-        optimizer, scheduler = build_optimizer(cfg, trainable, fused=not self.sharded and device.type in ("cpu", "cuda"))
+        optimizer, scheduler = build_optimizer(cfg, trainable, fused=not self.sharded and device.type in ("cpu", "cuda"), given=self.given_optimizers)
         # Data parallel without a DDP wrapper: gradients are summed by dist.all_reduce_gradients, or by FSDP2's reduce-scatter.
         self.model = model.to(device)
         autocast = functools.partial(torch.autocast, device.type, dtype=torch.bfloat16, enabled=cfg.bf16)  # bf16: TRL's mixed precision
@@ -192,9 +193,15 @@ class GRPOTrainer:
                      "scores partly measure recall; give a test split of distinct prompts (dataset_test_split or eval_dataset)")
         self.run_log = RunLog(cfg, self.output_dir, self.tokenizer, self.rewards.names, has_answers=self.has_answers,
                               own_rewards=own_rewards, is_main=self.is_main, log=self.log)
-        self.step = 0
-        self.num_tokens = 0
+        self.callbacks = Callbacks(self.given_callbacks, cfg, self.accelerator, self.output_dir, len(self.data["train"]), model=self.model,
+                                   processing_class=self.tokenizer, optimizer=optimizer, lr_scheduler=scheduler)
+        self.state, self.run_log.on_write = self.callbacks.state, self.callbacks.logged  # Trainer's state; each row written is logged
+        self.step = self.num_tokens = 0
         self.initial_eval: dict[str, float] | None = None
+        self.resume_from: Path | None = None  # the checkpoint train() resumed from, and its trainer state
+        self.resume_state: dict[str, Any] | None = None
+        self.option_names = PYTHON_NAMES
+        self.callbacks.event("on_init_end")
 
     def _generation_view(self) -> contextlib.AbstractContextManager[Any]:
         """The policy as generation needs it: its parameters whole (gathered once under FSDP2, for the whole of generation)."""
@@ -202,13 +209,15 @@ class GRPOTrainer:
 
     # ---------------------------------------------------------------------- the run's directory ----
     def _check_output_dir(self) -> Path:
-        """The output directory, refused (untouched) if it holds a run and neither --resume nor --overwrite is given."""
+        """The output directory; with resume, refused (untouched) if it has no checkpoint. Whether it may hold a run is known at
+        train(), which may be told to resume (:meth:`_resume`)."""
         cfg = self.cfg
         if cfg.output_dir is None:
             cfg.output_dir = str(Path("runs") / f"{self.run_name()}-{datetime.now():%Y%m%d-%H%M%S}")
         out = Path(dist.from_main_process(PartialState(), cfg.output_dir))  # one name, though the clocks may differ by a second
         cfg.output_dir = str(out)
-        check_run_dir(out, markers=RUN_MARKERS, resume=cfg.resume, overwrite=cfg.overwrite)
+        if cfg.resume:
+            check_run_dir(out, markers=RUN_MARKERS, resume=True, overwrite=cfg.overwrite, names=PYTHON_NAMES)
         return out
 
     def run_name(self) -> str:
@@ -224,6 +233,30 @@ class GRPOTrainer:
         """The config as summary.json and the tracker record it: the reward functions that ran, and no built-in task where
         the data came from elsewhere (``data`` names it then)."""
         return {**dataclasses.asdict(self.cfg), "reward_funcs": self.reward_specs, "task": self.cfg.task if self.builtin_data else None}
+
+    def _resume(self, resume: bool | str) -> None:
+        """Refuse an output directory that holds a run unless it is resumed or overwritten; with ``resume``, read the checkpoint:
+        the newest that reads in full (True), or the one given. Its weights are then the model's; _restore does the rest."""
+        cfg = self.cfg
+        check_run_dir(self.output_dir, markers=RUN_MARKERS, resume=bool(resume), overwrite=cfg.overwrite, names=self.option_names)
+
+        def load_weights(checkpoint: Path) -> None:  # a sharded run's weights are its DCP shards, loaded with the optimizer (_restore)
+            fsdp.check_checkpoint_kind(checkpoint, self.sharded)
+            if not self.sharded:
+                load_model_weights(self.accelerator.unwrap_model(self.model), checkpoint / "model", load_adapter_weights if cfg.use_peft else None)
+
+        if resume:
+            self.resume_from, self.resume_state = (resume_checkpoint(self.output_dir, load_weights, self.log, self.option_names)
+                                                   if resume is True else given_checkpoint(self.output_dir, resume, load_weights))
+
+    def save_model(self, output_dir: str | None = None) -> None:
+        """Trainer's save_model: the model as final/ holds it (under LoRA the adapter, merged with merge_adapter_on_save) and the
+        tokenizer, into ``output_dir`` (default the run's). Under fsdp every process calls it (the weights are gathered)."""
+        state_dict = fsdp.full_state_dict(self.model) if self.sharded else None
+        if self.is_main:
+            save_policy(self.accelerator.unwrap_model(self.model), self.tokenizer, Path(output_dir or self.output_dir),
+                        merge=self.cfg.use_peft and self.cfg.merge_adapter_on_save, state_dict=state_dict)
+        self.accelerator.wait_for_everyone()
 
     def _restore(self) -> None:
         assert self.resume_from is not None and self.resume_state is not None
@@ -278,11 +311,14 @@ class GRPOTrainer:
         budget = self.cfg.max_completions
         return self.step >= self.cfg.max_steps or (budget > 0 and self.sampler.completions_sampled >= budget)
 
-    def train(self) -> dict[str, Any]:
-        cfg, run_log = self.cfg, self.run_log
+    def train(self, resume_from_checkpoint: bool | str | None = None) -> dict[str, Any]:
+        """Train, write the final outputs and return the summary. ``resume_from_checkpoint`` is Trainer's: True continues the run
+        in output_dir from its newest checkpoint that reads (as ``GRPOConfig(resume=True)``), a path from that checkpoint of it."""
+        cfg, run_log, cb = self.cfg, self.run_log, self.callbacks
         start = time.time()
         plan = (f"{cfg.prompts_per_step} prompts x {cfg.num_generations} completions on {self.accelerator.num_processes} process(es) "
                 f"-> {self.output_dir}")
+        self._resume(cfg.resume if resume_from_checkpoint in (None, False) else resume_from_checkpoint)
         if self.resume_from is not None:
             self._restore()
             if self.finished and (self.output_dir / "summary.json").is_file():  # else the run stopped before its final outputs
@@ -297,12 +333,15 @@ class GRPOTrainer:
                 run_log.completions_log.truncate_after(self.step)
             # initial_eval, from the checkpoint, is what the run measured before its first step: it is not measured again.
             self.log(f"Resumed from {self.resume_from}: continuing from step {self.step} to step {cfg.max_steps}, {plan}")
-        elif cfg.evaluates:
+        cb.at(self.step, self.sampler.prompts_consumed, self.num_tokens)
+        cb.train_begin(read_jsonl(run_log.metrics.path) if run_log.metrics.path.is_file() else [])
+        if self.resume_from is None and cfg.evaluates:
             self.initial_eval = self.evaluate()
+            cb.evaluated(self.initial_eval)
             if self.is_main:  # the others' evaluate() is empty
                 self.log(f"Initial held-out {run_log.scores_text(self.initial_eval)} on {len(self.eval_rows)} prompts; "
                          f"training {cfg.max_steps} steps of {plan}")
-        else:
+        elif self.resume_from is None:
             self.log(f"No held-out evaluation (eval_strategy no); training {cfg.max_steps} steps of {plan}")
         if self.is_main:
             run_log.tracker = start_tracker(cfg.report_to, self.output_dir, self.run_config(),
@@ -311,24 +350,27 @@ class GRPOTrainer:
         bar = tqdm(total=cfg.max_steps, initial=self.step, desc="grpo", unit="step", dynamic_ncols=True, disable=not self.is_main)
         try:
             with StopSignals() as stop:
-                while not self.finished:
+                while not (self.finished or cb.control.should_training_stop):
                     last_eval = self._train_step(last_eval, bar)
                     # Read once: a signal arriving during the save below waits for the next step. Any process's
                     # signal stops them all at the same step.
                     signum = int(dist.max_over_processes(self.accelerator, float(stop.requested or 0))) or None
-                    # The last step is saved too, so that --resume with a larger max_steps trains the run further.
-                    if signum is not None or (cfg.save_steps and (self.step % cfg.save_steps == 0 or self.finished)):
+                    if signum is not None or cb.control.should_save:
                         checkpoint = self._checkpoint()
+                        cb.event("on_save")
                         if signum is not None:
                             raise TrainingInterrupted(signum, self.step, checkpoint)
         finally:
             bar.close()  # so an error message starts on a line of its own
+        if cb.stopped_early:
+            self.log(f"A callback stopped the run after step {self.step} of {cfg.max_steps} (control.should_training_stop)")
         return self._finish(time.time() - start)
 
     def _train_step(self, last_eval: dict[str, float], bar: Any) -> dict[str, float]:
         """One generation step and its updates, metrics and logs; returns the latest held-out scores."""
-        cfg, run_log, device = self.cfg, self.run_log, self.accelerator.device
+        cfg, run_log, device, cb = self.cfg, self.run_log, self.accelerator.device, self.callbacks
         t0 = time.time()
+        cb.event("on_step_begin")
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)  # so memory/peak_mb is this step's
         epoch_before = self.sampler.prompts_consumed // len(self.data["train"])
@@ -340,13 +382,20 @@ class GRPOTrainer:
                                    num_tokens=self.num_tokens, learning_rate=float(self.updater.scheduler.get_last_lr()[0]),
                                    step_time=time.time() - t0,
                                    peak_mb=dist.max_over_processes(self.accelerator, peak_memory_mb(device)))
-        evaluated = cfg.evaluates and (self.finished or self._eval_point(epoch_before))
-        if evaluated:
+        # The schedule, as Trainer's DefaultFlowCallback sets it; the callbacks may change it (grpo_lm.lm.callbacks). The last step
+        # is saved too, so that resuming with a larger max_steps trains the run further.
+        evaluates = cfg.evaluates and (self.finished or self._eval_point(epoch_before))
+        saves = bool(cfg.save_steps) and self.step % cfg.save_steps == 0
+        cb.at(self.step, self.sampler.prompts_consumed, self.num_tokens)
+        cb.step_end(log=self.step % cfg.logging_steps == 0 or evaluates or saves, evaluate=evaluates,
+                    save=saves or (bool(cfg.save_steps) and self.finished), last=self.finished)
+        if cb.control.should_evaluate:
             last_eval = self.evaluate()
             row.update({f"eval/{k}": v for k, v in last_eval.items()})
+            cb.evaluated(last_eval)
         run_log.add(row)
-        if self.step % cfg.logging_steps == 0 or evaluated or (cfg.save_steps and self.step % cfg.save_steps == 0):
-            run_log.write_metrics(self.step)
+        if cb.control.should_log:
+            run_log.write_metrics(self.step)  # on_log, through run_log.on_write
             if cfg.log_completions and self.is_main:
                 run_log.print_completions(batch, rollout, self.step)
         if self.is_main and cfg.log_completions_steps and (self.step % cfg.log_completions_steps == 0 or self.step == 1 or self.finished):
@@ -376,21 +425,19 @@ class GRPOTrainer:
         summary = self._write_final(wall_seconds, state_dict) if self.is_main else {}
         self.accelerator.wait_for_everyone()
         self.run_log.tracker.finish()
+        self.callbacks.train_end(self.model)
         return summary
 
     def _write_final(self, wall_seconds: float, state_dict: dict[str, torch.Tensor] | None) -> dict[str, Any]:
         cfg = self.cfg
         rows = read_jsonl(self.output_dir / "metrics.jsonl")
-        final_eval = RunLog.last_scores(rows) or (self.evaluate() if cfg.evaluates else None)
-        policy = self.accelerator.unwrap_model(self.model)
-        if cfg.use_peft and cfg.merge_adapter_on_save:
-            # Training is over, so the adapter can be folded into the base weights in place (no copy):
-            # final/ is then a plain model, as without LoRA.
-            policy = policy.merge_and_unload()
-        policy.save_pretrained(self.output_dir / "final", state_dict=state_dict)
-        self.tokenizer.save_pretrained(self.output_dir / "final")
+        # The last step's held-out scores (a step a callback stopped the run after may have none yet).
+        final_eval = RunLog.last_scores([r for r in rows if r["step"] == self.step]) or (self.evaluate() if cfg.evaluates else None)
+        # Training is over, so an adapter is merged in place (no copy): the trained model is then a plain model, as final/ holds it.
+        self.model = save_policy(self.accelerator.unwrap_model(self.model), self.tokenizer, self.output_dir / "final",
+                                 merge=cfg.use_peft and cfg.merge_adapter_on_save, state_dict=state_dict, in_place=True)
         summary = {
-            "initial_eval": self.initial_eval, "final_eval": final_eval, "steps": self.step,
+            "initial_eval": self.initial_eval, "final_eval": final_eval, "steps": self.step, "stopped_early": self.callbacks.stopped_early,
             "completions_sampled": self.sampler.completions_sampled, "num_tokens": self.num_tokens,
             "wall_seconds": round(wall_seconds, 2), "num_eval_prompts": len(self.eval_rows),
             "model": self.model_path, "rewards": self.rewards.names, "data": self.data_name, "headline": self.run_log.headline_metric,

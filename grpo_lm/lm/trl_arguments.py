@@ -1,5 +1,6 @@
 """TRL's ``GRPOTrainer`` arguments beyond the config, turned into what the run needs: ``model`` (a path or a loaded model),
-``peft_config``, ``reward_funcs`` (a loaded reward set), and ``tools`` / ``environment_factory`` (an environment class). Each refuses, in one line
+``peft_config``, ``reward_funcs`` (a loaded reward set), ``tools`` / ``environment_factory`` (an environment class) and
+``optimizers`` (a user's optimizer and schedule). Each refuses, in one line
 naming the argument, what it cannot take, before anything is written.
 """
 
@@ -9,6 +10,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import torch
 from peft import LoraConfig
 from transformers import PreTrainedModel
 
@@ -50,6 +52,31 @@ def peft_argument(cfg: GRPOConfig, peft_config: LoraConfig | None) -> LoraConfig
     cfg.use_peft, cfg.lora_r, cfg.lora_alpha, cfg.lora_dropout = True, peft_config.r, peft_config.lora_alpha, peft_config.lora_dropout
     cfg.lora_target_modules = sorted(targets) if isinstance(targets, (list, set, tuple)) else []
     return peft_config
+
+
+def optimizers_argument(cfg: GRPOConfig, optimizers: tuple[Any, Any] | None, model: PreTrainedModel | None,
+                        sharded: bool) -> tuple[Any, Any]:
+    """Trainer's ``optimizers=(optimizer, scheduler)``: a torch optimizer over parameters of the loaded ``model``, and its
+    schedule (None: ``lr_scheduler_type``'s, over that optimizer). Refused in one line where it cannot hold the parameters
+    that train: under fsdp (the trainer shards the model after the optimizer was built), under LoRA (the trainer adds the
+    adapter), or with a model given by name (the trainer loads it)."""
+    optimizer, scheduler = (None, None) if optimizers is None else tuple(optimizers)
+    if optimizer is None:
+        if scheduler is not None:
+            raise ConfigError("optimizers: a scheduler without its optimizer; give (optimizer, scheduler) or (optimizer, None)")
+        return None, None
+    why = ("fsdp shards the model inside the trainer, after the optimizer was built over its whole parameters" if sharded
+           else "the trainer adds the LoRA adapter, so an optimizer built before cannot hold its parameters" if cfg.use_peft
+           else "the model is given by name and loaded inside the trainer; pass the loaded model as model=" if model is None else None)
+    if why is None and not isinstance(optimizer, torch.optim.Optimizer):
+        why = f"expected a torch.optim.Optimizer, got {type(optimizer).__name__}"
+    if why is None:
+        own = {id(p) for p in model.parameters()}
+        if not all(id(p) in own for group in optimizer.param_groups for p in group["params"]):
+            why = "the optimizer holds parameters that are not the model's; build it over model.parameters() of the model= you pass"
+    if why is not None:
+        raise ConfigError(f"optimizers: not taken here: {why}; leave optimizers out and the trainer builds AdamW from the config")
+    return optimizer, scheduler
 
 
 def reward_entries(cfg: GRPOConfig, reward_funcs: RewardFuncs | None) -> list[Any]:

@@ -164,15 +164,21 @@ class Updater:
             policy.train(was_training)
 
 
-def build_optimizer(cfg: GRPOConfig, trainable: list[torch.nn.Parameter], *, fused: bool) -> tuple[torch.optim.Optimizer, Any]:
+def build_optimizer(cfg: GRPOConfig, trainable: list[torch.nn.Parameter], *, fused: bool,
+                    given: tuple[torch.optim.Optimizer | None, Any] = (None, None)) -> tuple[torch.optim.Optimizer, Any]:
     """AdamW over ``trainable`` and its learning-rate schedule, which counts optimizer updates (max_steps x num_iterations).
 
     torch's fused AdamW (TRL's default too) is one kernel for all tensors: 0.8 ms against 4.3 ms for the built-in model's 38
     on this 2-core CPU. FSDP2 keeps the for-each kernel (``fused`` False), whose path over its sharded parameters is the
     tested one. The scheduler stays ours, not accelerate's: its wrapper steps once per process per update.
+    ``given`` is Trainer's ``optimizers`` (:func:`grpo_lm.lm.trl_arguments.optimizers_argument`): the user's optimizer in place
+    of AdamW, and their schedule, or without one this schedule over their optimizer.
     """
-    optimizer = torch.optim.AdamW(trainable, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, betas=(cfg.adam_beta1, cfg.adam_beta2),
-                                  eps=cfg.adam_epsilon, fused=fused or None)
-    scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.num_warmup_updates(),
-                              num_training_steps=cfg.max_steps * cfg.num_iterations)
+    optimizer, scheduler = given
+    if optimizer is None:
+        optimizer = torch.optim.AdamW(trainable, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, betas=(cfg.adam_beta1, cfg.adam_beta2),
+                                      eps=cfg.adam_epsilon, fused=fused or None)
+    if scheduler is None:
+        scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.num_warmup_updates(),
+                                  num_training_steps=cfg.max_steps * cfg.num_iterations)
     return optimizer, scheduler

@@ -1,0 +1,193 @@
+"""``callbacks=[...]``: transformers' ``TrainerCallback`` objects in the LM loop, as TRL's and Trainer's trainers call them.
+
+:class:`Callbacks` keeps a real ``transformers.TrainerState`` (``global_step``, ``max_steps``, ``epoch``, ``log_history``, ...) and
+``TrainerControl``, and calls the events through transformers' own ``CallbackHandler``, which clears the control flags where
+Trainer's does and passes Trainer's keywords: ``model``, ``processing_class``, ``optimizer``, ``lr_scheduler`` (the dataloaders
+are None: the loop has none). The events, in order: ``on_init_end``; ``on_train_begin``; ``on_evaluate`` for the held-out
+evaluation before the first step (as Trainer's ``eval_on_start``); then each step ``on_step_begin``, ``on_step_end``,
+``on_evaluate``, ``on_log``, ``on_save`` (the last three when the step evaluates, writes a metrics row, saves); ``on_train_end``
+once the final outputs are written. Evaluating before logging is ours: a step's held-out scores are part of its row.
+
+The trainer plays Trainer's ``DefaultFlowCallback``: before ``on_step_end`` it sets ``should_log``, ``should_evaluate``,
+``should_save`` and ``should_training_stop`` to its own schedule (logging_steps, eval_strategy, save_steps, the last step), so a
+callback sees the plan and may add to it or cancel it; the trainer then does what the flags say. A stop asked for by a callback
+makes that step the last: it is evaluated, logged and saved as a last step is, and final/ and summary.json are written. No
+other default callback is added: the progress bar, the printed lines and the tracker are the trainer's own, and TRL's
+``ProgressCallback`` / ``PrinterCallback`` or report_to's integrations would show every row a second time.
+
+``args`` is a read-only view of the run's ``GRPOConfig``: its fields, the few ``TrainingArguments`` properties callbacks read
+(``process_index``, ``should_save``, ...), and TRL's default for every TRL option grpo-lm does not implement, which is
+the only value such an option can have here. A callback that raises stops the run with a :class:`~grpo_lm.errors.CallbackError`
+naming it and the event; the checkpoints already written are left as they are.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from accelerate import Accelerator
+from transformers import TrainerCallback, TrainerControl, TrainerState
+from transformers.trainer_callback import CallbackHandler
+
+from grpo_lm.checkpoints import last_checkpoint_note
+from grpo_lm.config import GRPOConfig
+from grpo_lm.errors import CallbackError, ConfigError
+from grpo_lm.lm import distributed as dist
+from grpo_lm.trl_options import UNIMPLEMENTED
+
+FLAGS = ("should_log", "should_evaluate", "should_save", "should_training_stop")
+"""The control flags the loop acts on (``should_epoch_stop`` is not one: the loop runs steps, not epochs)."""
+
+
+def check_callbacks(callbacks: Sequence[Any] | None) -> list[Any]:
+    """``callbacks`` as a list, each a ``TrainerCallback`` instance or class, or one ConfigError naming the first that is not."""
+    for callback in callbacks or []:
+        if not (isinstance(callback, TrainerCallback) or (isinstance(callback, type) and issubclass(callback, TrainerCallback))):
+            raise ConfigError(f"callbacks: expected transformers.TrainerCallback instances or classes, got {callback!r}")
+    return list(callbacks or [])
+
+
+class CallbackArgs:
+    """``args`` as a callback reads it: the config's fields, then ``TrainingArguments``' process properties, then TRL's defaults."""
+
+    def __init__(self, cfg: GRPOConfig, accelerator: Accelerator) -> None:
+        main = accelerator.is_main_process
+        extra = {"process_index": accelerator.process_index, "local_process_index": accelerator.local_process_index,
+                 "should_save": main, "should_log": main, "train_batch_size": cfg.per_device_train_batch_size}
+        object.__setattr__(self, "_cfg", cfg)
+        object.__setattr__(self, "_extra", extra)
+
+    def __getattr__(self, name: str) -> Any:
+        cfg, extra = object.__getattribute__(self, "_cfg"), object.__getattribute__(self, "_extra")
+        if hasattr(cfg, name):
+            return getattr(cfg, name)
+        if name in extra:
+            return extra[name]
+        if name in UNIMPLEMENTED:
+            return copy.deepcopy(UNIMPLEMENTED[name])
+        raise AttributeError(f"GRPOConfig has no option {name!r}")
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        raise AttributeError(f"args.{name}: the run's options are read-only in a callback; set them in GRPOConfig")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Every option, as ``TrainingArguments.to_dict`` gives them (integrations log it)."""
+        return {**copy.deepcopy(UNIMPLEMENTED), **dataclasses.asdict(object.__getattribute__(self, "_cfg"))}
+
+
+class _Handler(CallbackHandler):
+    """transformers' ``CallbackHandler``, without its warning about a missing ``DefaultFlowCallback`` (the trainer plays that
+    part), and naming the callback and the event when one raises."""
+
+    def __init__(self, callbacks: Sequence[Any], output_dir: Path) -> None:
+        # Not the parent's __init__, which warns. output_dir: the run's, for the note on its checkpoints when a callback raises.
+        self.output_dir = output_dir
+        self.callbacks: list[TrainerCallback] = []
+        for callback in callbacks:
+            self.add_callback(callback)  # a class is instantiated, as Trainer does
+        self.model = self.processing_class = self.optimizer = self.lr_scheduler = None
+        self.train_dataloader = self.eval_dataloader = None
+
+    def call_event(self, event: str, args: Any, state: TrainerState, control: TrainerControl, **kwargs: Any) -> TrainerControl:
+        for callback in self.callbacks:
+            try:
+                result = getattr(callback, event)(args, state, control, model=self.model, processing_class=self.processing_class,
+                                                  optimizer=self.optimizer, lr_scheduler=self.lr_scheduler,
+                                                  train_dataloader=None, eval_dataloader=None, **kwargs)
+            except Exception as exc:
+                detail = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+                raise CallbackError(f"callback {type(callback).__name__}.{event} raised {type(exc).__name__}"
+                                    f"{': ' + detail if detail else ''} at step {state.global_step}, so the run stopped; "
+                                    f"{last_checkpoint_note(self.output_dir)}") from exc
+            if result is not None:  # a callback may return the control it changed, or change it in place
+                control = result
+        return control
+
+
+class Callbacks:
+    """The run's callbacks, ``TrainerState`` and ``TrainerControl``; each method is one event of the loop.
+
+    Args:
+        callbacks: ``TrainerCallback`` instances or classes (:func:`check_callbacks`).
+        cfg: the run's config (max_steps resolved).
+        accelerator: the run's processes (which one is the main one; flags agreed between them).
+        output_dir: the run's directory, for the note on its checkpoints when a callback raises.
+        train_prompts: prompts in the train split, for ``state.epoch``.
+        model, processing_class, optimizer, lr_scheduler: what every event passes as keywords, as Trainer's.
+    """
+
+    def __init__(self, callbacks: Sequence[Any], cfg: GRPOConfig, accelerator: Accelerator, output_dir: Path, train_prompts: int, *,
+                 model: Any, processing_class: Any, optimizer: Any, lr_scheduler: Any) -> None:
+        self.cfg, self.accelerator, self.train_prompts = cfg, accelerator, train_prompts
+        self.handler = h = _Handler(callbacks, output_dir)
+        h.model, h.processing_class, h.optimizer, h.lr_scheduler = model, processing_class, optimizer, lr_scheduler
+        self.args = CallbackArgs(cfg, accelerator)
+        assert cfg.prompts_per_step is not None
+        self.state = TrainerState(
+            max_steps=cfg.max_steps, logging_steps=cfg.logging_steps, eval_steps=cfg.eval_interval(), save_steps=cfg.save_steps,
+            train_batch_size=cfg.per_device_train_batch_size, num_train_epochs=math.ceil(cfg.max_steps * cfg.prompts_per_step / train_prompts),
+            is_local_process_zero=accelerator.is_local_main_process, is_world_process_zero=accelerator.is_main_process)
+        self.control = TrainerControl()
+        self.stopped_early = False  # a callback's should_training_stop ended the run before its last step
+        self.last = False  # whether the step in progress is the run's last (max_steps, or the max_completions budget)
+
+    def train_end(self, model: Any) -> None:
+        """``on_train_end``, given the trained model as the run's final/ holds it (with merge_adapter_on_save, the merged one)."""
+        self.handler.model = model
+        self.event("on_train_end")
+
+    def event(self, name: str, **kwargs: Any) -> None:
+        """Call ``name`` on every callback (through the handler, which clears the flags Trainer clears before it)."""
+        self.control = getattr(self.handler, name)(self.args, self.state, self.control, **kwargs)
+
+    def at(self, step: int, prompts_consumed: int, num_tokens: int) -> None:
+        """The state after ``step``: global_step, the fractional epoch and the tokens seen (TRL's num_tokens)."""
+        self.state.global_step, self.state.epoch = step, prompts_consumed / self.train_prompts
+        self.state.num_input_tokens_seen = num_tokens
+
+    def train_begin(self, history: list[dict[str, Any]]) -> None:
+        """``on_train_begin``, with ``log_history`` the rows already logged (a resumed run's, up to its checkpoint)."""
+        self.state.log_history = history
+        self.event("on_train_begin")
+
+    def step_end(self, *, log: bool, evaluate: bool, save: bool, last: bool) -> None:
+        """The trainer's plan for this step into the flags, then ``on_step_end``; ``last``: the step is the run's last."""
+        self.last = last
+        plan = dict(should_log=log, should_evaluate=evaluate, should_save=save, should_training_stop=last)
+        for flag, value in plan.items():
+            setattr(self.control, flag, getattr(self.control, flag) or value)
+        self.event("on_step_end")
+        self.settle()
+        if self.control.should_evaluate and not self.cfg.evaluates:
+            raise ConfigError(f"should_evaluate: a callback asked for an evaluation at step {self.state.global_step}, but the run has "
+                              "no held-out evaluation; set eval_strategy or num_eval_prompts")
+
+    def evaluated(self, scores: dict[str, Any]) -> None:
+        """``on_evaluate``, the scores named as Trainer names them (``eval_accuracy``, ``eval_reward_mean``, ...)."""
+        self.event("on_evaluate", metrics={f"eval_{k}": v for k, v in scores.items()})
+        self.settle()
+
+    def logged(self, row: dict[str, Any]) -> None:
+        """A metrics row was written: it joins ``log_history`` (with its step), and ``on_log`` gets it (without)."""
+        self.state.log_history.append(dict(row))
+        self.event("on_log", logs={k: v for k, v in row.items() if k != "step"})
+        self.settle()
+
+    def settle(self) -> None:
+        """After an event: every process acts on a flag any process's callbacks set (a save or a stop is a step all take
+        together), and a stop a callback asked for before the run's last step makes this step a last one: logged, evaluated
+        (where the run evaluates and it has not yet) and saved, as a last step is."""
+        if self.handler.callbacks and self.accelerator.num_processes > 1:
+            raised = dist.sum_over_processes(self.accelerator, {f: float(getattr(self.control, f)) for f in FLAGS})
+            for flag, votes in raised.items():
+                setattr(self.control, flag, votes > 0)
+        c = self.control
+        if c.should_training_stop and not self.last:
+            self.stopped_early = True
+            c.should_log, c.should_evaluate = True, c.should_evaluate or self.cfg.evaluates
+            c.should_save = c.should_save or self.cfg.save_steps > 0
