@@ -33,13 +33,16 @@ USAGE = __doc__.split("\n\n")[1]
 def train(argv: list[str]) -> int:
     cfg = parse_args(GRPOConfig, argv, "grpo-lm train", "Fine-tune a causal LM with GRPO.")
     from grpo_lm.checkpoints import FLAGS, check_run_dir
-    from grpo_lm.lm.trainer import RUN_MARKERS, GRPOTrainer
+    from grpo_lm.lm.run_dir import RUN_MARKERS
+    from grpo_lm.lm.trainer import GRPOTrainer
 
     if cfg.output_dir is not None:  # refused before the model loads, in the command line's words
         check_run_dir(Path(cfg.output_dir), markers=RUN_MARKERS, resume=cfg.resume, overwrite=cfg.overwrite)
-    trainer = GRPOTrainer(args=cfg)  # the Python API's trainer, given the config alone
-    trainer.option_names = FLAGS  # its messages name --resume and --overwrite, not the Python arguments
-    trainer.train()
+
+    class CommandLineTrainer(GRPOTrainer):  # the Python API's trainer, whose messages name the flags
+        option_names = FLAGS
+
+    CommandLineTrainer(args=cfg).train()  # given the config alone
     return 0
 
 

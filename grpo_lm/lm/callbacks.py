@@ -155,10 +155,14 @@ class Callbacks:
         self.state.log_history = history
         self.event("on_train_begin")
 
-    def step_end(self, *, log: bool, evaluate: bool, save: bool, last: bool) -> None:
-        """The trainer's plan for this step into the flags, then ``on_step_end``; ``last``: the step is the run's last."""
-        self.last = last
-        plan = dict(should_log=log, should_evaluate=evaluate, should_save=save, should_training_stop=last)
+    def step_end(self, *, evaluate: bool, last: bool) -> None:
+        """The schedule into the flags, as Trainer's DefaultFlowCallback sets them, then ``on_step_end``. ``evaluate``: eval_strategy's
+        point; ``last``: the run's last step, which is saved too (so that resuming with a larger max_steps trains the run further).
+        A row is written every logging_steps and at each evaluation and checkpoint."""
+        self.last, step, every = last, self.state.global_step, self.cfg.save_steps
+        saves = every > 0 and (step % every == 0 or last)
+        plan = dict(should_log=step % self.cfg.logging_steps == 0 or evaluate or (every > 0 and step % every == 0), should_evaluate=evaluate,
+                    should_save=saves, should_training_stop=last)
         for flag, value in plan.items():
             setattr(self.control, flag, getattr(self.control, flag) or value)
         self.event("on_step_end")

@@ -22,34 +22,22 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import dataclasses
 import functools
 import json
 import time
 from collections.abc import Callable, Sequence
-from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 import torch
-from accelerate import Accelerator, PartialState
+from accelerate import Accelerator
 from accelerate.utils import set_seed
 from datasets import Dataset
 from peft import LoraConfig
 from tqdm.auto import tqdm
 from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
-from grpo_lm.checkpoints import (
-    StopSignals,
-    check_run_dir,
-    given_checkpoint,
-    last_checkpoint_note,
-    load_model_weights,
-    prepare_run_dir,
-    resume_checkpoint,
-    save_checkpoint,
-    set_rng_state,
-)
+from grpo_lm.checkpoints import StopSignals, check_run_dir, last_checkpoint_note, prepare_run_dir, save_checkpoint, set_rng_state
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
 from grpo_lm.launch import process_state
@@ -59,19 +47,16 @@ from grpo_lm.lm.callbacks import Callbacks, check_callbacks
 from grpo_lm.lm.episodes import ChatEpisodes
 from grpo_lm.lm.evaluation import evaluate, evaluate_episodes
 from grpo_lm.lm.generation import Rollout
-from grpo_lm.lm.models import add_lora_adapter, enable_gradient_checkpointing, load_adapter_weights, save_policy
+from grpo_lm.lm.models import add_lora_adapter, enable_gradient_checkpointing, save_policy
 from grpo_lm.lm.preparation import check_episodes_and_prompts, check_parallel_layout, forward_reason, load_data, prepare_model
 from grpo_lm.lm.rollouts import Sampler
+from grpo_lm.lm.run_dir import OWN_FILES, PYTHON_NAMES, RUN_MARKERS, nothing_to_do, output_dir, resume_point, run_config, run_name
 from grpo_lm.lm.run_log import RunLog
 from grpo_lm.lm.tasks import has_answers, overlapping_prompts
 from grpo_lm.lm.trl_arguments import RewardFuncs, build_environment, load_rewards, model_argument, optimizers_argument, peft_argument
 from grpo_lm.lm.update import Updater, build_optimizer
 from grpo_lm.outputs import peak_memory_mb, read_jsonl
-from grpo_lm.trackers import TRACKER_DIRS, check_tracker, start_tracker
-
-RUN_MARKERS = ("metrics.jsonl", "summary.json", "final")
-PYTHON_NAMES = {"resume": "GRPOConfig(resume=True) or train(resume_from_checkpoint=True)", "overwrite": "GRPOConfig(overwrite=True)"}
-"""How the trainer's messages name the resume and overwrite options (``option_names``); the CLI names its flags instead."""
+from grpo_lm.trackers import check_tracker, start_tracker
 
 
 class GRPOTrainer:
@@ -97,10 +82,11 @@ class GRPOTrainer:
         optimizers: Trainer's ``(optimizer, scheduler)``, over the parameters of the loaded ``model``; either may be None.
         log: where progress lines go.
 
-    The parts, once built: ``sampler`` (:class:`~grpo_lm.lm.rollouts.Sampler`), ``updater`` and ``run_log``; ``state`` is the
-    run's ``transformers.TrainerState`` (``log_history``: the metrics rows written), and ``model`` the policy, after ``train()``
-    the trained model (with merge_adapter_on_save, the merged one, as final/ holds it).
+    The parts, once built: ``sampler`` (:class:`~grpo_lm.lm.rollouts.Sampler`), ``updater``, ``run_log``; ``state``, Trainer's
+    (``log_history``: the rows written); ``model``, the policy, after ``train()`` the trained model as final/ holds it.
     """
+
+    option_names = PYTHON_NAMES  # how messages name the resume and overwrite options; the CLI's subclass names its flags
 
     def __init__(self, model: str | PreTrainedModel | None = None, reward_funcs: RewardFuncs | None = None, args: GRPOConfig | None = None,
                  train_dataset: Dataset | None = None, eval_dataset: Dataset | None = None,
@@ -138,7 +124,10 @@ class GRPOTrainer:
         self.env_name, self.env, env_tools = build_environment(cfg, self.rewards.names, tools, environment_factory)
         self.has_answers = has_answers(self.data)
         cfg.resolve_max_steps(len(self.data["train"]))
-        self.output_dir = self._check_output_dir()
+        self.output_dir = output_dir(cfg, lambda: run_name(cfg, builtin_data=self.builtin_data, reward_names=self.rewards.names,
+                                                           env_name=self.env_name))
+        if cfg.resume:  # certain now; whether the directory may hold a run is known at train(), which may be told to resume
+            check_run_dir(self.output_dir, markers=RUN_MARKERS, resume=True, overwrite=cfg.overwrite, names=self.option_names)
         with state.main_process_first():  # the main process builds and caches the built-in model; the others then load it
             model, self.tokenizer, self.model_path = prepare_model(cfg, self.data, data_key, self.log, model=given_model,
                                                                    tokenizer=processing_class)
@@ -146,8 +135,7 @@ class GRPOTrainer:
                                           env_tools=env_tools)
         state.wait_for_everyone()  # every process has checked the directory before the main one writes to it
         if self.is_main:
-            prepare_run_dir(self.output_dir, own=(*RUN_MARKERS, "completions.jsonl", "training_curves.png", *TRACKER_DIRS),
-                            overwrite=cfg.overwrite)
+            prepare_run_dir(self.output_dir, own=OWN_FILES, overwrite=cfg.overwrite)
         self.accelerator = Accelerator(cpu=on_cpu, project_dir=str(self.output_dir))
         # Seeded after the model is ready: whether it was built or loaded from the cache, the run then samples the same way.
         set_seed(cfg.seed)
@@ -166,6 +154,11 @@ class GRPOTrainer:
         if cfg.use_peft:
             model = add_lora_adapter(model, r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout,
                                      target_modules=cfg.lora_target_modules, config=self.peft_config)
+        # GRPOConfig(resume=True): the checkpoint is read now, after the reference was copied from the starting policy and the
+        # adapter added, so that a run that cannot resume stops before anything is printed. train() may be told another one.
+        self._resume = functools.partial(resume_point, self.output_dir, sharded=self.sharded, use_peft=cfg.use_peft, log=self.log,
+                                         names=self.option_names)
+        self.resume_from, self.resume_state = self._resume(True, model) if cfg.resume else (None, None)
 
         prompt_group_size = cfg.num_generations if cfg.share_prompt_forward else 1
         reason = forward_reason(cfg, model, self.sharded)
@@ -198,9 +191,6 @@ class GRPOTrainer:
         self.state, self.run_log.on_write = self.callbacks.state, self.callbacks.logged  # Trainer's state; each row written is logged
         self.step = self.num_tokens = 0
         self.initial_eval: dict[str, float] | None = None
-        self.resume_from: Path | None = None  # the checkpoint train() resumed from, and its trainer state
-        self.resume_state: dict[str, Any] | None = None
-        self.option_names = PYTHON_NAMES
         self.callbacks.event("on_init_end")
 
     def _generation_view(self) -> contextlib.AbstractContextManager[Any]:
@@ -208,47 +198,6 @@ class GRPOTrainer:
         return fsdp.gathered(self.model, bool(self.reshard)) if self.sharded else contextlib.nullcontext(self.model)
 
     # ---------------------------------------------------------------------- the run's directory ----
-    def _check_output_dir(self) -> Path:
-        """The output directory; with resume, refused (untouched) if it has no checkpoint. Whether it may hold a run is known at
-        train(), which may be told to resume (:meth:`_resume`)."""
-        cfg = self.cfg
-        if cfg.output_dir is None:
-            cfg.output_dir = str(Path("runs") / f"{self.run_name()}-{datetime.now():%Y%m%d-%H%M%S}")
-        out = Path(dist.from_main_process(PartialState(), cfg.output_dir))  # one name, though the clocks may differ by a second
-        cfg.output_dir = str(out)
-        if cfg.resume:
-            check_run_dir(out, markers=RUN_MARKERS, resume=True, overwrite=cfg.overwrite, names=PYTHON_NAMES)
-        return out
-
-    def run_name(self) -> str:
-        """The default output directory's name: the built-in task's, else the data's and the rewards' (or the environment's)."""
-        if self.builtin_data:
-            return self.cfg.task
-        data = Path(self.cfg.dataset_name).stem if self.cfg.dataset_name else "train_dataset"
-        scored = "+".join(self.rewards.names) or (self.env_name or "")
-        name = f"{data}-{scored}" if scored else data
-        return "".join(c if c.isalnum() or c in "+-_." else "_" for c in name)[:80]
-
-    def run_config(self) -> dict[str, Any]:
-        """The config as summary.json and the tracker record it: the reward functions that ran, and no built-in task where
-        the data came from elsewhere (``data`` names it then)."""
-        return {**dataclasses.asdict(self.cfg), "reward_funcs": self.reward_specs, "task": self.cfg.task if self.builtin_data else None}
-
-    def _resume(self, resume: bool | str) -> None:
-        """Refuse an output directory that holds a run unless it is resumed or overwritten; with ``resume``, read the checkpoint:
-        the newest that reads in full (True), or the one given. Its weights are then the model's; _restore does the rest."""
-        cfg = self.cfg
-        check_run_dir(self.output_dir, markers=RUN_MARKERS, resume=bool(resume), overwrite=cfg.overwrite, names=self.option_names)
-
-        def load_weights(checkpoint: Path) -> None:  # a sharded run's weights are its DCP shards, loaded with the optimizer (_restore)
-            fsdp.check_checkpoint_kind(checkpoint, self.sharded)
-            if not self.sharded:
-                load_model_weights(self.accelerator.unwrap_model(self.model), checkpoint / "model", load_adapter_weights if cfg.use_peft else None)
-
-        if resume:
-            self.resume_from, self.resume_state = (resume_checkpoint(self.output_dir, load_weights, self.log, self.option_names)
-                                                   if resume is True else given_checkpoint(self.output_dir, resume, load_weights))
-
     def save_model(self, output_dir: str | None = None) -> None:
         """Trainer's save_model: the model as final/ holds it (under LoRA the adapter, merged with merge_adapter_on_save) and the
         tokenizer, into ``output_dir`` (default the run's). Under fsdp every process calls it (the weights are gathered)."""
@@ -318,15 +267,14 @@ class GRPOTrainer:
         start = time.time()
         plan = (f"{cfg.prompts_per_step} prompts x {cfg.num_generations} completions on {self.accelerator.num_processes} process(es) "
                 f"-> {self.output_dir}")
-        self._resume(cfg.resume if resume_from_checkpoint in (None, False) else resume_from_checkpoint)
+        given = resume_from_checkpoint not in (None, False)  # Trainer's False is None; a directory holding a run is refused now, unless:
+        check_run_dir(self.output_dir, markers=RUN_MARKERS, resume=given or cfg.resume, overwrite=cfg.overwrite, names=self.option_names)
+        if given:
+            self.resume_from, self.resume_state = self._resume(resume_from_checkpoint, self.accelerator.unwrap_model(self.model))
         if self.resume_from is not None:
             self._restore()
             if self.finished and (self.output_dir / "summary.json").is_file():  # else the run stopped before its final outputs
-                spent = 0 < cfg.max_completions <= self.sampler.completions_sampled
-                where = (f"{self.sampler.completions_sampled} completions, max_completions {cfg.max_completions}" if spent
-                         else f"step {self.step}, max_steps {cfg.max_steps}")
-                self.log(f"Nothing to do: {self.resume_from} is the end of the run ({where}); raise max_steps or max_completions "
-                         "to train it further")
+                self.log(nothing_to_do(cfg, self.resume_from, self.step, self.sampler.completions_sampled))
                 return json.loads((self.output_dir / "summary.json").read_text()) if self.is_main else {}
             if self.is_main:  # the rows after the checkpoint are produced again
                 run_log.metrics.truncate_after(self.step)
@@ -344,7 +292,7 @@ class GRPOTrainer:
         elif self.resume_from is None:
             self.log(f"No held-out evaluation (eval_strategy no); training {cfg.max_steps} steps of {plan}")
         if self.is_main:
-            run_log.tracker = start_tracker(cfg.report_to, self.output_dir, self.run_config(),
+            run_log.tracker = start_tracker(cfg.report_to, self.output_dir, run_config(cfg, self.reward_specs, self.builtin_data),
                                             resume_step=self.step if self.resume_from is not None else None)
         last_eval = dict(self.initial_eval or {})
         bar = tqdm(total=cfg.max_steps, initial=self.step, desc="grpo", unit="step", dynamic_ncols=True, disable=not self.is_main)
@@ -382,13 +330,9 @@ class GRPOTrainer:
                                    num_tokens=self.num_tokens, learning_rate=float(self.updater.scheduler.get_last_lr()[0]),
                                    step_time=time.time() - t0,
                                    peak_mb=dist.max_over_processes(self.accelerator, peak_memory_mb(device)))
-        # The schedule, as Trainer's DefaultFlowCallback sets it; the callbacks may change it (grpo_lm.lm.callbacks). The last step
-        # is saved too, so that resuming with a larger max_steps trains the run further.
-        evaluates = cfg.evaluates and (self.finished or self._eval_point(epoch_before))
-        saves = bool(cfg.save_steps) and self.step % cfg.save_steps == 0
+        # What to do after the step (evaluate, log, save, stop): the schedule, then what the callbacks make of it.
         cb.at(self.step, self.sampler.prompts_consumed, self.num_tokens)
-        cb.step_end(log=self.step % cfg.logging_steps == 0 or evaluates or saves, evaluate=evaluates,
-                    save=saves or (bool(cfg.save_steps) and self.finished), last=self.finished)
+        cb.step_end(evaluate=cfg.evaluates and (self.finished or self._eval_point(epoch_before)), last=self.finished)
         if cb.control.should_evaluate:
             last_eval = self.evaluate()
             row.update({f"eval/{k}": v for k, v in last_eval.items()})
@@ -419,7 +363,7 @@ class GRPOTrainer:
         return False
 
     def _finish(self, wall_seconds: float) -> dict[str, Any]:
-        """Save final/, summary.json and the plot, and end the tracker's run (main process; the others return {})."""
+        """Save final/, summary.json and the plot, end the tracker's run, and call on_train_end (the others return {})."""
         # Sharded parameters are assembled on the main process (a collective: every process calls it).
         state_dict = fsdp.full_state_dict(self.model) if self.sharded else None
         summary = self._write_final(wall_seconds, state_dict) if self.is_main else {}
@@ -429,8 +373,7 @@ class GRPOTrainer:
         return summary
 
     def _write_final(self, wall_seconds: float, state_dict: dict[str, torch.Tensor] | None) -> dict[str, Any]:
-        cfg = self.cfg
-        rows = read_jsonl(self.output_dir / "metrics.jsonl")
+        cfg, rows = self.cfg, read_jsonl(self.output_dir / "metrics.jsonl")
         # The last step's held-out scores (a step a callback stopped the run after may have none yet).
         final_eval = RunLog.last_scores([r for r in rows if r["step"] == self.step]) or (self.evaluate() if cfg.evaluates else None)
         # Training is over, so an adapter is merged in place (no copy): the trained model is then a plain model, as final/ holds it.
@@ -441,7 +384,7 @@ class GRPOTrainer:
             "completions_sampled": self.sampler.completions_sampled, "num_tokens": self.num_tokens,
             "wall_seconds": round(wall_seconds, 2), "num_eval_prompts": len(self.eval_rows),
             "model": self.model_path, "rewards": self.rewards.names, "data": self.data_name, "headline": self.run_log.headline_metric,
-            "config": self.run_config(),
+            "config": run_config(cfg, self.reward_specs, self.builtin_data),
         }
         self.run_log.write_summary(summary, rows, f"GRPO on {self.data_name}, seed {cfg.seed}")
         return summary
