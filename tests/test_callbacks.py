@@ -180,6 +180,29 @@ def test_should_training_stop_ends_the_run_after_that_step_as_a_last_step(tiny_m
     AutoModelForCausalLM.from_pretrained(out / "final")
 
 
+class Steer(TrainerCallback):
+    """Step 1 logged, step 2's checkpoint cancelled, step 3 evaluated and saved: none of them the schedule's."""
+
+    def on_step_end(self, args, state, control, **kwargs):
+        if state.global_step == 1:
+            control.should_log = True
+        if state.global_step == 2:
+            control.should_save = False
+        if state.global_step == 3:
+            control.should_evaluate = control.should_save = True
+
+
+def test_should_log_save_and_evaluate_set_by_a_callback_do_it_at_that_step(tiny_model_dir, sevens_jsonl, tmp_path):
+    out = tmp_path / "run"
+    summary = trainer(tiny_model_dir, sevens_jsonl, out, callbacks=[Steer()], logging_steps=4, save_total_limit=None).train()
+    rows = read_jsonl(out / "metrics.jsonl")
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]  # 1 asked for, 2 and 4 evaluated, 3 evaluated and saved
+    assert [any(k.startswith("eval/") for k in r) for r in rows] == [False, True, True, True]
+    assert [p.name for p in list_checkpoints(out)] == ["checkpoint-3", "checkpoint-4"] and summary["stopped_early"] is False
+    with pytest.raises(ConfigError, match=r"^should_evaluate: a callback asked for an evaluation at step 3, but the run has no held-out"):
+        trainer(tiny_model_dir, sevens_jsonl, tmp_path / "no_eval", callbacks=[Steer()], eval_strategy="no", num_eval_prompts=None).train()
+
+
 def test_resume_from_checkpoint_true_and_a_path_match_the_straight_run(straight, tiny_model_dir, sevens_jsonl, tmp_path):
     run, _, _ = straight
     reference = read_jsonl(run.output_dir / "metrics.jsonl")

@@ -172,8 +172,10 @@ class Callbacks:
                               "no held-out evaluation; set eval_strategy or num_eval_prompts")
 
     def evaluated(self, scores: dict[str, Any]) -> None:
-        """``on_evaluate``, the scores named as Trainer names them (``eval_accuracy``, ``eval_reward_mean``, ...)."""
+        """``on_evaluate``, the scores named as Trainer names them (``eval_accuracy``, ``eval_reward_mean``, ...). The row that holds
+        them is written, as Trainer logs every evaluation."""
         self.event("on_evaluate", metrics={f"eval_{k}": v for k, v in scores.items()})
+        self.control.should_log = True
         self.settle()
 
     def logged(self, row: dict[str, Any]) -> None:

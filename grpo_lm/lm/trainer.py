@@ -5,7 +5,9 @@ is one trainer. It is the conductor: it wires the parts and runs the loop (sampl
 log -> checkpoint). The parts live in modules named for what they do: TRL's arguments (:mod:`~grpo_lm.lm.trl_arguments`),
 preparation (:mod:`~grpo_lm.lm.preparation`), the rollout (:mod:`~grpo_lm.lm.rollouts`), the update
 (:mod:`~grpo_lm.lm.update`), evaluation (:mod:`~grpo_lm.lm.evaluation`) and the run's outputs (:mod:`~grpo_lm.lm.run_log`).
-The maths is shared with classic-control mode: :mod:`grpo_lm.advantages` and :mod:`grpo_lm.losses`.
+The maths is shared with classic-control mode: :mod:`grpo_lm.advantages` and :mod:`grpo_lm.losses`. Trainer's
+``callbacks`` are called at each event of the loop (:mod:`~grpo_lm.lm.callbacks`), and the run's directory is
+:mod:`~grpo_lm.lm.run_dir`'s.
 
 One *step* is one generation round over ``prompts_per_step`` prompts (N*G completions), followed by ``num_iterations``
 optimizer updates on that batch. Departures from TRL's GRPOTrainer, on purpose: ``max_steps`` counts generation rounds,
@@ -13,8 +15,8 @@ not optimizer updates; micro-batching splits only the forward/backward, with the
 never changes the update. Under data parallel the processes split each step's prompts into shards of whole groups and
 gather the rewards before any group statistic (:mod:`grpo_lm.lm.distributed`); the main process alone evaluates and
 writes. With ``use_peft`` the policy is a LoRA adapter on the frozen model, and the KL reference is the same model with
-the adapter off. Faults stop the run with its checkpoints intact: a reward function that misbehaves, or
-``max_nonfinite_steps`` updates in a row with a non-finite loss or gradient (each one skipped). SIGINT and SIGTERM save
+the adapter off. Faults stop the run with its checkpoints intact: a reward function that misbehaves, a callback that raises,
+or ``max_nonfinite_steps`` updates in a row with a non-finite loss or gradient (each one skipped). SIGINT and SIGTERM save
 a checkpoint at the end of the step in progress, then stop.
 """
 
