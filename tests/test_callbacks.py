@@ -18,6 +18,7 @@ from grpo_lm.checkpoints import list_checkpoints
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import CallbackError, ConfigError
 from grpo_lm.lm.trainer import GRPOTrainer
+from grpo_lm.lm.trl_arguments import optimizers_argument
 from grpo_lm.outputs import read_jsonl
 
 MEASURED = {"step_time", "memory/peak_mb"}  # what the machine measures differs run to run
@@ -325,6 +326,11 @@ def test_optimizers_that_cannot_hold_the_trained_parameters_are_refused(tiny_mod
         with pytest.raises(ConfigError, match=message):
             GRPOTrainer(reward_funcs=near_two, args=config(out, sevens_jsonl), log=quiet, **kwargs)
     assert not out.exists()
+    # fsdp shards the model after the optimizer was built (asked of the check itself: sharding needs a process group).
+    with pytest.raises(ConfigError, match="^optimizers: not taken here: fsdp shards the model inside the trainer"):
+        optimizers_argument(config(out, sevens_jsonl), (opt, None), model, sharded=True)
+    with pytest.raises(ConfigError, match="^optimizers: not taken here: expected a torch.optim.Optimizer, got str"):
+        optimizers_argument(config(out, sevens_jsonl), ("adamw", None), model, sharded=False)
 
 
 def test_lora_save_model_keeps_the_adapter_training_and_the_trained_model_is_the_merged_one(tiny_model_dir, sevens_jsonl, tmp_path):
