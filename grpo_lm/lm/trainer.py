@@ -269,7 +269,7 @@ class GRPOTrainer:
         start = time.time()
         plan = (f"{cfg.prompts_per_step} prompts x {cfg.num_generations} completions on {self.accelerator.num_processes} process(es) "
                 f"-> {self.output_dir}")
-        given = resume_from_checkpoint not in (None, False)  # Trainer's False is None; a directory holding a run is refused now, unless:
+        given = resume_from_checkpoint not in (None, False)  # Trainer's False means None. Known now: does the run resume output_dir?
         check_run_dir(self.output_dir, markers=RUN_MARKERS, resume=given or cfg.resume, overwrite=cfg.overwrite, names=self.option_names)
         if given:
             self.resume_from, self.resume_state = self._resume(resume_from_checkpoint, self.accelerator.unwrap_model(self.model))
