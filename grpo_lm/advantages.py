@@ -34,10 +34,18 @@ Choices and departures, each on purpose:
 * ``mask`` leaves some members out of their group's statistics (they get 0). Classic mode's
   ``return_type="reward_to_go"`` forms one group per time step from the G episodes of a group, of
   which only those still running at that step are members.
+* **A NaN reward is an abstention** (LM mode: every reward function returned None). As in TRL 1.20
+  (nanmean / nanstd), it is left out of its group's mean and std and of the batch std, and its
+  advantage is 0, whatever the baseline: a completion no function could judge neither pushes the
+  policy nor shifts the baseline of the others.
+* ``normalize_then_sum_advantages`` is TRL's ``multi_objective_aggregation="normalize_then_sum"``
+  (GDPO): each reward function is standardised within its group first, then the weighted sum is
+  standardised over the batch, so a function on a larger scale does not drown the others.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import torch
@@ -108,7 +116,7 @@ def group_advantages(
     """Group-relative advantages for N contiguous groups of ``group_size`` returns.
 
     Args:
-        rewards: 1-D float tensor of N*G returns; samples ``[k*G, (k+1)*G)`` form group k.
+        rewards: 1-D float tensor of N*G returns; samples ``[k*G, (k+1)*G)`` form group k. NaN marks an abstention.
         group_size: G, the number of samples per group (>= 2).
         scale: ``"group"`` divides by each group's std, ``"batch"`` by the std of all N*G rewards,
             ``"none"`` only subtracts the group mean (Dr. GRPO).
@@ -120,7 +128,7 @@ def group_advantages(
         generator: RNG for ``baseline="gaussian"``, for reproducible draws.
         mask: [N*G] bool; only the members marked True take part in their group's mean and std
             (and in the batch std), and the others get 0. Classic mode's per-step returns use it
-            for the episodes of a group that are still running at a time step. Group mean only.
+            for the episodes of a group that are still running at a time step.
 
     Returns:
         A float32 tensor of shape [N*G]; every sample of a group of equal rewards gets 0.
@@ -129,43 +137,53 @@ def group_advantages(
     [0.9998000264167786, -0.9998000264167786, -0.9998000264167786, 0.9998000264167786]
     >>> group_advantages(torch.tensor([3.0, 3.0, 1.0, 2.0]), 2, scale="none").tolist()
     [0.0, 0.0, -0.5, 0.5]
+    >>> group_advantages(torch.tensor([3.0, float("nan"), 1.0, 2.0]), 2, scale="none").tolist()  # an abstention
+    [0.0, 0.0, -0.5, 0.5]
     """
     if scale not in SCALES:
         raise ValueError(f"scale must be one of {', '.join(SCALES)}; got {scale!r}")
-    if mask is not None and (corpo_threshold is not None or baseline != "group_mean"):
-        raise ValueError("mask works with the group-mean baseline only (no corpo_threshold, baseline='group_mean')")
+    abstained = torch.isnan(rewards)
+    if abstained.any():  # NaN = no opinion: out of the statistics, advantage 0 (the module docstring)
+        mask = ~abstained if mask is None else mask & ~abstained
+        rewards = rewards.nan_to_num(0.0)
     if corpo_threshold is not None:
         if scale != "none":
             raise ValueError("CoRPO's advantage R - max(mean, threshold) is unscaled: use scale='none' with corpo_threshold")
-        return corpo_advantages(rewards, group_size, threshold=corpo_threshold)
+        return corpo_advantages(rewards, group_size, threshold=corpo_threshold, mask=mask)
     if baseline != "group_mean":
         return baseline_advantages(rewards, group_size, baseline=baseline, scale=scale, eps=eps, unbiased_std=unbiased_std,
-                                   ema_value=ema_value, generator=generator)
+                                   ema_value=ema_value, generator=generator, mask=mask)
     mean, group_std = group_stats(rewards, group_size, unbiased_std=unbiased_std, mask=mask)
-    grouped = rewards.float().view(-1, group_size)  # [N, G]
     # Float rounding can leave (R - mean) at ~1e-9 for a group of equal rewards such as
-    # [0.1, 0.1, 0.1]; such a group carries no signal, so it is pinned to exactly 0. Under a mask
-    # "equal" means among the members: the others are filled with the members' mean, which lies
-    # between the members' values and so changes neither the max nor the min.
-    if mask is not None:
-        grouped = torch.where(mask.view_as(grouped), grouped, mean.view_as(grouped))
-    all_equal = (grouped.amax(dim=1) == grouped.amin(dim=1)).repeat_interleave(group_size)  # [N*G]
+    # [0.1, 0.1, 0.1]; such a group carries no signal, so it is pinned to exactly 0.
+    all_equal = _all_equal(rewards, group_size, mean, mask)  # [N*G]
     centred = torch.where(all_equal, torch.zeros_like(mean), rewards.float() - mean)  # [N*G]
     if mask is not None:
         centred = torch.where(mask, centred, torch.zeros_like(centred))
     if scale == "none":
         return centred
-    if scale == "group":
-        std = group_std
-    elif mask is None:
-        std = rewards.float().std(unbiased=unbiased_std).expand_as(centred)
-    else:
-        _, std = group_stats(rewards, rewards.numel(), unbiased_std=unbiased_std, mask=mask)
-    return centred / (std + eps)
+    return centred / ((group_std if scale == "group" else _batch_std(rewards, unbiased_std, mask)) + eps)
 
 
-def corpo_advantages(rewards: torch.Tensor, group_size: int, *, threshold: float) -> torch.Tensor:
-    """CoRPO: A = R - max(group mean, threshold), for N contiguous groups of ``group_size``.
+def _all_equal(rewards: torch.Tensor, group_size: int, mean: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    """[N*G] bool, True across a group whose (member) rewards are all equal. Under a mask the others are
+    filled with the members' mean, which lies between the members' values and so changes neither the max nor the min."""
+    grouped = rewards.float().view(-1, group_size)  # [N, G]
+    if mask is not None:
+        grouped = torch.where(mask.view_as(grouped), grouped, mean.view_as(grouped))
+    return (grouped.amax(dim=1) == grouped.amin(dim=1)).repeat_interleave(group_size)
+
+
+def _batch_std(rewards: torch.Tensor, unbiased_std: bool, mask: torch.Tensor | None) -> torch.Tensor:
+    """The std of all N*G rewards (of the members, under a mask), broadcast to [N*G]."""
+    if mask is None:
+        return rewards.float().std(unbiased=unbiased_std).expand(rewards.shape)
+    return group_stats(rewards, rewards.numel(), unbiased_std=unbiased_std, mask=mask)[1]
+
+
+def corpo_advantages(rewards: torch.Tensor, group_size: int, *, threshold: float, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """CoRPO: A = R - max(group mean, threshold), for N contiguous groups of ``group_size``; with ``mask``
+    ([N*G] bool), the mean is over the members and the others get 0.
 
     The overview's motivating group: four wrong answers graded -1, -0.8, -0.9, -0.7 (mean -0.85).
     Plain centring gives the -0.7 answer +0.15; with a correctness threshold of 0 nothing is
@@ -176,13 +194,12 @@ def corpo_advantages(rewards: torch.Tensor, group_size: int, *, threshold: float
     >>> [round(a, 2) for a in corpo_advantages(torch.tensor([1.0, 0.0, 1.0, 1.0]), 4, threshold=0.5).tolist()]
     [0.25, -0.75, 0.25, 0.25]
     """
-    mean, _ = group_stats(rewards, group_size)
+    mean, _ = group_stats(rewards, group_size, mask=mask)
     baseline = torch.clamp(mean, min=threshold)  # [N*G], max(mean, R_min)
-    grouped = rewards.float().view(-1, group_size)
     # A group of equal rewards at or above the threshold carries no signal: exactly 0, as in GRPO.
-    all_equal = (grouped.amax(dim=1) == grouped.amin(dim=1)).repeat_interleave(group_size)
-    centred = rewards.float() - baseline
-    return torch.where(all_equal & (baseline == mean), torch.zeros_like(centred), centred)
+    all_equal = _all_equal(rewards, group_size, mean, mask)
+    centred = torch.where(all_equal & (baseline == mean), torch.zeros_like(mean), rewards.float() - baseline)
+    return centred if mask is None else torch.where(mask, centred, torch.zeros_like(centred))
 
 
 def baseline_advantages(
@@ -195,8 +212,10 @@ def baseline_advantages(
     unbiased_std: bool = False,
     ema_value: float | None = None,
     generator: torch.Generator | None = None,
+    mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """(R - b) / (batch std + eps) or R - b, for the study's non-mean baselines b.
+    """(R - b) / (batch std + eps) or R - b, for the study's non-mean baselines b; with ``mask`` ([N*G] bool) the
+    group and batch statistics are the members' and the others get 0.
 
     >>> baseline_advantages(torch.tensor([1.0, 0.0, 1.0, 1.0]), 2, baseline="ema", ema_value=0.25).tolist()
     [0.75, -0.25, 0.75, 0.75]
@@ -207,7 +226,7 @@ def baseline_advantages(
         raise ValueError(f"baseline must be one of {', '.join(BASELINES)}; got {baseline!r}")
     if scale == "group":
         raise ValueError(f"baseline={baseline!r} does not centre each group, so a group's std may be 0: use scale='batch' or 'none'")
-    mean, std = group_stats(rewards, group_size, unbiased_std=unbiased_std)
+    mean, std = group_stats(rewards, group_size, unbiased_std=unbiased_std, mask=mask)
     if baseline == "ema":
         if ema_value is None:
             raise ValueError("baseline='ema' needs ema_value (see EMABaseline)")
@@ -221,9 +240,43 @@ def baseline_advantages(
     else:
         b = mean
     centred = rewards.float() - b
+    if mask is not None:
+        centred = torch.where(mask, centred, torch.zeros_like(centred))
     if scale == "batch":
-        return centred / (rewards.float().std(unbiased=unbiased_std) + eps)
+        return centred / (_batch_std(rewards, unbiased_std, mask) + eps)
     return centred
+
+
+def normalize_then_sum_advantages(
+    per_func: torch.Tensor, weights: torch.Tensor, group_size: int, *, eps: float = 1e-4, unbiased_std: bool = False,
+) -> torch.Tensor:
+    """TRL's ``normalize_then_sum`` (GDPO): standardise each function within its group, sum with the weights, then
+    standardise the sum over the batch.
+
+    Args:
+        per_func: [N*G, K] each reward function's values, NaN where it abstained; groups contiguous.
+        weights: [K] the reward weights.
+        group_size: G.
+
+    Returns:
+        [N*G]: a function that abstains on a sample adds nothing to its sum; a sample on which all abstain gets 0
+        and is left out of the batch statistics. A function whose group is all equal contributes exactly 0 there.
+
+    >>> per_func = torch.tensor([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [0.0, 0.0]])  # two groups of 2, two functions
+    >>> [round(a, 3) for a in normalize_then_sum_advantages(per_func, torch.ones(2), 2).tolist()]
+    [0.0, 0.0, 1.414, -1.414]
+    >>> nan = float("nan")  # the second function abstains on group 0; nobody scores sample 2
+    >>> per_func = torch.tensor([[1.0, nan], [0.0, nan], [nan, nan], [1.0, 2.0]])
+    >>> [round(a, 3) for a in normalize_then_sum_advantages(per_func, torch.ones(2), 2).tolist()]
+    [1.225, -1.225, 0.0, 0.0]
+    """
+    if per_func.dim() != 2 or weights.shape != (per_func.shape[1],):
+        raise ValueError(f"per_func must be [B, K] and weights [K]; got {tuple(per_func.shape)} and {tuple(weights.shape)}")
+    columns = [group_advantages(per_func[:, k], group_size, unbiased_std=unbiased_std, eps=eps) for k in range(per_func.shape[1])]
+    scored = ~torch.isnan(per_func)  # [B, K]
+    total = (torch.stack(columns, dim=1) * weights.float()).sum(dim=1)  # [B]; an abstention's column value is 0
+    total = torch.where(scored.any(dim=1), total, torch.full_like(total, math.nan))
+    return group_advantages(total, total.numel(), unbiased_std=unbiased_std, eps=eps)
 
 
 class EMABaseline:
@@ -267,10 +320,11 @@ class EMABaseline:
 
 
 def informative_groups(rewards: torch.Tensor, group_size: int) -> torch.Tensor:
-    """[N] bool, True for groups whose rewards are not all equal (DAPO's dynamic-sampling filter).
+    """[N] bool, True for groups whose rewards are not all equal (DAPO's dynamic-sampling filter); abstentions (NaN)
+    are left out, so a group needs two different scored rewards.
 
-    >>> informative_groups(torch.tensor([1.0, 1.0, 0.0, 1.0, 0.5, 0.5]), 2).tolist()
-    [False, True, False]
+    >>> informative_groups(torch.tensor([1.0, 1.0, 0.0, 1.0, 0.5, 0.5, 1.0, float("nan")]), 2).tolist()
+    [False, True, False, False]
     """
     grouped = rewards.float().view(_check_groups(rewards, group_size), group_size)
-    return grouped.amax(dim=1) != grouped.amin(dim=1)
+    return grouped.nan_to_num(-math.inf).amax(dim=1) > grouped.nan_to_num(math.inf).amin(dim=1)

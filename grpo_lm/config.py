@@ -197,8 +197,10 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     """CoRPO (arXiv 2511.04439): baseline max(group mean, threshold), so an answer rewarded below the threshold never gets a positive advantage. Needs scale_rewards: none."""
     scale_rewards: Literal["group", "batch", "none"] = "group"  # TRL's true and false mean group and none
     """Divide centred rewards by the std of each group (GRPO), of the whole batch, or not at all (Dr. GRPO)."""
-    unbiased_std: bool = False
-    """Use the sample std (1/(G-1), as TRL) instead of the population std (1/G, as the overview)."""
+    unbiased_std: bool = True
+    """Scale by the sample std (1/(G-1)), as TRL's nanstd; false is the population std (1/G) of the overview, the built-in tasks' preset."""
+    multi_objective_aggregation: Literal["sum_then_normalize", "normalize_then_sum"] = "sum_then_normalize"
+    """With several reward functions: normalise their weighted sum within the group (GRPO), or, as GDPO, standardise each function within its group, sum with the weights, and standardise the sum over the batch."""
     loss_type: Literal[LOSS_TYPES] = "dapo"  # type: ignore[valid-type]  # the names grpo_lm.losses implements, read at run time
     """TRL's default dapo = clipped surrogate, token mean over the batch; grpo = mean of per-sequence token means (the built-in tasks' preset); dr_grpo = token sum / (sequences * max_completion_length); reg_grpo = Reg-GRPO's squared error between group-standardised sequence log-ratios and advantages, no clip."""
     importance_sampling_level: Literal["token", "sequence"] = "token"

@@ -102,6 +102,10 @@ def check_grpo_options(cfg: Any) -> None:
         raise ConfigError(f"baseline: '{cfg.baseline}' does not centre each group, so a group's std may be 0; set scale_rewards to batch or none")
     if cfg.baseline != "group_mean" and cfg.corpo_threshold is not None:
         raise ConfigError("corpo_threshold: CoRPO defines its own baseline; leave baseline at group_mean")
+    if cfg.multi_objective_aggregation == "normalize_then_sum" and (cfg.baseline != "group_mean" or cfg.corpo_threshold is not None
+                                                                    or cfg.scale_rewards != "group"):
+        raise ConfigError("multi_objective_aggregation: normalize_then_sum standardises each function in its group and the sum over "
+                          "the batch; leave scale_rewards at group, baseline at group_mean and corpo_threshold unset")
     if not 0 < cfg.baseline_ema_decay < 1:
         raise ConfigError(f"baseline_ema_decay: must be in (0, 1), got {cfg.baseline_ema_decay}")
     if cfg.max_dynamic_sampling_rounds < 0:

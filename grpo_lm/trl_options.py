@@ -142,7 +142,6 @@ UNIMPLEMENTED: dict[str, Any] = {
     'vespo_lambda_pos': 3.0,
     'vespo_k_neg': 3.0,
     'vespo_lambda_neg': 2.0,
-    'multi_objective_aggregation': 'sum_then_normalize',
     'sync_ref_model': False,
     'ref_model_mixup_alpha': 0.6,
     'ref_model_sync_steps': 512,

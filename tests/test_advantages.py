@@ -114,8 +114,49 @@ def test_a_masked_batch_scale_takes_the_std_of_the_members_only():
         [-1 / (std + EPS), 1 / (std + EPS), 0.0, -1 / (std + EPS), 1 / (std + EPS), 0.0], rel=1e-6)
 
 
-def test_a_mask_refuses_the_other_baselines_and_a_wrong_shape():
-    with pytest.raises(ValueError, match="group-mean baseline only"):
-        group_advantages(torch.zeros(4), 2, scale="batch", baseline="none", mask=torch.ones(4, dtype=torch.bool))
+def test_a_mask_of_the_wrong_shape_is_refused():
     with pytest.raises(ValueError, match="mask must have the shape"):
         group_advantages(torch.zeros(4), 2, mask=torch.ones(3, dtype=torch.bool))
+
+
+NAN = float("nan")
+
+
+def test_an_abstention_is_left_out_of_its_groups_statistics_and_gets_zero():
+    # Group [1, 0, NaN, 1]: the members 1, 0, 1 have mean 2/3 and sample std sqrt(1/3); the abstention gets 0.
+    adv = group_advantages(torch.tensor([1.0, 0.0, NAN, 1.0]), 4, unbiased_std=True)
+    std = (1 / 3) ** 0.5
+    assert torch.allclose(adv, torch.tensor([(1 / 3) / (std + 1e-4), -(2 / 3) / (std + 1e-4), 0.0, (1 / 3) / (std + 1e-4)]))
+    # A group with one scored member, or none, carries no signal; the batch std is the members' too.
+    assert group_advantages(torch.tensor([NAN, 1.0, NAN, NAN]), 2).tolist() == [0.0, 0.0, 0.0, 0.0]
+    adv = group_advantages(torch.tensor([1.0, 0.0, NAN, 5.0]), 2, scale="batch")
+    members = torch.tensor([1.0, 0.0, 5.0])
+    assert torch.allclose(adv, torch.tensor([0.5, -0.5, 0.0, 0.0]) / (members.std(unbiased=False) + 1e-4))
+
+
+def test_abstentions_with_corpo_and_the_study_baselines():
+    assert group_advantages(torch.tensor([1.0, 0.0, NAN, 1.0]), 2, scale="none", corpo_threshold=0.5).tolist() == [0.5, -0.5, 0.0, 0.0]
+    adv = group_advantages(torch.tensor([1.0, 0.0, NAN, 1.0]), 2, scale="none", baseline="ema", ema_value=0.25)
+    assert adv.tolist() == [0.75, -0.25, 0.0, 0.75]
+
+
+def test_informative_groups_need_two_different_scored_rewards():
+    from grpo_lm.advantages import informative_groups
+
+    assert informative_groups(torch.tensor([NAN, 1.0, NAN, NAN, 0.0, 1.0, NAN, 0.0]), 2).tolist() == [False, False, True, False]
+
+
+def test_normalize_then_sum_standardises_each_function_before_the_sum():
+    from grpo_lm.advantages import normalize_then_sum_advantages
+
+    # One group of 4; function 0 on a scale of 1, function 1 on a scale of 100. Summed first, the second drowns the first:
+    per_func = torch.tensor([[1.0, 0.0], [0.0, 100.0], [1.0, 100.0], [0.0, 0.0]])
+    summed = group_advantages(per_func.sum(dim=1), 4)
+    assert summed[0] < 0  # 1 + 0 is below the mean of [1, 100, 101, 0]
+    adv = normalize_then_sum_advantages(per_func, torch.ones(2), 4)
+    # Standardised, each function gives +-1 (up to eps): sums [0, 0, 2, -2], then over the batch, whose population std is sqrt(2).
+    z0, z1 = 0.5 / (0.5 + 1e-4), 50 / (50 + 1e-4)
+    sums = torch.tensor([z0 - z1, z1 - z0, z0 + z1, -z0 - z1])
+    assert torch.allclose(adv, (sums - sums.mean()) / (sums.std(unbiased=False) + 1e-4), atol=1e-6)
+    # Weights scale each standardised function; a zero weight removes it.
+    assert torch.allclose(normalize_then_sum_advantages(per_func, torch.tensor([1.0, 0.0]), 4), group_advantages(per_func[:, 0], 4), atol=1e-3)

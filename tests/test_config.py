@@ -35,6 +35,7 @@ def test_defaults_then_yaml_then_flags(tmp_path):
     cfg_file = tmp_path / "c.yaml"
     cfg_file.write_text("learning_rate: 3.0e-4\nnum_generations: 4\nreward_funcs: [exact_match, char_credit]\nbeta: 0.04\n")
     cfg = parse(["--config", str(cfg_file), "--num_generations", "6", "--unbiased_std", "--epsilon_high", "0.28"])
+    assert parse([]).unbiased_std is False and GRPOConfig().unbiased_std is True  # the built-in preset; TRL's nanstd in Python
     assert cfg.learning_rate == 3e-4 and cfg.beta == 0.04  # from YAML
     assert cfg.num_generations == 6  # flag beats YAML
     assert cfg.unbiased_std is True and cfg.epsilon_high == 0.28
@@ -229,3 +230,10 @@ def test_any_bytes_as_the_yaml_file_never_escape_as_anything_but_configerror(con
     path = tmp_path / "any.yaml"
     path.write_bytes(content)
     parses_or_one_line_error(["--config", str(path)])
+
+
+def test_normalize_then_sum_refuses_the_options_it_does_not_use():
+    assert GRPOConfig(multi_objective_aggregation="normalize_then_sum").multi_objective_aggregation == "normalize_then_sum"
+    for kw in (dict(scale_rewards="batch"), dict(scale_rewards="none", corpo_threshold=0.5), dict(scale_rewards="none", baseline="ema")):
+        with pytest.raises(ConfigError, match="multi_objective_aggregation: normalize_then_sum"):
+            GRPOConfig(multi_objective_aggregation="normalize_then_sum", **kw)

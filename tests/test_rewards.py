@@ -7,6 +7,7 @@ import time
 
 import pytest
 import torch
+import torch
 from support import OLD_DEFAULTS
 
 from grpo_lm.advantages import group_advantages
@@ -148,8 +149,19 @@ def test_all_abstaining_sample_gets_zero_advantage(tiny_model_dir, sevens_jsonl,
     cfg = GRPOConfig(**{**OLD_DEFAULTS, **dict(model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / "r"),
                      reward_funcs=["test_abstain_odd"], num_generations=4, prompts_per_step=2, max_steps=1, num_eval_prompts=4)})
     trainer = GRPOTrainer(args=cfg, log=lambda *_: None)
-    _, batch = trainer.generate_and_score()
+    rollout, batch = trainer.generate_and_score()
     assert (batch["advantages"][1::2] == 0).all()
+    # As TRL's nanmean / nanstd: each group's statistics are its two scored members', not four with two zeros.
+    for k in range(2):
+        scored = batch["rewards"][4 * k:4 * k + 4:2]  # the lengths of completions 0 and 2 of group k
+        centred = scored - scored.mean()
+        expect = torch.zeros(2) if scored[0] == scored[1] else centred / (scored.std(unbiased=cfg.unbiased_std) + 1e-4)
+        assert torch.allclose(batch["advantages"][4 * k:4 * k + 4:2], expect)
+    row = trainer.run_log.step_metrics(batch, {}, step=1, completions_sampled=8, num_tokens=0, learning_rate=0.0, step_time=0.0, peak_mb=0.0)
+    assert row["reward"] == pytest.approx(float(batch["rewards"][::2].mean()))
+    assert row["reward_std"] == pytest.approx(float(batch["rewards"][::2].std()))  # Bessel-corrected, over the batch, as TRL logs it
+    logged = trainer.run_log.completion_rows(batch, rollout, 4, step=1)
+    assert [r["reward"] is None for r in logged] == [False, True, False, True] and logged[1]["advantage"] == 0.0
 
 
 def test_async_reward_functions_are_awaited_concurrently():
@@ -281,3 +293,27 @@ def test_completion_text_reads_both_formats_and_names_what_it_expected():
     for bad in (None, [], ["a"], {"role": "assistant", "content": "a"}, [{"role": "assistant", "content": None}]):
         with pytest.raises(TypeError, match=r'expected a str or a non-empty list of \{"role": \.\.\., "content": str\} messages'):
             completion_text(bad)
+
+
+def test_normalize_then_sum_standardises_each_function_in_the_trainer(tiny_model_dir, sevens_jsonl, tmp_path):
+    from grpo_lm.advantages import normalize_then_sum_advantages
+    from grpo_lm.config import GRPOConfig
+    from grpo_lm.lm.trainer import GRPOTrainer
+
+    def length(completions, **kwargs):  # varied by position, so every group has a signal whatever the untrained model writes
+        return [float(len(c) + i % 4) for i, c in enumerate(completions)]
+
+    def sevens(completions, **kwargs):  # on a scale 100 times larger, abstaining on every third completion
+        return [100.0 * (c.count("7") + i % 2) if i % 3 else None for i, c in enumerate(completions)]
+
+    cfg = GRPOConfig(output_dir=str(tmp_path / "r"), num_generations=4, per_device_train_batch_size=8, max_steps=1, max_completion_length=8,
+                     multi_objective_aggregation="normalize_then_sum", reward_weights=[1.0, 0.5])
+    from datasets import Dataset
+
+    rows = [json.loads(line) for line in sevens_jsonl.read_text().splitlines()]
+    trainer = GRPOTrainer(model=str(tiny_model_dir), reward_funcs=[length, sevens], args=cfg, train_dataset=Dataset.from_list(rows),
+                          log=lambda *_: None)
+    _, batch = trainer.generate_and_score()
+    per_func = torch.tensor([[math.nan if v is None else v for v in batch["per_func"][n]] for n in ("length", "sevens")]).T
+    expect = normalize_then_sum_advantages(per_func, torch.tensor([1.0, 0.5]), 4, unbiased_std=True)
+    assert torch.equal(batch["advantages"], expect) and batch["advantages"].abs().sum() > 0

@@ -18,7 +18,7 @@ from accelerate import Accelerator
 from datasets import Dataset
 from transformers import PreTrainedTokenizerBase
 
-from grpo_lm.advantages import EMABaseline, group_advantages, informative_groups
+from grpo_lm.advantages import EMABaseline, group_advantages, informative_groups, normalize_then_sum_advantages
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import RewardFunctionError
 from grpo_lm.lm import distributed as dist
@@ -146,7 +146,7 @@ class Sampler:
         parts: list[tuple[Rollout, dict[str, Any], list[int]]] = []
         kept = dropped = rounds = 0
         while True:
-            keep = informative_groups(batch["total"].nan_to_num(0.0), g).tolist()
+            keep = informative_groups(batch["total"], g).tolist()
             dropped += keep.count(False)
             groups = [k for k, ok in enumerate(keep) if ok][: n - kept]
             parts.append((rollout, batch, [k * g + j for k in groups for j in range(g)]))
@@ -228,14 +228,20 @@ class Sampler:
         )
         if "episode_stats" in batch:
             batch["episode_stats"] = dist.gather_tensor(acc, batch["episode_stats"])
-        abstained = torch.isnan(batch["total"])
-        rewards = batch["total"].nan_to_num(0.0)  # [B], the whole step
-        ema_value = self.ema.baseline_for(float(rewards.mean())) if self.ema is not None else None
-        advantages = group_advantages(rewards, g, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std,
-                                      corpo_threshold=cfg.corpo_threshold, baseline=cfg.baseline, ema_value=ema_value)
-        if self.ema is not None:
-            self.ema.update(float(rewards.mean()))
-        advantages[abstained] = 0.0  # no function had an opinion: no push either way
+        rewards = batch["total"]  # [B], the whole step; NaN where every function abstained (left out of the statistics)
+        if cfg.multi_objective_aggregation == "normalize_then_sum":
+            names = list(batch["per_func"])
+            per_func = torch.tensor([[math.nan if v is None else v for v in batch["per_func"][n]] for n in names]).T  # [B, K]
+            weights = torch.tensor([self.rewards.weights[self.rewards.names.index(n)] if n in self.rewards.names else 1.0 for n in names])
+            advantages = normalize_then_sum_advantages(per_func, weights, g, unbiased_std=cfg.unbiased_std)
+        else:
+            scored = rewards[~rewards.isnan()]
+            batch_mean = float(scored.mean()) if len(scored) else 0.0
+            ema_value = self.ema.baseline_for(batch_mean) if self.ema is not None else None
+            advantages = group_advantages(rewards, g, scale=cfg.scale_rewards, unbiased_std=cfg.unbiased_std,
+                                          corpo_threshold=cfg.corpo_threshold, baseline=cfg.baseline, ema_value=ema_value)
+            if self.ema is not None:
+                self.ema.update(batch_mean)
         batch.update(rewards=rewards, advantages=advantages)
         if cfg.mask_truncated_completions:
             # DAPO: a completion cut off at max_completion_length is not a judged answer; keep it out of the loss.

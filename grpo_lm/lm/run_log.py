@@ -15,7 +15,6 @@ from typing import Any
 import torch
 from transformers import PreTrainedTokenizerBase
 
-from grpo_lm.advantages import group_stats
 from grpo_lm.config import GRPOConfig
 from grpo_lm.lm.chat import render_prompts
 from grpo_lm.lm.generation import Rollout
@@ -33,6 +32,22 @@ def frac_pos_adv_incorrect(advantages: torch.Tensor, correct: torch.Tensor) -> f
     if not wrong.any():
         return None
     return float((advantages[wrong] > 0).float().mean())
+
+
+def sample_std(values: torch.Tensor) -> float | None:
+    """The Bessel-corrected std of a 1-D tensor, as TRL's ``nanstd`` logs it (None for fewer than two values)."""
+    return float(values.std(unbiased=True)) if len(values) > 1 else None
+
+
+def frac_reward_zero_std(rewards: torch.Tensor, group_size: int, *, per_group: bool) -> float:
+    """TRL's ``frac_reward_zero_std``: the fraction of samples whose std (their group's, or with ``per_group`` False the
+    batch's) is zero within ``torch.isclose``; abstentions (NaN) are left out, and a group with one scored sample has no std."""
+    scored = ~rewards.isnan()
+    if not per_group:
+        return float(scored.sum() > 1 and bool(torch.isclose(rewards[scored].std(), torch.zeros(()))))
+    grouped, members = rewards.view(-1, group_size), scored.view(-1, group_size)
+    zero = [bool(m.sum() > 1 and torch.isclose(r[m].std(), torch.zeros(()))) for r, m in zip(grouped, members)]
+    return sum(zero) / len(zero)
 
 
 def fmt(value: float | None) -> str:
@@ -66,13 +81,11 @@ class RunLog:
                      learning_rate: float, step_time: float, peak_mb: float) -> dict[str, Any]:
         """The per-step row of metrics.jsonl (names as TRL's where the concept is the same), over the whole step; ``peak_mb`` is
         the step's peak memory over the processes."""
-        g = self.cfg.num_generations
-        rewards = batch["rewards"]
-        _, group_std = group_stats(rewards, g, unbiased_std=self.cfg.unbiased_std)
-        zero_std = (group_std.view(-1, g)[:, 0] == 0).float()
+        rewards = batch["rewards"]  # [B], NaN where every function abstained
+        scored = rewards[~rewards.isnan()]
         lengths = batch["lengths"]  # before mask_truncated_completions, so they describe what was sampled
         row: dict[str, Any] = {"step": step, "completions_sampled": completions_sampled, "num_tokens": num_tokens,
-                               "reward": float(rewards.mean()), "reward_std": float(group_std.view(-1, g)[:, 0].mean())}
+                               "reward": float(scored.mean()) if len(scored) else None, "reward_std": sample_std(scored)}
         if self.has_answers:
             row.update(accuracy=float(batch["correct"].mean()),
                        frac_pos_adv_incorrect=frac_pos_adv_incorrect(batch["advantages"], batch["correct"]))
@@ -82,9 +95,10 @@ class RunLog:
         for name, values in batch["per_func"].items():
             v = torch.tensor([x for x in values if x is not None], dtype=torch.float32)
             row[f"rewards/{name}/mean"] = float(v.mean()) if len(v) else None
-            row[f"rewards/{name}/std"] = float(v.std(unbiased=False)) if len(v) else None
+            row[f"rewards/{name}/std"] = sample_std(v)
         row.update({
-            "frac_reward_zero_std": float(zero_std.mean()),
+            "frac_reward_zero_std": frac_reward_zero_std(rewards, self.cfg.num_generations, per_group=self.cfg.scale_rewards != "batch"
+                                                         and self.cfg.multi_objective_aggregation == "sum_then_normalize"),
             "completions/mean_length": float(lengths.mean()),
             "completions/min_length": float(lengths.min()),
             "completions/max_length": float(lengths.max()),
@@ -139,7 +153,8 @@ class RunLog:
             if self.has_answers:
                 row["answer"] = batch["columns"]["answer"][i]
             row.update({f"rewards/{k}": v[i] for k, v in batch["per_func"].items()})
-            row.update(reward=float(batch["rewards"][i]), advantage=float(batch["advantages"][i]))
+            reward = float(batch["rewards"][i])
+            row.update(reward=None if math.isnan(reward) else reward, advantage=float(batch["advantages"][i]))  # None: all abstained
             if self.has_answers:
                 row["correct"] = bool(batch["correct"][i])
             rows.append(row)
