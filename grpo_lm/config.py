@@ -107,7 +107,7 @@ class TaskConfig:
     dataset_test_split: str = "test"
     """Held-out split of dataset_name; when it is missing, eval_fraction of the train split is held out."""
     eval_fraction: float = 0.1
-    """Fraction of a dataset without a test split held out for evaluation."""
+    """Fraction of a dataset without a test split held out for evaluation; a run that never evaluates holds nothing out and trains on it all, as TRL."""
     prompt_column: str = "prompt"
     """Column of the dataset holding the prompt: text, or a conversation (a list of {"role", "content"} messages, rendered with the tokenizer's chat template)."""
     answer_column: str = "answer"
@@ -118,8 +118,8 @@ class TaskConfig:
     # --- completion and prompt lengths ---
     max_completion_length: int = 512
     """Most new tokens sampled per completion; a completion that hits it without EOS counts as clipped (TRL's 512; the built-in tasks' preset 8)."""
-    min_completion_length: int = 1
-    """EOS is forbidden before this many new tokens, in training, evaluation and generate (generate's min_new_tokens). Equal to max_completion_length, every completion has that length, as benchmarks want."""
+    min_completion_length: int = 0
+    """EOS is forbidden before this many new tokens, in training, evaluation and generate (generate's min_new_tokens); 0, as TRL, lets a completion be EOS alone (the built-in tasks' preset 1). Equal to max_completion_length, every completion has that length, as benchmarks want."""
     generation_kwargs: dict | None = None
     """TRL's extra generate() keywords: only {"min_new_tokens": N} is taken (it sets min_completion_length); other keys are refused."""
     max_prompt_length: int | None = None

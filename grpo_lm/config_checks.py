@@ -161,9 +161,11 @@ def check_model_options(cfg: Any) -> None:
 
 def check_task_options(cfg: Any) -> None:
     """The lengths and the held-out fraction."""
-    for name in ("max_completion_length", "max_prompt_length", "min_completion_length"):
+    for name in ("max_completion_length", "max_prompt_length"):
         if getattr(cfg, name) is not None and getattr(cfg, name) < 1:
             raise ConfigError(f"{name}: must be >= 1, got {getattr(cfg, name)}")
+    if cfg.min_completion_length < 0:
+        raise ConfigError(f"min_completion_length: must be >= 0, got {cfg.min_completion_length}")
     if cfg.min_completion_length > cfg.max_completion_length:
         raise ConfigError(f"min_completion_length: {cfg.min_completion_length} is more than max_completion_length "
                           f"({cfg.max_completion_length}); lower it")

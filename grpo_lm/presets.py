@@ -31,11 +31,12 @@ BUILTIN_PRESET: tuple[tuple[str, Any], ...] = (
     ("learning_rate", 1e-4), ("lr_scheduler_type", "constant_with_warmup"), ("warmup_steps", 10), ("loss_type", "grpo"),
     ("max_completion_length", 8), ("prompts_per_step", 16), ("max_steps", 800), ("seed", 0),
     ("eval_strategy", "steps"), ("eval_steps", 100), ("logging_steps", 1), ("save_steps", 200), ("save_total_limit", 2),
-    ("use_bias_correction_kl", False), ("unbiased_std", False),
+    ("use_bias_correction_kl", False), ("unbiased_std", False), ("min_completion_length", 1),
 )
 """What every built-in task trains with unless the user sets it (before its own :data:`TASK_SETTINGS`). Held-out evaluation
 is cheap here (500 prompts of 8 tokens on a 1M-parameter model), so it is on, every 100 steps; the KL recipes (reversal,
-guess_number) were tuned without TRL's bias-corrected KL, and every task with the overview's population std."""
+guess_number) were tuned without TRL's bias-corrected KL, and every task with the overview's population std and no
+completion that is EOS alone."""
 
 
 TASK_SETTINGS: dict[str, tuple[tuple[str, Any], ...]] = {

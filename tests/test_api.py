@@ -299,3 +299,15 @@ def test_held_out_prompts_that_are_also_train_prompts_are_counted_in_a_warning(t
     GRPOTrainer(model=str(tiny_model_dir), reward_funcs=completion_length, args=trl_config(tmp_path / "run", max_steps=1),
                 train_dataset=Dataset.from_list(rows), log=lambda *a: lines.append(" ".join(map(str, a))))
     assert any(re.match(r"warning: [1-4] of the 4 held-out prompts also appear in the train split", line) for line in lines), lines
+
+
+def test_a_run_without_evaluation_trains_on_all_its_data_as_trl(tmp_path, tiny_model_dir):
+    rows = Dataset.from_list([{"prompt": f"{i}+1=", "answer": str(i + 1)} for i in range(40)])
+    quiet = GRPOTrainer(model=str(tiny_model_dir), reward_funcs=completion_length, args=trl_config(tmp_path / "a", num_eval_prompts=None),
+                        train_dataset=rows,
+                        log=lambda *_: None)
+    assert (len(quiet.data["train"]), len(quiet.data["test"])) == (40, 0)
+    held = GRPOTrainer(model=str(tiny_model_dir), reward_funcs=completion_length, train_dataset=rows, log=lambda *_: None,
+                       args=trl_config(tmp_path / "b", eval_strategy="steps", eval_steps=2))
+    assert (len(held.data["train"]), len(held.data["test"])) == (36, 4)  # eval_fraction 0.1 held out for evaluation
+    assert quiet.train()["final_eval"] is None

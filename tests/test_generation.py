@@ -116,3 +116,17 @@ def test_prompts_in_groups_needs_runs_of_equal_rows():
     assert prompts_in_groups(ids, mask, 2)
     assert not prompts_in_groups(ids, mask, 4)  # [1, 2] and [3, 4] are not one prompt
     assert not prompts_in_groups(ids[:3], mask[:3], 2)  # 3 rows are no whole number of groups
+
+
+def test_eos_may_come_first_unless_min_new_tokens_forbids_it(tiny_model_dir):
+    """TRL sets no min_new_tokens: a completion may be EOS alone (length 1), on both decoders; min_new_tokens 1 forbids it."""
+    model, tok = load(tiny_model_dir)
+    with torch.no_grad():
+        model.lm_head.weight[tok.eos_token_id] *= 0  # EOS's logit 0 against the untrained model's others: likely, never certain
+    for fast in (True, False):
+        torch.manual_seed(0)
+        free = sample(model, tok, ["1+1="] * 64, max_completion_length=3, fast=fast, min_new_tokens=0)
+        torch.manual_seed(0)
+        held = sample(model, tok, ["1+1="] * 64, max_completion_length=3, fast=fast, min_new_tokens=1)
+        assert (free.lengths == 1).any() and (free.completion_ids[free.lengths == 1, 0] == tok.eos_token_id).all(), fast
+        assert (held.lengths >= 2).all(), fast

@@ -7,7 +7,6 @@ import time
 
 import pytest
 import torch
-import torch
 from support import OLD_DEFAULTS
 
 from grpo_lm.advantages import group_advantages

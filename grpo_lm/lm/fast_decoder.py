@@ -277,7 +277,7 @@ def decode(
     """New tokens [B, <= max_new_tokens] after the left-padded prompts [B, P], sampled as ``model.generate`` samples them.
 
     Per step, as in ``generate``: the last logits in float32, EOS forbidden for the first
-    ``min_new_tokens`` tokens (at least 1), then temperature, top-k and top-p (transformers' own
+    ``min_new_tokens`` tokens (0: none), then temperature, top-k and top-p (transformers' own
     warpers, in generate's order), then softmax and one ``torch.multinomial`` draw per row (or argmax).
     Finished rows get ``pad_token_id`` and skip the per-token operators, and the loop stops once
     every row has its EOS. So under one seed the tokens are generate's, up to float rounding in the

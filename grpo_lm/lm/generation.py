@@ -124,8 +124,8 @@ def sample(
 ) -> Rollout:
     """Sample (or greedily decode) one completion per prompt; repeat prompts for a group.
 
-    EOS is forbidden before ``min_new_tokens`` tokens (at least 1: an empty completion would have
-    no tokens to learn from). A conversational prompt (a list of messages) is rendered with the tokenizer's chat template
+    EOS is forbidden before ``min_new_tokens`` tokens (0: a completion may be EOS alone, as TRL samples; the loss then
+    still learns from that one token). A conversational prompt (a list of messages) is rendered with the tokenizer's chat template
     (:func:`grpo_lm.lm.chat.render_prompts`, with ``chat_template_kwargs``); text is used as it is.
     With ``group_size`` G > 1 and the prompts in runs of G equal ones, each distinct prompt is
     prefilled once (see :func:`shared_prompt_cache`); the samples are drawn as without it. With

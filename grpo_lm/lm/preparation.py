@@ -23,13 +23,16 @@ from grpo_lm.lm.tasks import builtin_task_data, get_task, has_answers, load_user
 from grpo_lm.lm.tiny_model import BUILTIN_TINY
 
 
-def load_data(cfg: Any, train_dataset: Dataset | None = None, eval_dataset: Dataset | None = None) -> tuple[DatasetDict, str]:
-    """Train/test splits (the API's datasets, else the config's dataset or task), and a key naming that data."""
+def load_data(cfg: Any, train_dataset: Dataset | None = None, eval_dataset: Dataset | None = None, *,
+              hold_out: bool = True) -> tuple[DatasetDict, str]:
+    """Train/test splits (the API's datasets, else the config's dataset or task), and a key naming that data. Without
+    ``hold_out`` (a run that never evaluates) data without a test split is not split: it all trains, as in TRL."""
+    eval_fraction = cfg.eval_fraction if hold_out else 0.0
     if train_dataset is not None:
         if cfg.dataset_name:
             raise ConfigError("train_dataset: also given dataset_name; give the data once")
         data = prepare_splits(train_dataset, eval_dataset, name="train_dataset", prompt_column=cfg.prompt_column,
-                              answer_column=cfg.answer_column, eval_fraction=cfg.eval_fraction, seed=cfg.seed, option="train_dataset")
+                              answer_column=cfg.answer_column, eval_fraction=eval_fraction, seed=cfg.seed, option="train_dataset")
         # datasets fingerprints a table by its content (and a split by its input and arguments): the built-in model's cache key.
         return data, f"dataset-fingerprint:{data['train']._fingerprint}"
     if eval_dataset is not None:
@@ -37,7 +40,7 @@ def load_data(cfg: Any, train_dataset: Dataset | None = None, eval_dataset: Data
     if cfg.dataset_name:
         data = load_user_data(cfg.dataset_name, prompt_column=cfg.prompt_column, answer_column=cfg.answer_column,
                               train_split=cfg.dataset_train_split, test_split=cfg.dataset_test_split,
-                              eval_fraction=cfg.eval_fraction, seed=cfg.seed)
+                              eval_fraction=eval_fraction, seed=cfg.seed)
         return data, f"dataset:{Path(cfg.dataset_name).resolve() if Path(cfg.dataset_name).exists() else cfg.dataset_name}"
     return builtin_task_data(cfg.task), f"task:{cfg.task}"
 
@@ -94,6 +97,8 @@ def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prom
     (an episode's is its transcript's, ``max_transcript_length``)."""
     context = getattr(model.config, "max_position_embeddings", None)
     for split in ("train", "test"):
+        if not len(data[split]):  # no held-out split: a run without evaluation trains on all its data
+            continue
         prompts = render_prompts(tokenizer, list(data[split]["prompt"]), chat_template_kwargs)
         # verbose=False: the tokenizer's own warning about long inputs would be a second, vaguer message.
         lengths = [len(ids) for ids in tokenizer(prompts, add_special_tokens=False, verbose=False)["input_ids"]]

@@ -243,7 +243,8 @@ def prepare_splits(
 ) -> DatasetDict:
     """Checked train/test splits with ``prompt`` (and, where the data has it, ``answer``) columns.
 
-    Without ``test``, ``eval_fraction`` of ``train`` is held out. Every prompt is checked to be text
+    Without ``test``, ``eval_fraction`` of ``train`` is held out; ``eval_fraction`` 0 holds nothing out (a run without
+    evaluation trains on all of its data, as TRL does) and leaves ``test`` empty. Every prompt is checked to be text
     or well-formed messages, the same kind in both splits; errors name the option the data came
     from (``dataset_name``, or the API's ``train_dataset``), the data (``name``), split and row.
     """
@@ -255,6 +256,8 @@ def prepare_splits(
     _check_columns(train, name, split_names[0], prompt_column, answer_column, option)
     if test is not None:
         _check_columns(test, name, split_names[1], prompt_column, answer_column, "eval_dataset" if option == "train_dataset" else option)
+    elif eval_fraction == 0:
+        test = train.select([])
     else:
         if len(train) < 2:
             raise ConfigError(f"{option}: {name} has {len(train)} row(s); at least 2 are needed to hold one out for evaluation")

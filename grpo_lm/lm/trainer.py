@@ -124,7 +124,7 @@ class GRPOTrainer:
         # match), and with the rewards the user chose otherwise: those are what the run optimises.
         own_rewards = not self.builtin_data and (reward_funcs is not None or bool(cfg.reward_funcs))
         self.data_name = cfg.task if self.builtin_data else cfg.dataset_name if cfg.dataset_name else "train_dataset"
-        self.data, data_key = load_data(cfg, train_dataset, eval_dataset)
+        self.data, data_key = load_data(cfg, train_dataset, eval_dataset, hold_out=cfg.evaluates)
         self.env_name, self.env, env_tools = build_environment(cfg, self.rewards.names, tools, environment_factory)
         self.has_answers = has_answers(self.data)
         cfg.resolve_max_steps(len(self.data["train"]))
