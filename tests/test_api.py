@@ -182,9 +182,13 @@ def test_cli_refuses_bad_input_with_one_line(tmp_path, tiny_model_dir, files, fl
     assert done.returncode == 2, done.stderr
     assert message in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
     assert not (tmp_path / "run").exists()
-    # With TRL's default value the option changes nothing, so it is accepted (here: until the missing data stops the run).
-    assert "use_vllm" not in subprocess.run([str(cli), "train", "--use_vllm", "false", "--dataset_name", "none.jsonl"],
-                                            capture_output=True, text=True).stderr
+
+
+def test_cli_takes_a_trl_option_at_trls_default():
+    """With TRL's default value the option changes nothing, so it is accepted (here: until the missing data stops the run)."""
+    cli = Path(sys.executable).with_name("grpo-lm")
+    done = subprocess.run([str(cli), "train", "--use_vllm", "false", "--dataset_name", "none.jsonl"], capture_output=True, text=True)
+    assert done.returncode == 2 and "use_vllm" not in done.stderr and "none.jsonl" in done.stderr, done.stderr
 
 
 def test_cli_refuses_conversations_for_a_model_without_a_chat_template(tmp_path, tiny_model_dir):

@@ -25,9 +25,9 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 from support import old_default_flags, snapshot
-from transformers import get_scheduler
+from transformers import AutoModelForCausalLM, get_scheduler
 
-from grpo_lm.checkpoints import list_checkpoints, load_scheduler_state, load_trainer_state
+from grpo_lm.checkpoints import list_checkpoints, load_model_weights, load_scheduler_state, load_trainer_state, resume_checkpoint
 from grpo_lm.outputs import read_jsonl
 
 GRPO_LM = Path(sys.executable).with_name("grpo-lm")
@@ -158,16 +158,29 @@ LM_DAMAGE: dict[str, tuple[str, Callable[[Path], object], str]] = {
 
 
 @pytest.mark.parametrize("name, damage, problem", [pytest.param(*v, id=k) for k, v in LM_DAMAGE.items()])
-def test_a_damaged_lm_checkpoint_falls_back_to_the_one_before(name, damage, problem, lm, tmp_path):
+def test_each_kind_of_damage_is_named_in_one_warning_and_falls_back(name, damage, problem, lm, tmp_path, tiny_model_dir):
+    """What --resume reads first (resume_checkpoint, with LM mode's weight check): every kind of damage is one warning."""
     out = lm_copy(lm, tmp_path)
     damaged = out / "checkpoint-4" / name
     damage(damaged)
-    lines = ok(launch(*lm.args(out, 6), "--resume"))
-    [warning] = [line for line in lines if line.startswith("warning: resume:")]
+    model = AutoModelForCausalLM.from_pretrained(tiny_model_dir)
+    lines: list[str] = []
+    checkpoint, state = resume_checkpoint(out, lambda c: load_model_weights(model, c / "model"), lines.append)
+    [warning] = lines
     start, end = f"warning: resume: '{damaged}' {problem}", f"; falling back to {out}/checkpoint-2"
     assert warning.startswith(start) and warning.endswith(end) and ";" not in warning[len(start):-len(end)], warning
+    assert checkpoint == out / "checkpoint-2" and state["step"] == 2
+
+
+def test_a_damaged_lm_checkpoint_falls_back_to_the_one_before(lm, tmp_path):
+    """Through the console script: steps 3 and 4 are done again from checkpoint-2, so the run is the straight one, step for step."""
+    out = lm_copy(lm, tmp_path)
+    damaged = out / "checkpoint-4" / "model" / "model.safetensors"
+    truncate(damaged, 100_000)
+    lines = ok(launch(*lm.args(out, 6), "--resume"))
+    [warning] = [line for line in lines if line.startswith("warning: resume:")]
+    assert warning.startswith(f"warning: resume: '{damaged}' is truncated or corrupt") and warning.endswith(f"falling back to {out}/checkpoint-2")
     assert f"Resumed from {out}/checkpoint-2: continuing from step 2 to step 6, 4 prompts x 4 completions on 1 process(es) -> {out}" in lines
-    # Steps 3 and 4 are done again from checkpoint-2, so the run is the straight one, step for step.
     assert_rows_match(read_jsonl(lm.straight / "metrics.jsonl"), read_jsonl(out / "metrics.jsonl"), "step")
     assert_same_weights(lm.straight / "final", out / "final")
     assert [p.name for p in list_checkpoints(out)] == ["checkpoint-4", "checkpoint-6"] and load_trainer_state(out / "checkpoint-4")["step"] == 4
@@ -265,15 +278,9 @@ def test_a_finished_classic_run_continues_to_a_larger_total_timesteps_without_re
     assert snapshot(out) == files
 
 
-CLASSIC_DAMAGE: dict[str, tuple[Callable[[Path], object], str]] = {
-    "truncated_trainer_state": (truncate, "is truncated or corrupt (RuntimeError: PytorchStreamReader failed reading zip archive"),
-    "garbage_trainer_state": (garbage, "is truncated or corrupt ("),
-    "missing_trainer_state": (Path.unlink, "is missing"),
-}
-
-
-@pytest.mark.parametrize("damage, problem", [pytest.param(*v, id=k) for k, v in CLASSIC_DAMAGE.items()])
-def test_a_damaged_classic_checkpoint_falls_back_to_the_one_before(damage, problem, classic, tmp_path):
+def test_a_damaged_classic_checkpoint_falls_back_to_the_one_before(classic, tmp_path):
+    """The console script in classic mode; the other kinds of damage to trainer_state.pt are the LM cases above (the same reader)."""
+    damage, problem = truncate, "is truncated or corrupt (RuntimeError: PytorchStreamReader failed reading zip archive"
     out = Path(shutil.copytree(classic.finished, tmp_path / "run"))
     previous = list_checkpoints(out)[-2]
     update = load_trainer_state(previous)["update"]
