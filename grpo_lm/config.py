@@ -43,6 +43,7 @@ from grpo_lm.config_checks import (
 )
 from grpo_lm.errors import ConfigError
 from grpo_lm.losses import LOSS_TYPES
+from grpo_lm.objective_config import ObjectiveConfig
 from grpo_lm.presets import apply_task_presets, task_presets
 from grpo_lm.trl_options import normalise_trl_values, resolve_trl_names, take_trl_model_options
 
@@ -170,7 +171,7 @@ class SamplingConfig:
 
 @checked_options
 @dataclass
-class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
+class GRPOConfig(ObjectiveConfig, SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     """Options of ``grpo-lm train``."""
 
     # --- groups and batch ---
@@ -200,7 +201,7 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     unbiased_std: bool = False
     """Use the sample std (1/(G-1), as TRL) instead of the population std (1/G, as the overview)."""
     loss_type: Literal[LOSS_TYPES] = "dapo"  # type: ignore[valid-type]  # the names grpo_lm.losses implements, read at run time
-    """TRL's default dapo = clipped surrogate, token mean over the batch; grpo = mean of per-sequence token means (the built-in tasks' preset); dr_grpo = token sum / (sequences * max_completion_length); reg_grpo = Reg-GRPO's squared error between group-standardised sequence log-ratios and advantages, no clip."""
+    """TRL's default dapo = clipped surrogate, token mean over the batch; grpo = mean of per-sequence token means (the built-in tasks' preset); dr_grpo = token sum / (sequences * max_completion_length); bnpo = dapo here (TRL's local-batch token mean); luspo = token sum per sequence, mean over sequences; cispo, sapo, vespo = MiniMax-M1's capped-ratio, SAPO's soft-gated and VESPO's gamma-weighted losses; reg_grpo = Reg-GRPO's squared error between group-standardised sequence log-ratios and advantages, no clip."""
     importance_sampling_level: Literal["token", "sequence"] = "token"
     """token = per-token ratios (GRPO); sequence = GSPO's sequence ratio exp(mean token log-ratio), clipped per sequence."""
     baseline: Literal["group_mean", "ema", "gaussian", "none"] = "group_mean"
@@ -216,7 +217,7 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     epsilon: float = 0.2
     """Lower clip of the ratio, 1 - epsilon (and the upper one unless epsilon_high is set)."""
     epsilon_high: float | None = None
-    """Upper clip 1 + epsilon_high (DAPO's clip-higher uses 0.28); default epsilon."""
+    """Upper clip 1 + epsilon_high (DAPO's clip-higher uses 0.28); default epsilon. For loss_type cispo it is the ratio's cap itself, default 5.0 (TRL's)."""
     beta: float = 0.0
     """Weight of the k3 KL to a frozen copy of the starting model (DeepSeekMath used 0.04). 0 loads no reference model."""
     use_bias_correction_kl: bool = True

@@ -129,6 +129,48 @@ def check_grpo_options(cfg: Any) -> None:
     if cfg.resume and cfg.overwrite:
         raise ConfigError("resume and overwrite: choose one")
     check_fsdp(cfg)
+    check_objective_options(cfg)
+
+
+def check_objective_options(cfg: Any) -> None:
+    """The objective variants' ranges and rules (:mod:`grpo_lm.objective_config`); cispo's null epsilon_high is TRL's 5.0."""
+    if cfg.loss_type == "cispo" and cfg.epsilon_high is None:
+        cfg.epsilon_high = 5.0
+    if cfg.delta is not None:
+        if cfg.loss_type not in ("grpo", "dapo", "dr_grpo", "bnpo", "luspo"):
+            raise ConfigError(f"delta: two-sided clipping applies to the clipped surrogate (grpo, dapo, dr_grpo, bnpo, luspo), not "
+                              f"{cfg.loss_type}; leave it out")
+        high = cfg.epsilon if cfg.epsilon_high is None else cfg.epsilon_high
+        if not cfg.delta > 1 + high:
+            raise ConfigError(f"delta: must be > 1 + epsilon_high ({1 + high:g}), got {cfg.delta}")
+    for name in ("sapo_temperature_neg", "sapo_temperature_pos", "vespo_lambda_pos", "vespo_lambda_neg"):
+        if not getattr(cfg, name) > 0:
+            raise ConfigError(f"{name}: must be > 0, got {getattr(cfg, name)}")
+    for name in ("vespo_k_pos", "vespo_k_neg", "entropy_coef_min", "entropy_coef_delta", "off_policy_mask_threshold"):
+        if getattr(cfg, name) is not None and getattr(cfg, name) < 0:
+            raise ConfigError(f"{name}: must be >= 0, got {getattr(cfg, name)}")
+    if not 0 < cfg.top_entropy_quantile <= 1:
+        raise ConfigError(f"top_entropy_quantile: must be in (0, 1], got {cfg.top_entropy_quantile}")
+    if cfg.loss_type == "reg_grpo" and (cfg.top_entropy_quantile < 1 or cfg.off_policy_mask_threshold is not None):
+        raise ConfigError("loss_type: reg_grpo is a per-sequence regression with no per-token policy term to mask; leave "
+                          "top_entropy_quantile and off_policy_mask_threshold out")
+    if cfg.entropy_coef_min > cfg.entropy_coef_max:
+        raise ConfigError(f"entropy_coef_min: {cfg.entropy_coef_min} is above entropy_coef_max ({cfg.entropy_coef_max}); lower it")
+    if cfg.use_adaptive_entropy and not cfg.entropy_coef_min <= cfg.entropy_coef <= cfg.entropy_coef_max:
+        raise ConfigError(f"entropy_coef: the adaptive coefficient starts in [entropy_coef_min, entropy_coef_max], got {cfg.entropy_coef}")
+    if not 0 <= cfg.ref_model_mixup_alpha <= 1:
+        raise ConfigError(f"ref_model_mixup_alpha: must be in [0, 1], got {cfg.ref_model_mixup_alpha}")
+    if cfg.ref_model_sync_steps < 1:
+        raise ConfigError(f"ref_model_sync_steps: must be >= 1, got {cfg.ref_model_sync_steps}")
+    if cfg.sync_ref_model:
+        if cfg.beta == 0:
+            raise ConfigError("sync_ref_model: beta is 0, so there is no reference to sync; set beta > 0 or leave sync_ref_model out")
+        if cfg.use_peft:
+            raise ConfigError("sync_ref_model: under use_peft the reference is the adapter switched off, not a model to mix into "
+                              "(TRL refuses it too); leave sync_ref_model out")
+        if cfg.fsdp:
+            raise ConfigError("sync_ref_model: not implemented under fsdp (the sharded reference would need its own checkpoint); "
+                              "leave one of them out")
 
 
 def check_fsdp(cfg: Any) -> None:

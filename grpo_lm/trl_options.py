@@ -135,30 +135,12 @@ UNIMPLEMENTED: dict[str, Any] = {
     'vllm_gpu_memory_utilization': 0.3,
     'vllm_max_model_length': None,
     'vllm_tensor_parallel_size': 1,
-    'delta': None,
-    'sapo_temperature_neg': 1.05,
-    'sapo_temperature_pos': 1.0,
-    'vespo_k_pos': 2.0,
-    'vespo_lambda_pos': 3.0,
-    'vespo_k_neg': 3.0,
-    'vespo_lambda_neg': 2.0,
     'multi_objective_aggregation': 'sum_then_normalize',
-    'sync_ref_model': False,
-    'ref_model_mixup_alpha': 0.6,
-    'ref_model_sync_steps': 512,
-    'top_entropy_quantile': 1.0,
-    'entropy_coef': 0.0,
-    'use_adaptive_entropy': False,
-    'entropy_coef_min': 0.0,
-    'entropy_coef_max': 1.0,
-    'entropy_coef_delta': 0.005,
-    'entropy_target': 0.2,
     'max_tool_calling_iterations': None,
     'vllm_importance_sampling_correction': True,
     'vllm_importance_sampling_mode': 'sequence_mask',
     'vllm_importance_sampling_clip_max': 3.0,
     'vllm_importance_sampling_clip_min': None,
-    'off_policy_mask_threshold': None,
     'log_multimodal': True,
     'log_unique_prompts': False,
     'log_completions_hub_repo': None,
@@ -177,7 +159,10 @@ SAME_HERE: dict[str, tuple[Any, ...]] = {
 """Values of unimplemented TRL options, other than TRL's default, that describe what grpo-lm does anyway."""
 
 
-UNIMPLEMENTED_VALUES: dict[str, tuple[str, ...]] = {"loss_type": ("bnpo", "cispo", "sapo", "luspo", "vespo")}
+UNIMPLEMENTED_VALUES: dict[str, tuple[str, ...]] = {
+    "lr_scheduler_type": ("cosine_with_restarts", "polynomial", "inverse_sqrt", "reduce_lr_on_plateau", "cosine_with_min_lr",
+                          "cosine_warmup_with_min_lr", "warmup_stable_decay", "greedy"),
+}
 """Values of options grpo-lm implements that name a TRL variant it does not."""
 
 

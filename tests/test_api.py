@@ -155,7 +155,7 @@ def test_bad_input_is_one_config_error_and_writes_nothing(tmp_path, tiny_chat_mo
 
 @pytest.mark.parametrize("kw, message", [
     (dict(use_vllm=True), "use_vllm: a TRL GRPOConfig option that grpo-lm does not implement"),
-    (dict(loss_type="cispo"), "loss_type: 'cispo' is a TRL variant that grpo-lm does not implement"),
+    (dict(lr_scheduler_type="polynomial"), "lr_scheduler_type: 'polynomial' is a TRL variant that grpo-lm does not implement"),
     (dict(lerning_rate=1e-3), "unknown option 'lerning_rate'; did you mean 'learning_rate'"),
     (dict(per_device_train_batch_size=6), "per_device_train_batch_size: 6 completions"),
     (dict(prompts_per_step=4, per_device_train_batch_size=16), "set one of them"),
@@ -170,7 +170,7 @@ def test_trl_options_we_do_not_implement_are_refused_by_name(kw, message):
      "message 0 has no 'content'"),
     ({}, ["--use_vllm", "true"], "use_vllm: a TRL GRPOConfig option that grpo-lm does not implement"),
     ({"trl.yaml": "use_vllm: true\n"}, ["--config", "{trl}"], "use_vllm: a TRL GRPOConfig option that grpo-lm does not implement"),
-    ({}, ["--loss_type", "cispo"], "loss_type: 'cispo' is a TRL variant that grpo-lm does not implement"),
+    ({}, ["--lr_scheduler_type", "polynomial"], "lr_scheduler_type: 'polynomial' is a TRL variant that grpo-lm does not implement"),
     ({}, ["--reward_funcs", "no_such_reward"], "reward_funcs: unknown reward function 'no_such_reward'"),
 ])
 def test_cli_refuses_bad_input_with_one_line(tmp_path, tiny_model_dir, files, flags, message):

@@ -9,9 +9,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 LINE_BAR = 400
 # The pure maths and the foundations, which the modes build on and which import neither mode.
-FOUNDATIONS = ("grpo_lm.advantages", "grpo_lm.losses", "grpo_lm.errors", "grpo_lm.outputs", "grpo_lm.trackers", "grpo_lm.checkpoints",
-               "grpo_lm.launch", "grpo_lm.argparsing", "grpo_lm.trl_options", "grpo_lm.presets", "grpo_lm.config_checks", "grpo_lm.config",
-               "grpo_lm.inference_config")
+FOUNDATIONS = ("grpo_lm.advantages", "grpo_lm.losses", "grpo_lm.loss_variants", "grpo_lm.errors", "grpo_lm.outputs", "grpo_lm.trackers",
+               "grpo_lm.checkpoints", "grpo_lm.launch", "grpo_lm.argparsing", "grpo_lm.trl_options", "grpo_lm.presets",
+               "grpo_lm.config_checks", "grpo_lm.config", "grpo_lm.inference_config", "grpo_lm.objective_config")
 
 
 def module_name(path: Path) -> str:
@@ -67,8 +67,9 @@ def test_imports_run_down_the_layers():
         for dep in sorted(deps):
             if name.startswith("reward_fns"):
                 assert not dep.startswith("grpo_lm"), f"{name} imports {dep}: reward functions know nothing of the trainer"
-            if name in ("grpo_lm.advantages", "grpo_lm.losses"):
-                assert dep == "grpo_lm.errors", f"{name} imports {dep}: the shared maths stays pure"
+            if name in ("grpo_lm.advantages", "grpo_lm.losses", "grpo_lm.loss_variants"):
+                assert dep in ("grpo_lm.errors", "grpo_lm.loss_variants") or dep.startswith("grpo_lm.loss_variants."), \
+                    f"{name} imports {dep}: the shared maths stays pure"
             if name in FOUNDATIONS:
                 assert not dep.startswith(("grpo_lm.lm", "grpo_lm.classic", "grpo_lm.cli")), f"{name} imports {dep}, a layer above it"
             if name.startswith("grpo_lm.lm"):

@@ -84,7 +84,7 @@ def test_a_python_config_too_short_for_the_tasks_turns_is_refused_in_one_line(tm
         (["--epsilon", "0"], None, "epsilon: must be > 0"),
         (["--warmstart_learning_rate", "0"], None, "warmstart_learning_rate: must be > 0, got 0"),
         (["--num_generations", "four"], None, "num_generations: expected int, got 'four'"),
-        (["--loss_type", "bnpo"], None, "loss_type: 'bnpo' is a TRL variant that grpo-lm does not implement; choose grpo, dapo, dr_grpo"),
+        (["--lr_scheduler_type", "inverse_sqrt"], None, "lr_scheduler_type: 'inverse_sqrt' is a TRL variant that grpo-lm does not implement"),
         (["--loss_type", "ppo"], None, "loss_type: must be one of grpo, dapo, dr_grpo"),
         (["--unbiased_std", "maybe"], None, "unbiased_std: expected true or false"),
         (["--reward_funcs", "a,b", "--reward_weights", "1"], None, "reward_weights: 1 weights for 2 reward_funcs"),

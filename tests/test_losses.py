@@ -64,8 +64,8 @@ def test_each_aggregation_on_a_hand_made_mask():
     assert aggregate(per_token, MASK, "dr_grpo", max_completion_length=4).item() == pytest.approx(15.0 / 8)
     with pytest.raises(ValueError, match="max_completion_length"):
         aggregate(per_token, MASK, "dr_grpo")
-    with pytest.raises(ValueError, match="grpo, dapo, dr_grpo"):
-        aggregate(per_token, MASK, "bnpo")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="to aggregate tokens; got 'reg_grpo'"):
+        aggregate(per_token, MASK, "reg_grpo")  # a per-sequence loss: no token aggregation
 
 
 @pytest.mark.parametrize("loss_type", ["grpo", "dapo", "dr_grpo"])

@@ -168,6 +168,12 @@ def test_mask_truncated_completions_leaves_them_out_of_the_loss(tiny_model_dir, 
         {"baseline": "gaussian", "scale_rewards": "none"},
         {"baseline": "none", "scale_rewards": "batch"},
         {"loss_type": "dapo", "epsilon_high": 0.28, "dynamic_sampling": True, "mask_truncated_completions": True},
+        {"loss_type": "bnpo", "delta": 1.5},
+        {"loss_type": "cispo", "num_iterations": 2},
+        {"loss_type": "sapo", "micro_batch_size": 8},
+        {"loss_type": "luspo", "importance_sampling_level": "sequence", "off_policy_mask_threshold": 0.0, "num_iterations": 2},
+        {"loss_type": "vespo", "top_entropy_quantile": 0.2, "micro_batch_size": 8},
+        {"entropy_coef": 0.01, "top_entropy_quantile": 0.5, "logprob_chunk_size": 2},
     ],
 )
 def test_each_variant_trains_end_to_end(tiny_model_dir, sevens_jsonl, tmp_path, overrides):

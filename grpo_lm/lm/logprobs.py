@@ -35,8 +35,10 @@ def token_logprobs(
     chunk_size: int | None = None,
     group_size: int = 1,
     fast: bool = False,
+    entropy_grad: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Log-probs [B, T] of the completion tokens (and their entropies [B, T] if asked).
+    """Log-probs [B, T] of the completion tokens (and their entropies [B, T] if asked, detached unless ``entropy_grad``,
+    which the entropy bonus needs).
 
     The forward pass sees prompt + completion but its last token, [B, P + T - 1] (the last token's
     logits would predict nothing, and no later token attends to it); the T logits that predict
@@ -56,7 +58,7 @@ def token_logprobs(
         chunk_size = auto_chunk_size(b, t, model.config.vocab_size)
     if chunk_size > 0 and not fast:
         return chunked_token_logprobs(model, input_ids, attention_mask, completion_ids, temperature=temperature,
-                                      with_entropy=with_entropy, chunk_size=chunk_size)
+                                      with_entropy=with_entropy, chunk_size=chunk_size, entropy_grad=entropy_grad)
     # fast_decoder takes no checkpointing; the check walks every module, so it is left out there.
     shareable = group_size > 1 and (fast or not _checkpointing(model)) and prompts_in_groups(prompt_ids, prompt_mask, group_size)
     if fast:
@@ -66,7 +68,7 @@ def token_logprobs(
                                                  project=chunk_size == 0)
         if chunk_size > 0:
             return chunked_scores(logits, model.get_output_embeddings(), completion_ids, temperature=temperature,
-                                  with_entropy=with_entropy, chunk_size=chunk_size)
+                                  with_entropy=with_entropy, chunk_size=chunk_size, entropy_grad=entropy_grad)
     elif shareable:
         logits = shared_prompt_logits(model, prompt_ids, prompt_mask, completion_ids, completion_mask, group_size)
     else:
@@ -81,7 +83,8 @@ def token_logprobs(
     logp = logp_all.gather(-1, completion_ids.unsqueeze(-1)).squeeze(-1)  # [B, T]
     entropy = None
     if with_entropy:
-        entropy = -(logp_all.exp() * logp_all).sum(dim=-1).detach()  # [B, T]
+        entropy = -(logp_all.exp() * logp_all).sum(dim=-1)  # [B, T]
+        entropy = entropy if entropy_grad else entropy.detach()
     return logp, entropy
 
 
@@ -155,6 +158,7 @@ def chunked_token_logprobs(
     temperature: float,
     with_entropy: bool,
     chunk_size: int,
+    entropy_grad: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """What :func:`token_logprobs` returns for a model's own forward, its output head applied in chunks (:func:`chunked_scores`).
 
@@ -169,7 +173,7 @@ def chunked_token_logprobs(
         input_ids=input_ids, attention_mask=attention_mask, position_ids=position_ids_from_mask(attention_mask), use_cache=False,
     ).last_hidden_state[:, -t:, :]  # [B, T, H]: position i predicts token i+1
     return chunked_scores(hidden, model.get_output_embeddings(), completion_ids, temperature=temperature, with_entropy=with_entropy,
-                          chunk_size=chunk_size)
+                          chunk_size=chunk_size, entropy_grad=entropy_grad)
 
 
 def chunked_scores(
@@ -180,9 +184,10 @@ def chunked_scores(
     temperature: float,
     with_entropy: bool,
     chunk_size: int,
+    entropy_grad: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Log-probs [B, T] (and entropies) of ``completion_ids`` from the hidden states [B, T, H] that predict them, ``chunk_size``
-    positions at a time.
+    """Log-probs [B, T] (and entropies, with their gradient if ``entropy_grad``) of ``completion_ids`` from the hidden
+    states [B, T, H] that predict them, ``chunk_size`` positions at a time.
 
     The output head and the log-softmax run on [B, chunk, H] slices, and each token's log-prob is
     selected from its slice before the slice is freed (a selective log-softmax): the largest
@@ -195,14 +200,14 @@ def chunked_scores(
     b, t = completion_ids.shape
     if isinstance(head, torch.nn.Linear) and head.bias is None and not torch.is_autocast_enabled(hidden.device.type):
         logp, entropy = ChunkedHeadLogprobs.apply(hidden.reshape(b * t, -1), head.weight, completion_ids.reshape(-1), temperature,
-                                                  chunk_size * b, with_entropy)
+                                                  chunk_size * b, with_entropy, entropy_grad)
         return logp.view(b, t), entropy.view(b, t) if with_entropy else None
 
     def score(h: torch.Tensor, ids: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         logp_all = torch.log_softmax(head(h).float() / temperature, dim=-1)  # [B, chunk, V]
         logp = logp_all.gather(-1, ids.unsqueeze(-1)).squeeze(-1)
-        entropy = -(logp_all.exp() * logp_all).sum(dim=-1).detach() if with_entropy else logp.new_empty(0)
-        return logp, entropy
+        entropy = -(logp_all.exp() * logp_all).sum(dim=-1) if with_entropy else logp.new_empty(0)
+        return logp, entropy if entropy_grad else entropy.detach()
 
     parts = []
     for s in range(0, t, chunk_size):
@@ -218,12 +223,13 @@ class ChunkedHeadLogprobs(torch.autograd.Function):
     With z = h W^T / temperature and p = softmax(z), d logp / dz = onehot(token) - p, so for the
     upstream gradient g [N], dz = g (onehot - p) / temperature per chunk; dh = dz W, and dW
     accumulates dz^T h in place into one [V, H] buffer. The logits are float32, as in the plain path.
-    Entropies (no gradient) come from the same chunks.
+    Entropies come from the same chunks; with ``entropy_grad`` their upstream gradient gH [N] adds
+    dH/dz = -p (log p + H) gH / temperature to dz (H = -sum p log p), else they are non-differentiable.
     """
 
     @staticmethod
     def forward(ctx: Any, hidden: torch.Tensor, weight: torch.Tensor, ids: torch.Tensor, temperature: float, chunk: int,
-                with_entropy: bool) -> tuple[torch.Tensor, torch.Tensor]:
+                with_entropy: bool, entropy_grad: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         logp = hidden.new_empty(ids.shape[0], dtype=torch.float32)  # [N]
         entropy = hidden.new_empty(ids.shape[0] if with_entropy else 0, dtype=torch.float32)
         for s in range(0, ids.shape[0], chunk):
@@ -233,26 +239,42 @@ class ChunkedHeadLogprobs(torch.autograd.Function):
                 entropy[s:s + chunk] = -(logp_all.exp() * logp_all).sum(dim=-1)
             del logp_all  # before the next chunk's logits exist, not after: one [c, V] tensor fewer at a time
         ctx.save_for_backward(hidden, weight, ids)
-        ctx.temperature, ctx.chunk = temperature, chunk
-        ctx.mark_non_differentiable(entropy)
+        ctx.temperature, ctx.chunk, ctx.entropy_grad = temperature, chunk, with_entropy and entropy_grad
+        if not ctx.entropy_grad:
+            ctx.mark_non_differentiable(entropy)
         return logp, entropy
 
     @staticmethod
-    def backward(ctx: Any, grad_logp: torch.Tensor, _grad_entropy: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+    def backward(ctx: Any, grad_logp: torch.Tensor, grad_entropy: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         hidden, weight, ids = ctx.saved_tensors
         grad_hidden = torch.empty_like(hidden) if ctx.needs_input_grad[0] else None
         grad_weight = torch.zeros_like(weight) if ctx.needs_input_grad[1] else None
         for s in range(0, ids.shape[0], ctx.chunk):
             h = hidden[s:s + ctx.chunk]
-            # One [c, V] buffer, worked in place: the logits become -p, then (onehot - p) g / temperature.
-            dz = F.linear(h, weight).float().div_(ctx.temperature)  # [c, V]
-            dz.sub_(dz.amax(dim=-1, keepdim=True)).exp_()
-            dz.div_(dz.sum(dim=-1, keepdim=True)).neg_()  # -p
-            dz.scatter_add_(-1, ids[s:s + ctx.chunk].unsqueeze(-1), torch.ones_like(dz[:, :1]))  # onehot - p
-            dz = dz.mul_(grad_logp[s:s + ctx.chunk].unsqueeze(-1) / ctx.temperature).to(weight.dtype)
+            if ctx.entropy_grad:
+                logp_all = torch.log_softmax(F.linear(h, weight).float() / ctx.temperature, dim=-1)  # [c, V]
+                p = logp_all.exp()
+                h_ent = -(p * logp_all).sum(dim=-1, keepdim=True)  # [c, 1]
+                g, g_ent = grad_logp[s:s + ctx.chunk].unsqueeze(-1), grad_entropy[s:s + ctx.chunk].unsqueeze(-1)
+                dz = -p * (g + g_ent * (logp_all + h_ent))  # [c, V]: -p g from logp, -p (log p + H) gH from H
+                dz.scatter_add_(-1, ids[s:s + ctx.chunk].unsqueeze(-1), g)  # + onehot g
+                dz = dz.div_(ctx.temperature).to(weight.dtype)
+                del logp_all, p
+            else:
+                dz = _logp_grad_logits(h, weight, ids[s:s + ctx.chunk], grad_logp[s:s + ctx.chunk], ctx.temperature)
             if grad_hidden is not None:
                 grad_hidden[s:s + ctx.chunk] = dz @ weight
             if grad_weight is not None:
                 grad_weight.addmm_(dz.t(), h)
             del dz  # freed before the next chunk's logits are made: at Qwen's vocabulary, 56 MiB less while the head's backward runs
-        return grad_hidden, grad_weight, None, None, None, None
+        return grad_hidden, grad_weight, None, None, None, None, None
+
+
+def _logp_grad_logits(h: torch.Tensor, weight: torch.Tensor, ids: torch.Tensor, grad_logp: torch.Tensor, temperature: float) -> torch.Tensor:
+    """d(sum g logp) / d logits for one chunk, (onehot - p) g / temperature [c, V], worked in place in one buffer."""
+    # One [c, V] buffer, worked in place: the logits become -p, then (onehot - p) g / temperature.
+    dz = F.linear(h, weight).float().div_(temperature)  # [c, V]
+    dz.sub_(dz.amax(dim=-1, keepdim=True)).exp_()
+    dz.div_(dz.sum(dim=-1, keepdim=True)).neg_()  # -p
+    dz.scatter_add_(-1, ids.unsqueeze(-1), torch.ones_like(dz[:, :1]))  # onehot - p
+    return dz.mul_(grad_logp.unsqueeze(-1) / temperature).to(weight.dtype)

@@ -3,6 +3,13 @@ optimizer updates over micro-batches, through the shared loss (:func:`grpo_lm.lo
 
 :class:`Updater` owns the optimizer, the scheduler and the run of skipped non-finite updates (``nonfinite_streak``);
 it is handed one step's rollout and advantages and returns the loss statistics. It never samples.
+
+It also holds the objective variants' run state: the entropy coefficient of ``use_adaptive_entropy`` and the entropy its
+control last measured (both checkpointed), and, with ``sync_ref_model``, the reference it mixes the policy into (saved
+whole in the trainer state, since a resumed run could not rebuild it). ``top_entropy_quantile`` takes its threshold from a
+no-grad scoring pass over the step's rows before each update, over every process's completion tokens, so it is the same
+whatever ``micro_batch_size``, ``gradient_accumulation_steps`` and the number of processes (TRL takes it over one
+accumulation step's rows of all processes: the same on one process without accumulation).
 """
 
 from __future__ import annotations
@@ -22,6 +29,14 @@ from grpo_lm.lm import distributed as dist
 from grpo_lm.lm import fsdp
 from grpo_lm.lm.generation import Rollout
 from grpo_lm.lm.logprobs import token_logprobs
+from grpo_lm.loss_variants import (
+    adapted_entropy_coef,
+    applied_entropy_coef,
+    entropy_bonus,
+    entropy_threshold,
+    high_entropy_mask,
+    mix_reference_,
+)
 from grpo_lm.losses import policy_loss
 
 
@@ -47,14 +62,26 @@ class Updater:
         self.optimizer, self.scheduler, self.trainable, self.autocast = optimizer, scheduler, trainable, autocast
         self.sharded, self.fast, self.prompt_group_size = sharded, fast, prompt_group_size
         self.nonfinite_streak = 0  # optimizer updates skipped in a row for a NaN or inf loss or gradient
+        self.entropy_coef = cfg.entropy_coef  # moves after each update under use_adaptive_entropy
+        self.last_entropy = math.inf  # the mean entropy the adaptive control last measured; inf: none yet, so no bonus
 
     def state_dict(self) -> dict[str, Any]:
-        """What a checkpoint keeps of the update beside the optimizer (whose state FSDP2 shards): the schedule and the streak."""
-        return {"scheduler": self.scheduler.state_dict(), "nonfinite_streak": self.nonfinite_streak}
+        """What a checkpoint keeps of the update beside the optimizer (whose state FSDP2 shards): the schedule, the streak, the
+        entropy control, and with ``sync_ref_model`` the reference's weights."""
+        state = {"scheduler": self.scheduler.state_dict(), "nonfinite_streak": self.nonfinite_streak,
+                 "entropy_coef": self.entropy_coef, "last_entropy": self.last_entropy}
+        if self.cfg.sync_ref_model:
+            state["ref_model"] = {k: v.detach().cpu().clone() for k, v in self.ref_model.state_dict().items()}
+        return state
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
         load_scheduler_state(self.scheduler, state["scheduler"])
         self.nonfinite_streak = state["nonfinite_streak"]
+        # A checkpoint from before these options carries neither: the run's starting values stand.
+        self.entropy_coef = state.get("entropy_coef", self.entropy_coef)
+        self.last_entropy = state.get("last_entropy", self.last_entropy)
+        if self.cfg.sync_ref_model and "ref_model" in state:
+            self.ref_model.load_state_dict(state["ref_model"])
 
     def optimize(self, rollout: Rollout, advantages: torch.Tensor, shards: list[slice] | None = None) -> dict[str, float]:
         """``num_iterations`` optimizer updates on this process's rows of one step; returns the loss statistics.
@@ -75,8 +102,10 @@ class Updater:
         slices = [slice(s, min(s + mb, sh.stop)) for sh in (shards or [slice(0, b_local)]) for s in range(sh.start, sh.stop, mb)]
         n_tokens = int(dist.sum_over_processes(acc, {"n": float(rollout.completion_mask.sum())})["n"])
 
+        bonus = cfg.entropy_coef != 0 or cfg.use_adaptive_entropy  # TRL's: adaptive keeps the bonus on at coefficient 0 too
+
         def logps(model: Any, sl: slice, entropy: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
-            return self.logprobs(model, rollout, sl, with_entropy=entropy)
+            return self.logprobs(model, rollout, sl, with_entropy=entropy, entropy_grad=bonus and torch.is_grad_enabled())
 
         policy = self.model
         with torch.no_grad():
@@ -87,32 +116,53 @@ class Updater:
         totals: dict[str, float] = {"loss": 0.0, "approx_kl": 0.0, "clip_ratio/low_mean": 0.0, "clip_ratio/high_mean": 0.0,
                                     "clip_ratio/region_mean": 0.0, "kl": 0.0, "entropy": 0.0, "grad_norm": 0.0,
                                     "nonfinite_skipped": 0.0}
+        variant: dict[str, float] = {}  # the loss types' own statistics, (sum, count) as "name" and "name#n"
+        if bonus:
+            totals.update({"policy_loss": 0.0, "entropy_coef": 0.0})
         if not self.model.training:  # transformers' train() walks every module and its kernel hooks: 2 ms a call on the tiny model
             self.model.train()
         for it in range(cfg.num_iterations):
             finite_loss = True
+            entropy_mask = self.high_entropy_masks(rollout, slices) if cfg.top_entropy_quantile < 1 else None  # [b, T] bool
+            acting = rollout.completion_mask if entropy_mask is None else rollout.completion_mask * entropy_mask  # the bonus's tokens
+            n_acting = dist.sum_over_processes(acc, {"n": float(acting.sum())})["n"] if bonus else 0.0
+            coef = applied_entropy_coef(self.entropy_coef, self.last_entropy, cfg.entropy_target, cfg.use_adaptive_entropy)
+            window = [0.0, 0.0]  # sum of entropy over the acting tokens, and their count, of this update
             for sl in slices:
-                logp, entropy = logps(policy, sl, entropy=it == 0)
+                logp, entropy = logps(policy, sl, entropy=it == 0 or bonus)
                 out = policy_loss(
                     logp, old[sl] if old is not None else logp.detach(), advantages[sl], rollout.completion_mask[sl],
                     loss_type=cfg.loss_type, epsilon=cfg.epsilon, epsilon_high=cfg.epsilon_high, beta=cfg.beta,
                     importance_sampling_level=cfg.importance_sampling_level, group_size=cfg.num_generations,
                     ref_logp=ref[sl] if ref is not None else None, max_completion_length=cfg.max_completion_length,
-                    num_sequences=b, num_tokens=n_tokens, bias_correction_kl=cfg.use_bias_correction_kl,
+                    num_sequences=b, num_tokens=n_tokens, bias_correction_kl=cfg.use_bias_correction_kl, delta=cfg.delta,
+                    sapo_temperatures=(cfg.sapo_temperature_pos, cfg.sapo_temperature_neg),
+                    vespo_shape=(cfg.vespo_k_pos, cfg.vespo_lambda_pos, cfg.vespo_k_neg, cfg.vespo_lambda_neg),
+                    off_policy_threshold=cfg.off_policy_mask_threshold, entropy_mask=entropy_mask[sl] if entropy_mask is not None else None,
                 )
-                finite_loss = finite_loss and bool(torch.isfinite(out.loss.detach()))
-                acc.backward(out.loss)
+                loss = out.loss
+                if bonus:
+                    assert entropy is not None
+                    loss = loss - coef * entropy_bonus(entropy, acting[sl], n_acting)  # TRL's L_policy - coef * H
+                    window[0] += float((entropy.detach() * acting[sl]).sum())
+                    window[1] += float(acting[sl].sum())
+                    totals["policy_loss"] += float(out.loss.detach()) / cfg.num_iterations
+                finite_loss = finite_loss and bool(torch.isfinite(loss.detach()))
+                acc.backward(loss)
+                for name, (total, count) in out.extra.items():
+                    variant[name] = variant.get(name, 0.0) + total / cfg.num_iterations
+                    variant[name + "#n"] = variant.get(name + "#n", 0.0) + count / cfg.num_iterations
                 # Token-weighted means over the whole batch and all iterations.
                 w = float(rollout.completion_mask[sl].sum()) / max(n_tokens, 1) / cfg.num_iterations
-                totals["loss"] += float(out.loss.detach()) / cfg.num_iterations
+                totals["loss"] += float(loss.detach()) / cfg.num_iterations
                 totals["approx_kl"] += out.approx_kl * w
                 totals["clip_ratio/low_mean"] += out.clip_low * w
                 totals["clip_ratio/high_mean"] += out.clip_high * w
                 totals["clip_ratio/region_mean"] += out.clip_region * w
                 totals["kl"] += (out.kl or 0.0) * w
-                if entropy is not None:
+                if entropy is not None and it == 0:
                     m = rollout.completion_mask[sl].float()
-                    totals["entropy"] += float((entropy * m).sum()) / max(n_tokens, 1)
+                    totals["entropy"] += float((entropy.detach() * m).sum()) / max(n_tokens, 1)
             if not self.sharded:
                 dist.all_reduce_gradients(acc, self.trainable)
             finite_loss = not dist.any_process(acc, not finite_loss)
@@ -126,26 +176,53 @@ class Updater:
                 self.optimizer.step()
                 self.scheduler.step()
                 self.nonfinite_streak = 0
+                if cfg.sync_ref_model and self.scheduler.last_epoch % cfg.ref_model_sync_steps == 0:  # updates taken so far
+                    mix_reference_(self.ref_model.parameters(), acc.unwrap_model(self.model).parameters(), cfg.ref_model_mixup_alpha)
             else:
                 totals["nonfinite_skipped"] += 1
                 self.nonfinite_streak += 1
             self.optimizer.zero_grad(set_to_none=True)
+            if cfg.use_adaptive_entropy:  # the update's mean entropy over every process's acting tokens sets the next coefficient
+                measured = dist.sum_over_processes(acc, {"sum": window[0], "n": window[1]})
+                self.last_entropy = measured["sum"] / max(measured["n"], 1.0)
+                self.entropy_coef = adapted_entropy_coef(self.entropy_coef, self.last_entropy, target=cfg.entropy_target,
+                                                         delta=cfg.entropy_coef_delta, coef_min=cfg.entropy_coef_min,
+                                                         coef_max=cfg.entropy_coef_max)
+            if bonus:
+                totals["entropy_coef"] += self.entropy_coef / cfg.num_iterations
         # Each process summed its rows' shares of the step's token means; the step's are their sums.
         shared = {k: totals.pop(k) for k in ("loss", "approx_kl", "clip_ratio/low_mean", "clip_ratio/high_mean",
-                                              "clip_ratio/region_mean", "kl", "entropy")}
+                                              "clip_ratio/region_mean", "kl", "entropy", "policy_loss") if k in totals}
         totals.update(dist.sum_over_processes(acc, shared))
+        variant = dist.sum_over_processes(acc, variant)
+        totals.update({k: variant[k] / max(variant[k + "#n"], 1.0) for k in variant if not k.endswith("#n")})
         if cfg.beta == 0:
             del totals["kl"]
         return totals
 
-    def logprobs(self, model: Any, rollout: Rollout, sl: slice, with_entropy: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Per-token log-probs [b, T] (and entropies) of rows ``sl`` of the rollout under ``model``."""
+    @torch.no_grad()
+    def high_entropy_masks(self, rollout: Rollout, slices: list[slice]) -> torch.Tensor:
+        """The completion tokens [b, T] (bool) at or above the (1 - top_entropy_quantile) entropy quantile of the step's
+        completion tokens on every process, from one no-grad scoring pass over this process's rows."""
+        entropy = torch.cat([self.logprobs(self.model, rollout, sl, with_entropy=True)[1] for sl in slices])  # [b, T]
+        mask = rollout.completion_mask.bool()
+        values = entropy[mask].float()
+        acc = self.accelerator
+        if acc.num_processes > 1:  # entropies are >= 0, so a negative pad cannot be mistaken for one
+            values = dist.gather_tensor(acc, acc.pad_across_processes(values.to(acc.device), dim=0, pad_index=-1.0))
+            values = values[values >= 0]
+        return high_entropy_mask(entropy, mask, entropy_threshold(values, 1.0 - self.cfg.top_entropy_quantile))
+
+    def logprobs(self, model: Any, rollout: Rollout, sl: slice, with_entropy: bool = False,
+                 entropy_grad: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Per-token log-probs [b, T] (and entropies, with their gradient if ``entropy_grad``) of rows ``sl`` under ``model``."""
         def score() -> tuple[torch.Tensor, torch.Tensor | None]:
             with self.autocast():
                 # The attention covers an episode's environment tokens too; the loss, KL and entropy take completion_mask alone.
                 return token_logprobs(model, rollout.prompt_ids[sl], rollout.prompt_mask[sl], rollout.completion_ids[sl],
                                       rollout.attend_mask[sl], temperature=self.cfg.temperature, with_entropy=with_entropy,
-                                      chunk_size=self.cfg.logprob_chunk_size, group_size=self.prompt_group_size, fast=self.fast)
+                                      chunk_size=self.cfg.logprob_chunk_size, group_size=self.prompt_group_size, fast=self.fast,
+                                      entropy_grad=entropy_grad)
 
         return fsdp.scoring(model, score) if self.sharded else score()
 
