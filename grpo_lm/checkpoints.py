@@ -1,7 +1,8 @@
 """Crash-safe checkpoints: written under a temporary name, fsynced, then renamed into place.
 
 A checkpoint directory ``checkpoint-<step>/`` holds ``trainer_state.pt`` (optimizer, scheduler,
-step, counters and the Python, NumPy and torch RNG states) and, in LM mode, ``model/``
+step, counters, the adaptive entropy coefficient, with ``sync_ref_model`` the reference's weights, and the Python, NumPy and
+torch RNG states) and, in LM mode, ``model/``
 (``save_pretrained`` output, with the tokenizer; under LoRA that is peft's, the adapter alone,
 since the frozen base weights never change). Classic-control mode's networks are small, so
 its checkpoint is ``trainer_state.pt`` alone, weights included. A kill at

@@ -69,7 +69,7 @@ def vespo_per_token(logp: torch.Tensor, phi: torch.Tensor, advantages: torch.Ten
     """VESPO's per-token loss [B, T]: -phi [B, 1] * A * logp, zero off ``mask``.
 
     >>> vespo_per_token(torch.tensor([[-1.0, -3.0]]), torch.tensor([[0.5]]), torch.tensor([2.0]), torch.tensor([[1.0, 0.0]])).tolist()
-    [[1.0, -0.0]]
+    [[1.0, 0.0]]
     """
     return -phi * advantages.unsqueeze(-1) * logp * mask.to(logp.dtype)
 

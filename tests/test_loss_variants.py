@@ -67,20 +67,20 @@ def test_an_all_equal_group_has_zero_loss_and_gradient(loss_type):
 def test_cispo_caps_the_ratio_but_keeps_every_gradient():
     logp, old = torch.log(torch.tensor([[9.0, 0.5]])), torch.zeros(1, 2)  # ratios 9 and 0.5
     out, grad = loss_and_grad("cispo", logp, old, adv=torch.tensor([1.0]), mask=torch.ones(1, 2), epsilon_high=5.0)
-    assert grad.tolist() == pytest.approx([[-5.0 / 2, -0.5 / 2]])  # -min(r, 5) A / tokens: no token loses its gradient
+    assert grad[0].tolist() == pytest.approx([-5.0 / 2, -0.5 / 2])  # -min(r, 5) A / tokens: no token loses its gradient
     assert out.loss.item() == pytest.approx(-(5.0 * math.log(9.0) + 0.5 * math.log(0.5)) / 2)
     assert out.extra["cispo_clip_ratio"] == (1.0, 2.0)
 
 
 def test_sapo_gate_fades_far_from_ratio_one_on_both_sides():
-    logp = torch.log(torch.tensor([[1.0, 4.0, 0.25]]))
+    logp = torch.log(torch.tensor([[1.0, 10.0, 0.25]]))
     out, grad = loss_and_grad("sapo", logp, torch.zeros(1, 3), adv=torch.tensor([1.0]), mask=torch.ones(1, 3))
-    s = torch.sigmoid(torch.tensor([0.0, 3.0, -0.75]))
+    s = torch.sigmoid(torch.tensor([0.0, 9.0, -0.75]))
     # d/dlogp of -(4 / tau) sigmoid(tau (r - 1)) A = -4 s (1 - s) r A (tau = 1), over the 3 tokens of the one sequence
-    assert grad[0].tolist() == pytest.approx((-4 * s * (1 - s) * torch.tensor([1.0, 4.0, 0.25]) / 3).tolist())
-    assert abs(grad[0, 1]) < abs(grad[0, 0]) / 3  # r = 4: the gate has mostly closed
+    assert grad[0].tolist() == pytest.approx((-4 * s * (1 - s) * torch.tensor([1.0, 10.0, 0.25]) / 3).tolist())
+    assert abs(grad[0, 1]) < abs(grad[0, 0]) / 50  # r = 10: the gate has closed (the hard clip's would be exactly 0)
     neg = loss_and_grad("sapo", logp, torch.zeros(1, 3), adv=torch.tensor([-1.0]), mask=torch.ones(1, 3))[0]
-    assert neg.loss.item() == pytest.approx((4 / 1.05) * torch.sigmoid(1.05 * (torch.tensor([1.0, 4.0, 0.25]) - 1)).mean().item())
+    assert neg.loss.item() == pytest.approx((4 / 1.05) * torch.sigmoid(1.05 * (torch.tensor([1.0, 10.0, 0.25]) - 1)).mean().item())
 
 
 def test_vespo_gamma_weight_by_hand():
@@ -92,7 +92,7 @@ def test_vespo_gamma_weight_by_hand():
     far = vespo_gamma_weights(torch.tensor([[30.0]]), torch.tensor([1.0]), torch.ones(1, 1), **kw)
     assert far.item() == 0.0  # log w clamped to 20: exp(3 + 40 - 3 e^20) underflows to 0, no gradient at all
     out, grad = loss_and_grad("vespo", torch.tensor([[0.5, 0.5]]), torch.zeros(1, 2), adv=torch.tensor([1.0]), mask=torch.ones(1, 2))
-    assert grad.tolist() == pytest.approx([[-math.exp(3 + 2 - 3 * math.e) / 2] * 2])  # -phi A / tokens, phi detached
+    assert grad[0].tolist() == pytest.approx([-math.exp(3 + 2 - 3 * math.e) / 2] * 2)  # -phi A / tokens, phi detached
     assert out.extra["vespo/phi_seq_mean"][0] == pytest.approx(math.exp(3 + 2 - 3 * math.e))
 
 
