@@ -47,7 +47,8 @@ def test_every_option_is_in_a_section(cls):
 def test_train_help_lists_every_option_once_in_its_section(capsys):
     sections = help_sections("train", capsys)
     assert list(sections) == ["options", "model, device and seed", "built-in model (builtin:tiny)", "data", "completion and prompt lengths",
-                              "rewards and evaluation", "sampling", "groups and batch", "multi-turn environments",
+                              "rewards and evaluation", "sampling", "algorithm: TRL's loss variants, masks and entropy bonus",
+                              "groups and batch", "multi-turn environments",
                               "algorithm: advantages, loss and clipping",
                               "memory and speed", "LoRA (peft)", "optimisation", "training length", "outputs, evaluation and logging"]
     listed = [name for names in sections.values() for name in names]
