@@ -226,7 +226,7 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
 
     # --- memory and speed ---
     micro_batch_size: int = 0
-    """Completions per forward/backward pass; gradients are accumulated over the batch, so it changes memory, not the maths. 0 = the whole batch."""
+    """Completions per forward/backward pass; gradients are accumulated over the batch, so it changes memory, not the maths. 0 = the whole batch. Reward models score this many rows per forward too."""
     gradient_accumulation_steps: int = 1
     """Shards of the step's prompts each process samples and backpropagates in turn, one optimizer update over all of them. Each process takes prompts_per_step / (processes x this) prompts per shard; the update is that of the whole step, so 1 process with 2 equals 2 processes with 1."""
     fsdp: str | None = None

@@ -62,7 +62,7 @@ from grpo_lm.lm.preparation import check_episodes_and_prompts, check_parallel_la
 from grpo_lm.lm.rollouts import Sampler
 from grpo_lm.lm.run_log import RunLog
 from grpo_lm.lm.tasks import has_answers, overlapping_prompts
-from grpo_lm.lm.trl_arguments import RewardFuncs, build_environment, load_rewards, model_argument, peft_argument
+from grpo_lm.lm.trl_arguments import RewardFuncs, RewardTokenizers, build_environment, load_rewards, model_argument, peft_argument
 from grpo_lm.lm.update import Updater, build_optimizer
 from grpo_lm.outputs import peak_memory_mb, read_jsonl
 from grpo_lm.trackers import TRACKER_DIRS, check_tracker, start_tracker
@@ -78,11 +78,11 @@ class GRPOTrainer:
 
     Args:
         model: a local path or hub id, or a loaded ``PreTrainedModel``.
-        reward_funcs: a callable, a registered name or spec (``grpo-lm rewards``), or a list of them.
+        reward_funcs: a callable, a registered name or spec (``grpo-lm rewards``), a reward model (a directory, a hub id or loaded), or a list.
         args: a :class:`grpo_lm.GRPOConfig`; TRL's option names are fields of it.
         train_dataset: a ``datasets.Dataset`` with a ``prompt`` column (text or messages) and, for accuracy, ``answer``.
         eval_dataset: the held-out ``Dataset``; without it ``eval_fraction`` of ``train_dataset`` is held out.
-        processing_class: the tokenizer; default the model's own.
+        processing_class, reward_processing_classes: the policy's tokenizer (default its own); one per reward function (None: a model's own).
         peft_config: a ``peft.LoraConfig``: train that adapter instead of every weight (``use_peft``).
         tools: TRL's ``tools``: typed, docstringed functions the model may call (the chat template's ``<tool_call>`` format for
             conversational prompts, ``<tool>name(args)</tool>`` for text); the final answer is scored by ``reward_funcs``.
@@ -95,8 +95,8 @@ class GRPOTrainer:
     """
 
     def __init__(self, model: str | PreTrainedModel | None = None, reward_funcs: RewardFuncs | None = None, args: GRPOConfig | None = None,
-                 train_dataset: Dataset | None = None, eval_dataset: Dataset | None = None,
-                 processing_class: PreTrainedTokenizerBase | None = None, peft_config: LoraConfig | None = None,
+                 train_dataset: Dataset | None = None, eval_dataset: Dataset | None = None, processing_class: PreTrainedTokenizerBase | None = None,
+                 reward_processing_classes: RewardTokenizers | None = None, peft_config: LoraConfig | None = None,
                  tools: Sequence[Callable[..., Any]] | None = None, environment_factory: Callable[[], Any] | None = None, log: Any = print):
         cfg = args if args is not None else GRPOConfig()
         if not isinstance(cfg, GRPOConfig):
@@ -119,7 +119,7 @@ class GRPOTrainer:
         # Everything that can be checked is checked before the output directory is touched: an error
         # never leaves a half-made run, nor deletes the run that --overwrite would have replaced.
         check_tracker(cfg.report_to)
-        self.rewards, self.reward_specs = load_rewards(cfg, reward_funcs, given_env=bool(tools) or environment_factory is not None)
+        self.rewards, self.reward_specs = load_rewards(cfg, reward_funcs, reward_processing_classes, tools, environment_factory)
         # The held-out line and plot lead with exact-match accuracy for a built-in task or the default reward (itself an exact
         # match), and with the rewards the user chose otherwise: those are what the run optimises.
         own_rewards = not self.builtin_data and (reward_funcs is not None or bool(cfg.reward_funcs))

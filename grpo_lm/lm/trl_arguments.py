@@ -1,6 +1,7 @@
 """TRL's ``GRPOTrainer`` arguments beyond the config, turned into what the run needs: ``model`` (a path or a loaded model),
-``peft_config``, ``reward_funcs`` (a loaded reward set), and ``tools`` / ``environment_factory`` (an environment class). Each refuses, in one line
-naming the argument, what it cannot take, before anything is written.
+``peft_config``, ``reward_funcs`` with ``reward_processing_classes`` (a loaded reward set), and ``tools`` /
+``environment_factory`` (an environment class). Each refuses, in one line naming the argument, what it cannot take, before
+anything is written.
 """
 
 from __future__ import annotations
@@ -9,18 +10,24 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from accelerate import PartialState
 from peft import LoraConfig
-from transformers import PreTrainedModel
+from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
 from grpo_lm.config import GRPOConfig
 from grpo_lm.errors import ConfigError, EnvironmentFailure
 from grpo_lm.lm.environments import Environment, FactoryEnvironment, ToolEnvironment, factory_environment, function_tools, load_environment
 from grpo_lm.lm.preparation import environment_spec
 from grpo_lm.lm.preparation import reward_names as default_reward_names
+from grpo_lm.lm.reward_models import RewardModelOptions
 from grpo_lm.lm.scoring import RewardSet
 
-RewardFuncs = str | Callable[..., Any] | list[str | Callable[..., Any]]
-"""What ``reward_funcs`` takes: a registered name or spec, a callable, or a list of them."""
+RewardFuncs = str | Callable[..., Any] | PreTrainedModel | list[str | Callable[..., Any] | PreTrainedModel]
+"""What ``reward_funcs`` takes: a registered name or spec, a callable, a reward model (its directory, hub id or the loaded
+model), or a list of them."""
+RewardTokenizers = PreTrainedTokenizerBase | list[PreTrainedTokenizerBase | None]
+"""TRL's ``reward_processing_classes``: a reward model's tokenizer, or one entry per reward function (None: a function, or a
+model's own tokenizer)."""
 
 
 def model_argument(cfg: GRPOConfig, model: str | PreTrainedModel | None) -> PreTrainedModel | None:
@@ -110,10 +117,16 @@ def build_environment(cfg: GRPOConfig, reward_names: Sequence[str], tools: Seque
     return name, cls, schemas
 
 
-def load_rewards(cfg: GRPOConfig, reward_funcs: RewardFuncs | None, *, given_env: bool) -> tuple[RewardSet, list[Any]]:
+def load_rewards(cfg: GRPOConfig, reward_funcs: RewardFuncs | None, reward_processing_classes: RewardTokenizers | None = None,
+                 tools: Sequence[Callable[..., Any]] | None = None, environment_factory: Callable[[], Any] | None = None
+                 ) -> tuple[RewardSet, list[Any]]:
     """The reward set, and what summary.json's config records as reward_funcs: the specs that ran (the task's default ones
-    included), a Python callable by its name. With TRL's ``tools`` or ``environment_factory`` (``given_env``) and no reward
-    functions anywhere, the environment owns the reward, as a named one does."""
+    included), a Python callable or a loaded model by its name. With TRL's ``tools`` or ``environment_factory`` and no reward
+    functions anywhere, the environment owns the reward, as a named one does. Reward models (with TRL's
+    ``reward_processing_classes``) run on this process's device, in the policy's dtype, ``micro_batch_size`` rows a forward."""
+    given_env = bool(tools) or environment_factory is not None
     entries = [] if reward_funcs is None and given_env and not cfg.reward_funcs else reward_entries(cfg, reward_funcs)
-    rewards = RewardSet.from_specs(entries, cfg.reward_weights, cfg.reward_kwargs)
+    models = RewardModelOptions(device=PartialState().device, dtype=cfg.dtype, trust_remote_code=cfg.trust_remote_code,
+                                batch_size=cfg.micro_batch_size, chat_template_kwargs=dict(cfg.chat_template_kwargs or {}))
+    rewards = RewardSet.from_specs(entries, cfg.reward_weights, cfg.reward_kwargs, reward_processing_classes, models)
     return rewards, [e if isinstance(e, str) else name for e, name in zip(entries, rewards.names)]
