@@ -55,14 +55,13 @@ def evaluate(argv: list[str]) -> int:
     require_single_process("grpo-lm eval")  # N launched copies would each do the whole job
     from grpo_lm.lm.evaluation import evaluate as run_eval
     from grpo_lm.lm.preparation import reward_names
-    from grpo_lm.lm.reward_models import RewardModelOptions
-    from grpo_lm.lm.scoring import RewardSet
+    from grpo_lm.lm.reward_models import RewardModelOptions, reward_set
 
     model, tokenizer, data = _model_and_data(cfg)
     rows = data["test"].select(range(min(cfg.num_eval_prompts, len(data["test"])))).to_list()
     models = RewardModelOptions(model.device, cfg.dtype, cfg.trust_remote_code, chat_template_kwargs=cfg.chat_template_kwargs)
     result = run_eval(model, tokenizer, rows, max_completion_length=cfg.max_completion_length,
-                      rewards=RewardSet.from_specs(reward_names(cfg), cfg.reward_weights, cfg.reward_kwargs, models=models),
+                      rewards=reward_set(reward_names(cfg), cfg.reward_weights, cfg.reward_kwargs, options=models),
                       chat_template_kwargs=cfg.chat_template_kwargs, min_new_tokens=cfg.min_completion_length)
     result = {"model": cfg.model_name_or_path, "task": cfg.dataset_name or cfg.task, "num_prompts": len(rows), **result}
     print(json.dumps(result))

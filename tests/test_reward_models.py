@@ -16,8 +16,7 @@ from support import quiet
 from transformers import AutoTokenizer, LlamaConfig, LlamaForSequenceClassification
 
 from grpo_lm import ConfigError, GRPOConfig, GRPOTrainer
-from grpo_lm.lm.reward_models import RewardModel, RewardModelOptions, load_reward_model
-from grpo_lm.lm.scoring import RewardSet
+from grpo_lm.lm.reward_models import RewardModel, RewardModelOptions, load_reward_model, reward_set
 from grpo_lm.lm.tiny_model import build_tokenizer
 
 CLI = str(Path(sys.executable).with_name("grpo-lm"))
@@ -55,7 +54,7 @@ def one_by_one(model: LlamaForSequenceClassification, tokenizer, text: str) -> f
 def test_reward_model_scores_prompt_plus_completion_in_batches_equal_to_one_by_one(rm_dir):
     """Plain text is prompt + completion; 5 rows of different lengths in batches of 2 (three forwards, right-padded) score as
     each row alone, and the model is frozen, in eval mode."""
-    rewards = RewardSet.from_specs([str(rm_dir)], models=RewardModelOptions(batch_size=2))
+    rewards = reward_set([str(rm_dir)], options=RewardModelOptions(batch_size=2))
     rm = rewards.funcs[0]
     assert isinstance(rm, RewardModel) and rewards.names == ["rm"]
     assert not rm.model.training and not any(p.requires_grad for p in rm.model.parameters())
@@ -75,7 +74,7 @@ def test_reward_model_scores_prompt_plus_completion_in_batches_equal_to_one_by_o
 
 def test_conversations_are_scored_through_the_reward_tokenizers_chat_template(rm_dir):
     """TRL's rendering: the prompt's messages and the completion's, through the chat template (no generation prompt)."""
-    rm = RewardSet.from_specs([str(rm_dir)]).funcs[0]
+    rm = reward_set([str(rm_dir)]).funcs[0]
     prompts = [[{"role": "system", "content": "Be brief."}, {"role": "user", "content": "What is 2+3?"}],
                [{"role": "user", "content": "What is 10+10?"}]]
     completions = [[{"role": "assistant", "content": "5"}], [{"role": "assistant", "content": "20", "tool_calls": None}]]
@@ -95,7 +94,7 @@ def test_a_loaded_model_mixes_with_a_function_under_the_weights(tmp_path):
     def length(completions, **kwargs):
         return [float(len(c)) for c in completions]
 
-    rewards = RewardSet.from_specs([model, length], [0.5, 2.0], processing_classes=[build_tokenizer(), None])
+    rewards = reward_set([model, length], [0.5, 2.0], processing_classes=[build_tokenizer(), None])
     assert rewards.names == ["my-reward-model", "length"]  # TRL's name: the last part of the model's name_or_path
     total, per_func = rewards.score(["3+4=", "5+5="], ["7", "100"], None, {}, {"step": 0})
     tokenizer = rewards.funcs[0].tokenizer
@@ -115,17 +114,22 @@ def test_a_tokenizer_without_a_pad_token_pads_with_eos_and_the_model_pools_befor
 
 
 @pytest.mark.parametrize("call, message", [
-    (lambda: RewardSet.from_specs([reward_model(num_labels=2)], processing_classes=build_tokenizer()),
+    (lambda: reward_set([reward_model(num_labels=2)], processing_classes=build_tokenizer()),
      "reward_funcs: reward model 'LlamaForSequenceClassification' (LlamaForSequenceClassification) has num_labels 2; a reward "
      "model is a sequence-classification model with num_labels=1"),
-    (lambda: RewardSet.from_specs([reward_model()]),
+    (lambda: reward_set([reward_model()]),
      "reward_processing_classes: reward model 'LlamaForSequenceClassification' has no name_or_path to load a tokenizer from"),
-    (lambda: RewardSet.from_specs([reward_model(), "exact_match"], processing_classes=[build_tokenizer()]),
+    (lambda: reward_set([reward_model(), "exact_match"], processing_classes=[build_tokenizer()]),
      "reward_processing_classes: 1 given for 2 reward functions; give one per entry of reward_funcs, None for a function"),
-    (lambda: RewardSet.from_specs(["exact_match"], processing_classes=[build_tokenizer()]),
+    (lambda: reward_set(["exact_match"], processing_classes=[build_tokenizer()]),
      "reward_processing_classes: entry 0 is a tokenizer for exact_match, which is a reward function, not a model; give None there"),
-    (lambda: RewardSet.from_specs([3]), "reward_funcs: entry 0 is a int (3), neither a callable nor a reward name, spec or model; "
-     "accepted: a registered reward function ("),
+    (lambda: reward_set(["exact_match", "no_such_reward"]), "reward_funcs: unknown reward function 'no_such_reward'; accepted: a "
+     "registered reward function (char_credit, "),
+    (lambda: reward_set([str(Path(__file__))]), f"reward_funcs: '{__file__}' is a file, neither a reward function nor a model directory; "
+     "accepted: "),
+    (lambda: reward_set([str(Path(__file__).parent)]), f"reward_funcs: '{Path(__file__).parent}' is a directory with no config.json, "
+     "so not a saved model; accepted: a registered reward function (char_credit, "),
+    (lambda: reward_set(["./no/such"]), "reward_funcs: no such model directory './no/such'; accepted: "),
 ])
 def test_bad_reward_models_in_python_are_one_line_config_errors(call, message):
     with pytest.raises(ConfigError) as info:
@@ -136,7 +140,7 @@ def test_bad_reward_models_in_python_are_one_line_config_errors(call, message):
 def test_a_causal_lm_directory_is_not_a_reward_model(tiny_model_dir):
     """AutoModelForSequenceClassification would give it a fresh, random head: refused, naming the missing weight."""
     with pytest.raises(ConfigError, match=r"is not a trained reward model \(score.weight not in its weights: a causal LM\?\)"):
-        RewardSet.from_specs([str(tiny_model_dir)])
+        reward_set([str(tiny_model_dir)])
 
 
 def run_cli(*flags: str) -> subprocess.CompletedProcess:
@@ -146,9 +150,6 @@ def run_cli(*flags: str) -> subprocess.CompletedProcess:
 @pytest.mark.parametrize("make, message", [
     (lambda d: save(d / "two", num_labels=2), "has num_labels 2; a reward model is a sequence-classification model with num_labels=1"),
     (lambda d: save(d / "bare", tokenizer=False), "reward_processing_classes: reward model 'bare' has no tokenizer (none could be loaded"),
-    (lambda d: (d / "empty").mkdir() or d / "empty", "is a directory with no config.json, so not a saved model; accepted: a registered "
-     "reward function (char_credit, "),
-    (lambda d: d / "no" / "such", "reward_funcs: no such model directory '"),
 ])
 def test_the_console_script_refuses_a_bad_reward_model_in_one_line_and_writes_nothing(tmp_path, tiny_model_dir, sevens_jsonl, make,
                                                                                        message):
@@ -177,7 +178,7 @@ def test_a_training_run_scores_with_a_frozen_reward_model_on_the_runs_device(tmp
     model = reward_model(seed=2)
     before = {k: v.clone() for k, v in model.state_dict().items()}
     cfg = GRPOConfig(output_dir=str(tmp_path / "run"), max_steps=2, num_generations=2, prompts_per_step=2, max_completion_length=3,
-                     num_eval_prompts=4, save_steps=0, micro_batch_size=3)
+                     num_eval_prompts=4, save_steps=0, micro_batch_size=3, logging_steps=1)
     trainer = GRPOTrainer(model=str(tiny_model_dir), reward_funcs=[model, "exact_match"], args=cfg, reward_processing_classes=[
         build_tokenizer(), None], train_dataset=Dataset.from_list([{"prompt": f"{i}+1=", "answer": str(i + 1)} for i in range(20)]),
         log=quiet)
@@ -201,7 +202,7 @@ def test_trl_scores_the_same_completions_the_same(rm_dir):
     from transformers import TrainerState
     from trl import GRPOTrainer as TRLTrainer
 
-    rm = RewardSet.from_specs([str(rm_dir)]).funcs[0]
+    rm = reward_set([str(rm_dir)]).funcs[0]
     trl = object.__new__(TRLTrainer)
     trl.__dict__.update(accelerator=Accelerator(cpu=True), args=SimpleNamespace(device=torch.device("cpu"), report_to=[]),
                         is_deepspeed_enabled=False, state=TrainerState(), reward_funcs=[rm.model], reward_processing_classes=[rm.tokenizer],

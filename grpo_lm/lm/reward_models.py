@@ -38,11 +38,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from huggingface_hub import try_to_load_from_cache
 from transformers import AutoModelForSequenceClassification, AutoTokenizer, PreTrainedModel, PreTrainedTokenizerBase
 
 from grpo_lm.errors import ConfigError
 from grpo_lm.lm.chat import is_conversational
 from grpo_lm.lm.models import DTYPES, hub_reachable
+from grpo_lm.lm.scoring import RewardSet
 from reward_fns import REWARD_FUNCS
 
 HUB_ID = re.compile(r"[A-Za-z0-9][\w.-]*/[\w.-]+")
@@ -92,6 +94,39 @@ def model_location(spec: str) -> str | None:
     raise ConfigError(f"reward_funcs: {what} '{spec}'; {accepted()}")
 
 
+def reward_set(entries: Sequence[Any], weights: Sequence[float] | None = None, params: Mapping[str, dict[str, Any]] | None = None,
+               processing_classes: Any = None, options: RewardModelOptions | None = None) -> RewardSet:
+    """The reward set of ``reward_funcs`` entries (:meth:`RewardSet.from_specs`), each reward model among them loaded with its
+    entry of ``processing_classes`` (TRL's ``reward_processing_classes``: one tokenizer, or one per entry, None for a function)
+    and run as ``options`` says."""
+    params = dict(params or {})
+    tokenizers = _one_per_entry(processing_classes, len(entries))
+    funcs: list[Any] = []
+    for i, (entry, tokenizer) in enumerate(zip(entries, tokenizers)):
+        location = model_location(entry) if isinstance(entry, str) else None
+        if location is None and not isinstance(entry, PreTrainedModel):
+            if tokenizer is not None:
+                raise ConfigError(f"reward_processing_classes: entry {i} is a tokenizer for {entry if isinstance(entry, str) else 'a callable'}, "
+                                  "which is a reward function, not a model; give None there")
+            funcs.append(entry)
+            continue
+        if isinstance(entry, str) and entry in params:
+            raise ConfigError(f"reward_kwargs: '{entry}' is a reward model, which takes no parameters")
+        funcs.append(load_reward_model(location or entry, tokenizer, options or RewardModelOptions(), f"entry {i}"))
+    return RewardSet.from_specs(funcs, weights, params)
+
+
+def _one_per_entry(processing_classes: Any, n: int) -> list[Any]:
+    """TRL's ``reward_processing_classes`` as one entry per reward function: None (each model's own), one tokenizer, or a list."""
+    if processing_classes is None:
+        return [None] * n
+    given = list(processing_classes) if isinstance(processing_classes, (list, tuple)) else [processing_classes]
+    if len(given) != n:
+        raise ConfigError(f"reward_processing_classes: {len(given)} given for {n} reward functions; give one per entry of "
+                          "reward_funcs, None for a function")
+    return given
+
+
 class RewardModel:
     """A sequence-classification model with its tokenizer, called as a reward function:
     ``fn(prompts, completions, **columns) -> list[float]``, one score per completion."""
@@ -127,28 +162,32 @@ def load_reward_model(entry: str | PreTrainedModel, tokenizer: PreTrainedTokeniz
     """A reward model from a directory or hub id (``entry``: :func:`model_location`'s answer) or a loaded model, with its
     tokenizer (given, else the one saved beside it), frozen on ``options.device``; ``where`` names the entry in messages."""
     if isinstance(entry, str):
-        offline = not Path(entry).is_dir() and not hub_reachable()  # a hub id with no hub in reach may be in the hub cache
+        local = _reachable(entry)
+        if local is None:
+            raise ConfigError(f"reward_funcs: could not load reward model '{entry}' (the hub cannot be reached from here and it is not "
+                              f"in the local hub cache); {accepted()}")
         try:
             model, info = AutoModelForSequenceClassification.from_pretrained(
-                entry, dtype=DTYPES[options.dtype], trust_remote_code=options.trust_remote_code, use_safetensors=True,
-                local_files_only=offline, output_loading_info=True)
+                local, dtype=DTYPES[options.dtype], trust_remote_code=options.trust_remote_code, use_safetensors=True,
+                output_loading_info=True)
         except (OSError, ValueError) as exc:
-            why = "the hub cannot be reached from here and it is not in the local hub cache" if offline else (
-                str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__)
+            why = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
             raise ConfigError(f"reward_funcs: could not load reward model '{entry}' ({why}); {accepted()}") from None
+        model.config._name_or_path = entry  # its name, as given (not the hub cache's snapshot directory)
         if info["missing_keys"]:  # a fresh, random head would score noise
             missing = ", ".join(sorted(info["missing_keys"])[:3])
             raise ConfigError(f"reward_funcs: '{entry}' is not a trained reward model ({missing} not in its weights: a causal LM?); "
                               "give a model that AutoModelForSequenceClassification (num_labels=1) saved")
     else:
-        model = entry
+        model, local = entry, None
     source = getattr(model.config, "_name_or_path", "") or ""
     name = source.rstrip("/").split("/")[-1] or type(model).__name__  # TRL's name: the last part of the model's id or path
     labels = model.config.num_labels
     if labels != 1:
         raise ConfigError(f"reward_funcs: reward model '{name}' ({type(model).__name__}) has num_labels {labels}; a reward model is a "
                           "sequence-classification model with num_labels=1, whose one logit is the reward")
-    tokenizer = tokenizer if tokenizer is not None else _saved_tokenizer(source, name, options)
+    if tokenizer is None:
+        tokenizer = _saved_tokenizer(local or (_reachable(source) if source else None), source, name, options)
     if not isinstance(tokenizer, PreTrainedTokenizerBase):
         raise ConfigError(f"reward_processing_classes: {where} is a {type(tokenizer).__name__}, not a transformers tokenizer")
     if tokenizer.pad_token_id is None:
@@ -163,14 +202,29 @@ def load_reward_model(entry: str | PreTrainedModel, tokenizer: PreTrainedTokeniz
     return RewardModel(model, tokenizer, name, options)
 
 
-def _saved_tokenizer(source: str, name: str, options: RewardModelOptions) -> PreTrainedTokenizerBase:
-    """The tokenizer saved beside the model (TRL's default), refused in one line where there is none."""
+def _reachable(source: str) -> str | None:
+    """Where ``from_pretrained`` can load ``source`` from: itself (a local directory, or a hub id with the hub in reach), its
+    snapshot in the local hub cache, or None. With no hub in reach, transformers would still retry the network for seconds."""
+    if Path(source).is_dir() or hub_reachable():
+        return source
+    try:
+        cached = try_to_load_from_cache(source, "config.json")
+    except ValueError:  # not a valid hub id
+        return None
+    return str(Path(cached).parent) if isinstance(cached, str) else None
+
+
+def _saved_tokenizer(local: str | None, source: str, name: str, options: RewardModelOptions) -> PreTrainedTokenizerBase:
+    """The tokenizer saved beside the model (TRL's default: from ``source``, found at ``local``), refused in one line where
+    there is none."""
     fix = "save its tokenizer beside it (tokenizer.save_pretrained) or pass one in reward_processing_classes"
     if not source:
         raise ConfigError(f"reward_processing_classes: reward model '{name}' has no name_or_path to load a tokenizer from; {fix}")
-    offline = not Path(source).is_dir() and not hub_reachable()
+    if local is None:
+        raise ConfigError(f"reward_processing_classes: reward model '{name}' has no tokenizer (none at '{source}', no hub in reach "
+                          f"and none in the local hub cache); {fix}")
     try:
-        return AutoTokenizer.from_pretrained(source, trust_remote_code=options.trust_remote_code, local_files_only=offline)
+        return AutoTokenizer.from_pretrained(local, trust_remote_code=options.trust_remote_code)
     except (OSError, ValueError, TypeError, KeyError):
         raise ConfigError(f"reward_processing_classes: reward model '{name}' has no tokenizer (none could be loaded from '{source}'); "
                           f"{fix}") from None

@@ -5,7 +5,7 @@ abstain; the reward of a completion is the weighted sum over the functions that 
 A completion on which every function abstains gets reward NaN here, which the trainer turns into
 an advantage of exactly 0. ``async def`` reward functions are awaited concurrently.
 
-A reward model (:mod:`grpo_lm.lm.reward_models`) is one more function here, its scores its values.
+A reward model is one more function here (:class:`grpo_lm.lm.reward_models.RewardModel`), its scores its values.
 
 A reward function that raises, returns the wrong number of values, or returns something that is
 not a finite number stops the run with :class:`RewardFunctionError`, naming the function and the
@@ -24,10 +24,8 @@ from types import MappingProxyType
 from typing import Any
 
 import torch
-from transformers import PreTrainedModel
 
 from grpo_lm.errors import ConfigError, RewardFunctionError
-from grpo_lm.lm.reward_models import RewardModelOptions, accepted, load_reward_model, model_location
 from reward_fns import RewardFunc, RewardSpecError, load_reward_func
 
 
@@ -41,16 +39,11 @@ class RewardSet:
 
     @classmethod
     def from_specs(
-        cls, specs: Sequence[str | RewardFunc | PreTrainedModel], weights: Sequence[float] | None = None,
-        params: Mapping[str, dict[str, Any]] | None = None, processing_classes: Any = None, models: RewardModelOptions | None = None,
+        cls, specs: Sequence[str | RewardFunc], weights: Sequence[float] | None = None, params: Mapping[str, dict[str, Any]] | None = None
     ) -> RewardSet:
         """Resolve ``reward_funcs`` entries with their factory params: names, ``module:fn`` and ``file.py:fn`` specs, or
-        (from the Python API) callables, each named by its ``__name__``, as TRL logs them. A reward model (a model directory,
-        a hub id or a loaded ``PreTrainedModel``) is loaded with its entry of ``processing_classes`` (TRL's
-        ``reward_processing_classes``: one tokenizer, or a list with one per entry, None for a function) and run as ``models``
-        says (:mod:`grpo_lm.lm.reward_models`)."""
+        (from the Python API) callables, each named by its ``__name__``, as TRL logs them."""
         params = dict(params or {})
-        tokenizers = reward_tokenizers(processing_classes, len(specs))
         for spec, p in params.items():
             if not isinstance(p, dict):
                 raise ConfigError(f"reward_kwargs: parameters of '{spec}' must be a mapping of name to value, got {p!r}")
@@ -58,18 +51,7 @@ class RewardSet:
         if unknown:
             raise ConfigError(f"reward_kwargs: parameters given for {', '.join(sorted(unknown))}, which is not in reward_funcs")
         names, funcs = [], []
-        for i, (spec, tokenizer) in enumerate(zip(specs, tokenizers)):
-            location = model_location(spec) if isinstance(spec, str) else None
-            if location is not None or isinstance(spec, PreTrainedModel):
-                if isinstance(spec, str) and spec in params:
-                    raise ConfigError(f"reward_kwargs: '{spec}' is a reward model, which takes no parameters")
-                reward_model = load_reward_model(location or spec, tokenizer, models or RewardModelOptions(), f"entry {i}")
-                names.append(reward_model.__name__)
-                funcs.append(reward_model)
-                continue
-            if tokenizer is not None:
-                raise ConfigError(f"reward_processing_classes: entry {i} is a tokenizer for {spec if isinstance(spec, str) else 'a callable'}, "
-                                  "which is a reward function, not a model; give None there")
+        for i, spec in enumerate(specs):
             if not isinstance(spec, str):
                 names.append(_callable_name(spec, i))
                 funcs.append(spec)
@@ -160,22 +142,16 @@ class RewardSet:
         return torch.tensor([t if c else math.nan for t, c in zip(total, counted)], dtype=torch.float64).float(), per_func
 
 
-def reward_tokenizers(processing_classes: Any, n: int) -> list[Any]:
-    """TRL's ``reward_processing_classes`` as one entry per reward function: None (each model's own), one tokenizer, or a list."""
-    if processing_classes is None:
-        return [None] * n
-    given = list(processing_classes) if isinstance(processing_classes, (list, tuple)) else [processing_classes]
-    if len(given) != n:
-        raise ConfigError(f"reward_processing_classes: {len(given)} given for {n} reward functions; give one per entry of "
-                          "reward_funcs, None for a function")
-    return given
-
-
 def _callable_name(fn: Any, i: int) -> str:
     """The metrics name of reward_funcs entry ``i``, a callable; anything else is refused with what it is."""
+    from transformers import PreTrainedModel
+
+    if isinstance(fn, PreTrainedModel):  # an nn.Module is callable, but not with a reward function's keywords
+        raise ConfigError(f"reward_funcs: entry {i} is a {type(fn).__name__}; a reward model loads through "
+                          "grpo_lm.lm.reward_models.reward_set, which wraps it as a reward function")
     if not callable(fn):
-        raise ConfigError(f"reward_funcs: entry {i} is a {type(fn).__name__} ({fn!r:.40}), neither a callable nor a reward name, "
-                          f"spec or model; {accepted()}")
+        raise ConfigError(f"reward_funcs: entry {i} is a {type(fn).__name__} ({fn!r:.40}), neither a callable nor a reward name "
+                          "or spec (see `grpo-lm rewards`)")
     return getattr(fn, "__name__", type(fn).__name__)
 
 

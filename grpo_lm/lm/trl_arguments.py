@@ -19,7 +19,7 @@ from grpo_lm.errors import ConfigError, EnvironmentFailure
 from grpo_lm.lm.environments import Environment, FactoryEnvironment, ToolEnvironment, factory_environment, function_tools, load_environment
 from grpo_lm.lm.preparation import environment_spec
 from grpo_lm.lm.preparation import reward_names as default_reward_names
-from grpo_lm.lm.reward_models import RewardModelOptions
+from grpo_lm.lm.reward_models import RewardModelOptions, reward_set
 from grpo_lm.lm.scoring import RewardSet
 
 RewardFuncs = str | Callable[..., Any] | PreTrainedModel | list[str | Callable[..., Any] | PreTrainedModel]
@@ -128,5 +128,5 @@ def load_rewards(cfg: GRPOConfig, reward_funcs: RewardFuncs | None, reward_proce
     entries = [] if reward_funcs is None and given_env and not cfg.reward_funcs else reward_entries(cfg, reward_funcs)
     models = RewardModelOptions(device=PartialState().device, dtype=cfg.dtype, trust_remote_code=cfg.trust_remote_code,
                                 batch_size=cfg.micro_batch_size, chat_template_kwargs=dict(cfg.chat_template_kwargs or {}))
-    rewards = RewardSet.from_specs(entries, cfg.reward_weights, cfg.reward_kwargs, reward_processing_classes, models)
+    rewards = reward_set(entries, cfg.reward_weights, cfg.reward_kwargs, reward_processing_classes, models)
     return rewards, [e if isinstance(e, str) else name for e, name in zip(entries, rewards.names)]
