@@ -142,7 +142,7 @@ class RewardConfig:
 
     # --- rewards and evaluation ---
     reward_funcs: list[str] = field(default_factory=list)
-    """Reward functions: registered names (see `grpo-lm rewards`), `package.module:function`, or `path/to/file.py:function` (that file is executed as code). Empty means the task's default."""
+    """Reward functions: registered names (see `grpo-lm rewards`), `package.module:function`, or `path/to/file.py:function` (that file is executed as code); or reward models: a directory that save_pretrained wrote (an AutoModelForSequenceClassification with num_labels 1, its tokenizer beside it) or a hub id. Empty means the task's default."""
     reward_weights: list[float] | None = None
     """One weight per reward function for their weighted sum; default all 1."""
     reward_kwargs: dict = field(default_factory=dict)

@@ -14,6 +14,10 @@
 4. Saved with its tokenizer, then GRPO on the built-in tiny model with ``reward_funcs=<that directory>``, and no other reward.
 5. The policy's held-out mean reward-model score and exact-match accuracy (the true task metric), before and after.
 
+Measured (2 CPU cores, seed 0, reversal, about 2 minutes when the cores are free): held-out preference accuracy 0.86, yet
+GRPO against this reward model alone raises its score and drives exact-match accuracy to about 0: the policy finds answers
+the model scores above any true reversal (reward hacking), with beta 0.1 too. results.md has the figures of a run.
+
 Writes preferences_{train,heldout}.jsonl, reward_model/, grpo/ (the run), results.json, results.md and rlhf_example.png
 under --out, and prints the table.
 """
@@ -64,6 +68,8 @@ class RLHFArgs:
     """The reward model's AdamW learning rate (constant)."""
     max_steps: int = 300
     """GRPO generation steps (the built-in preset's other options: 16 prompts x 8 completions a step, learning rate 1e-4)."""
+    beta: float = 0.0
+    """GRPO's KL weight to the starting policy (the preset's 0: nothing holds the policy near the answers it knew)."""
     eval_steps: int = 100
     """Held-out greedy evaluation interval of the GRPO run (also before the first step and after the last)."""
     seed: int = 0
@@ -245,7 +251,7 @@ def main(argv: list[str]) -> int:
           f"policy's own greedy answers its AUC is {before['rm_auc']:.3f}", flush=True)
 
     grpo_args = GRPOConfig(task=task, output_dir=str(out / "grpo"), overwrite=True, seed=args.seed, max_steps=args.max_steps,
-                           eval_steps=args.eval_steps, save_steps=0, report_to="none")
+                           eval_steps=args.eval_steps, save_steps=0, report_to="none", beta=args.beta)
     summary = GRPOTrainer(model="builtin:tiny", reward_funcs=str(rm_dir), args=grpo_args).train()
     after = judge_policy(loaded, str(out / "grpo" / "final"), eval_rows)
     name = loaded.__name__
@@ -258,7 +264,8 @@ def main(argv: list[str]) -> int:
         "num_eval_prompts": summary["num_eval_prompts"], "wall_seconds": round(time.perf_counter() - start, 1),
     }
     table = [
-        f"RLHF on the built-in tiny model ({task}, seed {args.seed}, reward model from the {args.init}, {args.max_steps} GRPO steps)",
+        f"RLHF on the built-in tiny model ({task}, seed {args.seed}, reward model from the {args.init}, {args.max_steps} GRPO steps, "
+        f"beta {args.beta:g})",
         "",
         "| | before GRPO | after GRPO |",
         "|---|---|---|",
