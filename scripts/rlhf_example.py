@@ -176,7 +176,7 @@ def judge_policy(rm: RewardModel, model_path: str, rows: list[dict[str, Any]]) -
     return {"accuracy": sum(correct) / len(rows), "rm_score": sum(scores) / len(scores), "rm_auc": auc}
 
 
-def plot(curve: list[dict[str, float]], run_dir: Path, name: str, path: Path) -> None:
+def plot(curve: list[dict[str, float]], run_dir: Path, name: str, initial: dict[str, float], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -193,14 +193,15 @@ def plot(curve: list[dict[str, float]], run_dir: Path, name: str, path: Path) ->
     ax_batch.plot([b[0] for b in batch], moving_average([b[1] for b in batch]), label="batch reward-model score (smoothed)")
     ax_batch.set_title("GRPO: the reward it optimises")
     ax_batch.set_xlabel("GRPO step")
-    points = [(r["step"], r["eval/accuracy"], r[f"eval/rewards/{name}/mean"]) for r in rows if "eval/accuracy" in r]
+    points = [(0, initial["accuracy"], initial[f"rewards/{name}/mean"])]  # before the first step
+    points += [(r["step"], r["eval/accuracy"], r[f"eval/rewards/{name}/mean"]) for r in rows if "eval/accuracy" in r]
     ax_eval.plot([p[0] for p in points], [p[1] for p in points], marker="o", ms=3, color="tab:green", label="held-out accuracy (true)")
     ax_eval.set_xlabel("GRPO step")
     ax_eval.set_ylabel("exact-match accuracy")
     twin = ax_eval.twinx()
     twin.plot([p[0] for p in points], [p[2] for p in points], marker="s", ms=3, color="tab:purple", label="held-out reward-model score")
     twin.set_ylabel("mean reward-model score")
-    ax_eval.set_title("held-out, greedy (after each eval interval)")
+    ax_eval.set_title("held-out, greedy")
     for ax in (ax_rm, ax_batch, ax_eval, twin):
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right" if ax is not twin else "center right")
@@ -279,7 +280,7 @@ def main(argv: list[str]) -> int:
     ]
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     (out / "results.md").write_text("\n".join(table) + "\n")
-    plot(curve, out / "grpo", name, out / "rlhf_example.png")
+    plot(curve, out / "grpo", name, initial, out / "rlhf_example.png")
     print("\n".join(table))
     return 0
 
