@@ -143,7 +143,7 @@ class RewardConfig:
 
     # --- rewards and evaluation ---
     reward_funcs: list[str] = field(default_factory=list)
-    """Reward functions: registered names (see `grpo-lm rewards`), `package.module:function`, or `path/to/file.py:function` (that file is executed as code). Empty means the task's default."""
+    """Reward functions: registered names (see `grpo-lm rewards`), `package.module:function`, or `path/to/file.py:function` (that file is executed as code); or reward models: a directory that save_pretrained wrote (an AutoModelForSequenceClassification with num_labels 1, its tokenizer beside it) or a hub id. Empty means the task's default."""
     reward_weights: list[float] | None = None
     """One weight per reward function for their weighted sum; default all 1."""
     reward_kwargs: dict = field(default_factory=dict)
@@ -229,7 +229,7 @@ class GRPOConfig(ObjectiveConfig, SamplingConfig, RewardConfig, TaskConfig, Mode
 
     # --- memory and speed ---
     micro_batch_size: int = 0
-    """Completions per forward/backward pass; gradients are accumulated over the batch, so it changes memory, not the maths. 0 = the whole batch."""
+    """Completions per forward/backward pass; gradients are accumulated over the batch, so it changes memory, not the maths. 0 = the whole batch. Reward models score this many rows per forward too."""
     gradient_accumulation_steps: int = 1
     """Shards of the step's prompts each process samples and backpropagates in turn, one optimizer update over all of them. Each process takes prompts_per_step / (processes x this) prompts per shard; the update is that of the whole step, so 1 process with 2 equals 2 processes with 1."""
     fsdp: str | None = None
