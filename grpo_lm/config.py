@@ -43,6 +43,7 @@ from grpo_lm.config_checks import (
 )
 from grpo_lm.errors import ConfigError
 from grpo_lm.losses import LOSS_TYPES
+from grpo_lm.objective_config import ObjectiveConfig
 from grpo_lm.presets import apply_task_presets, task_presets
 from grpo_lm.trl_options import normalise_trl_values, resolve_trl_names, take_trl_model_options
 
@@ -107,7 +108,7 @@ class TaskConfig:
     dataset_test_split: str = "test"
     """Held-out split of dataset_name; when it is missing, eval_fraction of the train split is held out."""
     eval_fraction: float = 0.1
-    """Fraction of a dataset without a test split held out for evaluation."""
+    """Fraction of a dataset without a test split held out for evaluation; a run that never evaluates holds nothing out and trains on it all, as TRL."""
     prompt_column: str = "prompt"
     """Column of the dataset holding the prompt: text, or a conversation (a list of {"role", "content"} messages, rendered with the tokenizer's chat template)."""
     answer_column: str = "answer"
@@ -118,8 +119,8 @@ class TaskConfig:
     # --- completion and prompt lengths ---
     max_completion_length: int = 512
     """Most new tokens sampled per completion; a completion that hits it without EOS counts as clipped (TRL's 512; the built-in tasks' preset 8)."""
-    min_completion_length: int = 1
-    """EOS is forbidden before this many new tokens, in training, evaluation and generate (generate's min_new_tokens). Equal to max_completion_length, every completion has that length, as benchmarks want."""
+    min_completion_length: int = 0
+    """EOS is forbidden before this many new tokens, in training, evaluation and generate (generate's min_new_tokens); 0, as TRL, lets a completion be EOS alone (the built-in tasks' preset 1). Equal to max_completion_length, every completion has that length, as benchmarks want."""
     generation_kwargs: dict | None = None
     """TRL's extra generate() keywords: only {"min_new_tokens": N} is taken (it sets min_completion_length); other keys are refused."""
     max_prompt_length: int | None = None
@@ -142,7 +143,7 @@ class RewardConfig:
 
     # --- rewards and evaluation ---
     reward_funcs: list[str] = field(default_factory=list)
-    """Reward functions: registered names (see `grpo-lm rewards`), `package.module:function`, or `path/to/file.py:function` (that file is executed as code). Empty means the task's default."""
+    """Reward functions: registered names (see `grpo-lm rewards`), `package.module:function`, or `path/to/file.py:function` (that file is executed as code); or reward models: a directory that save_pretrained wrote (an AutoModelForSequenceClassification with num_labels 1, its tokenizer beside it) or a hub id. Empty means the task's default."""
     reward_weights: list[float] | None = None
     """One weight per reward function for their weighted sum; default all 1."""
     reward_kwargs: dict = field(default_factory=dict)
@@ -170,7 +171,7 @@ class SamplingConfig:
 
 @checked_options
 @dataclass
-class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
+class GRPOConfig(ObjectiveConfig, SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     """Options of ``grpo-lm train``."""
 
     # --- groups and batch ---
@@ -197,10 +198,12 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     """CoRPO (arXiv 2511.04439): baseline max(group mean, threshold), so an answer rewarded below the threshold never gets a positive advantage. Needs scale_rewards: none."""
     scale_rewards: Literal["group", "batch", "none"] = "group"  # TRL's true and false mean group and none
     """Divide centred rewards by the std of each group (GRPO), of the whole batch, or not at all (Dr. GRPO)."""
-    unbiased_std: bool = False
-    """Use the sample std (1/(G-1), as TRL) instead of the population std (1/G, as the overview)."""
+    unbiased_std: bool = True
+    """Scale by the sample std (1/(G-1)), as TRL's nanstd; false is the population std (1/G) of the overview, the built-in tasks' preset."""
+    multi_objective_aggregation: Literal["sum_then_normalize", "normalize_then_sum"] = "sum_then_normalize"
+    """With several reward functions: normalise their weighted sum within the group (GRPO), or, as GDPO, standardise each function within its group, sum with the weights, and standardise the sum over the batch."""
     loss_type: Literal[LOSS_TYPES] = "dapo"  # type: ignore[valid-type]  # the names grpo_lm.losses implements, read at run time
-    """TRL's default dapo = clipped surrogate, token mean over the batch; grpo = mean of per-sequence token means (the built-in tasks' preset); dr_grpo = token sum / (sequences * max_completion_length); reg_grpo = Reg-GRPO's squared error between group-standardised sequence log-ratios and advantages, no clip."""
+    """TRL's default dapo = clipped surrogate, token mean over the batch; grpo = mean of per-sequence token means (the built-in tasks' preset); dr_grpo = token sum / (sequences * max_completion_length); bnpo = dapo here (TRL's local-batch token mean); luspo = token sum per sequence, mean over sequences; cispo, sapo, vespo = MiniMax-M1's capped-ratio, SAPO's soft-gated and VESPO's gamma-weighted losses; reg_grpo = Reg-GRPO's squared error between group-standardised sequence log-ratios and advantages, no clip."""
     importance_sampling_level: Literal["token", "sequence"] = "token"
     """token = per-token ratios (GRPO); sequence = GSPO's sequence ratio exp(mean token log-ratio), clipped per sequence."""
     baseline: Literal["group_mean", "ema", "gaussian", "none"] = "group_mean"
@@ -216,7 +219,7 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     epsilon: float = 0.2
     """Lower clip of the ratio, 1 - epsilon (and the upper one unless epsilon_high is set)."""
     epsilon_high: float | None = None
-    """Upper clip 1 + epsilon_high (DAPO's clip-higher uses 0.28); default epsilon."""
+    """Upper clip 1 + epsilon_high (DAPO's clip-higher uses 0.28); default epsilon. For loss_type cispo it is the ratio's cap itself, default 5.0 (TRL's)."""
     beta: float = 0.0
     """Weight of the k3 KL to a frozen copy of the starting model (DeepSeekMath used 0.04). 0 loads no reference model."""
     use_bias_correction_kl: bool = True
@@ -226,7 +229,7 @@ class GRPOConfig(SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
 
     # --- memory and speed ---
     micro_batch_size: int = 0
-    """Completions per forward/backward pass; gradients are accumulated over the batch, so it changes memory, not the maths. 0 = the whole batch."""
+    """Completions per forward/backward pass; gradients are accumulated over the batch, so it changes memory, not the maths. 0 = the whole batch. Reward models score this many rows per forward too."""
     gradient_accumulation_steps: int = 1
     """Shards of the step's prompts each process samples and backpropagates in turn, one optimizer update over all of them. Each process takes prompts_per_step / (processes x this) prompts per shard; the update is that of the whole step, so 1 process with 2 equals 2 processes with 1."""
     fsdp: str | None = None

@@ -155,7 +155,7 @@ def test_bad_input_is_one_config_error_and_writes_nothing(tmp_path, tiny_chat_mo
 
 @pytest.mark.parametrize("kw, message", [
     (dict(use_vllm=True), "use_vllm: a TRL GRPOConfig option that grpo-lm does not implement"),
-    (dict(loss_type="cispo"), "loss_type: 'cispo' is a TRL variant that grpo-lm does not implement"),
+    (dict(lr_scheduler_type="polynomial"), "lr_scheduler_type: 'polynomial' is a TRL variant that grpo-lm does not implement"),
     (dict(lerning_rate=1e-3), "unknown option 'lerning_rate'; did you mean 'learning_rate'"),
     (dict(per_device_train_batch_size=6), "per_device_train_batch_size: 6 completions"),
     (dict(prompts_per_step=4, per_device_train_batch_size=16), "set one of them"),
@@ -170,7 +170,7 @@ def test_trl_options_we_do_not_implement_are_refused_by_name(kw, message):
      "message 0 has no 'content'"),
     ({}, ["--use_vllm", "true"], "use_vllm: a TRL GRPOConfig option that grpo-lm does not implement"),
     ({"trl.yaml": "use_vllm: true\n"}, ["--config", "{trl}"], "use_vllm: a TRL GRPOConfig option that grpo-lm does not implement"),
-    ({}, ["--loss_type", "cispo"], "loss_type: 'cispo' is a TRL variant that grpo-lm does not implement"),
+    ({}, ["--lr_scheduler_type", "polynomial"], "lr_scheduler_type: 'polynomial' is a TRL variant that grpo-lm does not implement"),
     ({}, ["--reward_funcs", "no_such_reward"], "reward_funcs: unknown reward function 'no_such_reward'"),
 ])
 def test_cli_refuses_bad_input_with_one_line(tmp_path, tiny_model_dir, files, flags, message):
@@ -182,9 +182,13 @@ def test_cli_refuses_bad_input_with_one_line(tmp_path, tiny_model_dir, files, fl
     assert done.returncode == 2, done.stderr
     assert message in done.stderr and len(done.stderr.strip().splitlines()) == 1, done.stderr
     assert not (tmp_path / "run").exists()
-    # With TRL's default value the option changes nothing, so it is accepted (here: until the missing data stops the run).
-    assert "use_vllm" not in subprocess.run([str(cli), "train", "--use_vllm", "false", "--dataset_name", "none.jsonl"],
-                                            capture_output=True, text=True).stderr
+
+
+def test_cli_takes_a_trl_option_at_trls_default():
+    """With TRL's default value the option changes nothing, so it is accepted (here: until the missing data stops the run)."""
+    cli = Path(sys.executable).with_name("grpo-lm")
+    done = subprocess.run([str(cli), "train", "--use_vllm", "false", "--dataset_name", "none.jsonl"], capture_output=True, text=True)
+    assert done.returncode == 2 and "use_vllm" not in done.stderr and "none.jsonl" in done.stderr, done.stderr
 
 
 def test_cli_refuses_conversations_for_a_model_without_a_chat_template(tmp_path, tiny_model_dir):
@@ -299,3 +303,15 @@ def test_held_out_prompts_that_are_also_train_prompts_are_counted_in_a_warning(t
     GRPOTrainer(model=str(tiny_model_dir), reward_funcs=completion_length, args=trl_config(tmp_path / "run", max_steps=1),
                 train_dataset=Dataset.from_list(rows), log=lambda *a: lines.append(" ".join(map(str, a))))
     assert any(re.match(r"warning: [1-4] of the 4 held-out prompts also appear in the train split", line) for line in lines), lines
+
+
+def test_a_run_without_evaluation_trains_on_all_its_data_as_trl(tmp_path, tiny_model_dir):
+    rows = Dataset.from_list([{"prompt": f"{i}+1=", "answer": str(i + 1)} for i in range(40)])
+    quiet = GRPOTrainer(model=str(tiny_model_dir), reward_funcs=completion_length, args=trl_config(tmp_path / "a", num_eval_prompts=None),
+                        train_dataset=rows,
+                        log=lambda *_: None)
+    assert (len(quiet.data["train"]), len(quiet.data["test"])) == (40, 0)
+    held = GRPOTrainer(model=str(tiny_model_dir), reward_funcs=completion_length, train_dataset=rows, log=lambda *_: None,
+                       args=trl_config(tmp_path / "b", eval_strategy="steps", eval_steps=2))
+    assert (len(held.data["train"]), len(held.data["test"])) == (36, 4)  # eval_fraction 0.1 held out for evaluation
+    assert quiet.train()["final_eval"] is None

@@ -33,7 +33,7 @@ PYTHON_NAMES = {"resume": "GRPOConfig(resume=True) or train(resume_from_checkpoi
 """How the Python API's messages name the resume and overwrite options (``GRPOTrainer.option_names``)."""
 
 
-def run_name(cfg: GRPOConfig, *, builtin_data: bool, reward_names: Sequence[str], env_name: str | None) -> str:
+def run_name(cfg: GRPOConfig, builtin_data: bool, reward_names: Sequence[str], env_name: str | None) -> str:
     """The default output directory's name: the built-in task's, else the data's and the rewards' (or the environment's)."""
     if builtin_data:
         return cfg.task

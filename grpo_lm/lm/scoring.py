@@ -5,6 +5,8 @@ abstain; the reward of a completion is the weighted sum over the functions that 
 A completion on which every function abstains gets reward NaN here, which the trainer turns into
 an advantage of exactly 0. ``async def`` reward functions are awaited concurrently.
 
+A reward model is one more function here (:class:`grpo_lm.lm.reward_models.RewardModel`), its scores its values.
+
 A reward function that raises, returns the wrong number of values, or returns something that is
 not a finite number stops the run with :class:`RewardFunctionError`, naming the function and the
 sample: never a silent 0.
@@ -144,9 +146,9 @@ def _callable_name(fn: Any, i: int) -> str:
     """The metrics name of reward_funcs entry ``i``, a callable; anything else is refused with what it is."""
     from transformers import PreTrainedModel
 
-    if isinstance(fn, PreTrainedModel):
-        raise ConfigError(f"reward_funcs: entry {i} is a {type(fn).__name__}; reward models are not supported, "
-                          "wrap it in a function that scores the completions")
+    if isinstance(fn, PreTrainedModel):  # an nn.Module is callable, but not with a reward function's keywords
+        raise ConfigError(f"reward_funcs: entry {i} is a {type(fn).__name__}; a reward model loads through "
+                          "grpo_lm.lm.reward_models.reward_set, which wraps it as a reward function")
     if not callable(fn):
         raise ConfigError(f"reward_funcs: entry {i} is a {type(fn).__name__} ({fn!r:.40}), neither a callable nor a reward name "
                           "or spec (see `grpo-lm rewards`)")

@@ -55,7 +55,15 @@ from grpo_lm.lm.rollouts import Sampler
 from grpo_lm.lm.run_dir import OWN_FILES, PYTHON_NAMES, RUN_MARKERS, nothing_to_do, output_dir, resume_point, run_config, run_name
 from grpo_lm.lm.run_log import RunLog
 from grpo_lm.lm.tasks import has_answers, overlapping_prompts
-from grpo_lm.lm.trl_arguments import RewardFuncs, build_environment, load_rewards, model_argument, optimizers_argument, peft_argument
+from grpo_lm.lm.trl_arguments import (
+    RewardFuncs,
+    RewardTokenizers,
+    build_environment,
+    load_rewards,
+    model_argument,
+    optimizers_argument,
+    peft_argument,
+)
 from grpo_lm.lm.update import Updater, build_optimizer
 from grpo_lm.outputs import peak_memory_mb, read_jsonl
 from grpo_lm.trackers import check_tracker, start_tracker
@@ -69,11 +77,11 @@ class GRPOTrainer:
 
     Args:
         model: a local path or hub id, or a loaded ``PreTrainedModel``.
-        reward_funcs: a callable, a registered name or spec (``grpo-lm rewards``), or a list of them.
+        reward_funcs: a callable, a registered name or spec (``grpo-lm rewards``), a reward model (a directory, a hub id or loaded), or a list.
         args: a :class:`grpo_lm.GRPOConfig`; TRL's option names are fields of it.
         train_dataset: a ``datasets.Dataset`` with a ``prompt`` column (text or messages) and, for accuracy, ``answer``.
         eval_dataset: the held-out ``Dataset``; without it ``eval_fraction`` of ``train_dataset`` is held out.
-        processing_class: the tokenizer; default the model's own.
+        processing_class, reward_processing_classes: the policy's tokenizer (default its own); one per reward function (None: a model's own).
         peft_config: a ``peft.LoraConfig``: train that adapter instead of every weight (``use_peft``).
         tools: TRL's ``tools``: typed, docstringed functions the model may call (the chat template's ``<tool_call>`` format for
             conversational prompts, ``<tool>name(args)</tool>`` for text); the final answer is scored by ``reward_funcs``.
@@ -91,10 +99,10 @@ class GRPOTrainer:
     option_names = PYTHON_NAMES  # how messages name the resume and overwrite options; the CLI's subclass names its flags
 
     def __init__(self, model: str | PreTrainedModel | None = None, reward_funcs: RewardFuncs | None = None, args: GRPOConfig | None = None,
-                 train_dataset: Dataset | None = None, eval_dataset: Dataset | None = None,
-                 processing_class: PreTrainedTokenizerBase | None = None, peft_config: LoraConfig | None = None,
-                 tools: Sequence[Callable[..., Any]] | None = None, environment_factory: Callable[[], Any] | None = None,
-                 callbacks: Sequence[Any] | None = None, optimizers: tuple[Any, Any] = (None, None), log: Any = print):
+                 train_dataset: Dataset | None = None, eval_dataset: Dataset | None = None, processing_class: PreTrainedTokenizerBase | None = None,
+                 reward_processing_classes: RewardTokenizers | None = None, callbacks: Sequence[Any] | None = None,
+                 optimizers: tuple[Any, Any] = (None, None), peft_config: LoraConfig | None = None,
+                 tools: Sequence[Callable[..., Any]] | None = None, environment_factory: Callable[[], Any] | None = None, log: Any = print):
         cfg = args if args is not None else GRPOConfig()
         if not isinstance(cfg, GRPOConfig):
             raise ConfigError(f"args: expected a grpo_lm.GRPOConfig, got {type(cfg).__module__}.{type(cfg).__name__}; "
@@ -117,17 +125,16 @@ class GRPOTrainer:
         # Everything that can be checked is checked before the output directory is touched: an error
         # never leaves a half-made run, nor deletes the run that --overwrite would have replaced.
         check_tracker(cfg.report_to)
-        self.rewards, self.reward_specs = load_rewards(cfg, reward_funcs, given_env=bool(tools) or environment_factory is not None)
+        self.rewards, self.reward_specs = load_rewards(cfg, reward_funcs, reward_processing_classes, tools, environment_factory)
         # The held-out line and plot lead with exact-match accuracy for a built-in task or the default reward (itself an exact
         # match), and with the rewards the user chose otherwise: those are what the run optimises.
         own_rewards = not self.builtin_data and (reward_funcs is not None or bool(cfg.reward_funcs))
         self.data_name = cfg.task if self.builtin_data else cfg.dataset_name if cfg.dataset_name else "train_dataset"
-        self.data, data_key = load_data(cfg, train_dataset, eval_dataset)
+        self.data, data_key = load_data(cfg, train_dataset, eval_dataset, hold_out=cfg.evaluates)
         self.env_name, self.env, env_tools = build_environment(cfg, self.rewards.names, tools, environment_factory)
         self.has_answers = has_answers(self.data)
         cfg.resolve_max_steps(len(self.data["train"]))
-        self.output_dir = output_dir(cfg, lambda: run_name(cfg, builtin_data=self.builtin_data, reward_names=self.rewards.names,
-                                                           env_name=self.env_name))
+        self.output_dir = output_dir(cfg, lambda: run_name(cfg, self.builtin_data, self.rewards.names, self.env_name))
         if cfg.resume:  # certain now; whether the directory may hold a run is known at train(), which may be told to resume
             check_run_dir(self.output_dir, markers=RUN_MARKERS, resume=True, overwrite=cfg.overwrite, names=self.option_names)
         with state.main_process_first():  # the main process builds and caches the built-in model; the others then load it
@@ -156,8 +163,7 @@ class GRPOTrainer:
         if cfg.use_peft:
             model = add_lora_adapter(model, r=cfg.lora_r, alpha=cfg.lora_alpha, dropout=cfg.lora_dropout,
                                      target_modules=cfg.lora_target_modules, config=self.peft_config)
-        # GRPOConfig(resume=True): the checkpoint is read now, after the reference was copied from the starting policy and the
-        # adapter added, so that a run that cannot resume stops before anything is printed. train() may be told another one.
+        # GRPOConfig(resume=True) reads its checkpoint now (after the reference copy and the adapter), before anything is printed.
         self._resume = functools.partial(resume_point, self.output_dir, sharded=self.sharded, use_peft=cfg.use_peft, log=self.log,
                                          names=self.option_names)
         self.resume_from, self.resume_state = self._resume(True, model) if cfg.resume else (None, None)
