@@ -96,7 +96,7 @@ def test_the_run_log_alone_writes_one_row_per_logging_window(tmp_path):
                                learning_rate=lr, step_time=0.5, peak_mb=peak)
         log.add(row)
     assert row["frac_reward_zero_std"] == 0.5  # the first group's two rewards are equal
-    assert row["reward_std"] == pytest.approx(0.5)  # the groups' population stds, 0 and 1, averaged
+    assert row["reward_std"] == pytest.approx((2 / 3) ** 0.5)  # the batch's sample std, as TRL logs it: mean 1, squares 0+0+1+1 over 3
     assert row["completions/clipped_ratio"] == 0.25 and row["rewards/r/mean"] == 1.0
     log.write_metrics(step=2)
     [written] = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
