@@ -61,7 +61,8 @@ def evaluate(argv: list[str]) -> int:
     rows = data["test"].select(range(min(cfg.num_eval_prompts, len(data["test"])))).to_list()
     result = run_eval(model, tokenizer, rows, max_completion_length=cfg.max_completion_length,
                       rewards=RewardSet.from_specs(reward_names(cfg), cfg.reward_weights, cfg.reward_kwargs),
-                      chat_template_kwargs=cfg.chat_template_kwargs, min_new_tokens=cfg.min_completion_length)
+                      chat_template_kwargs=cfg.chat_template_kwargs, min_new_tokens=cfg.min_completion_length,
+                      generation_kwargs=cfg.generation_kwargs)
     result = {"model": cfg.model_name_or_path, "task": cfg.dataset_name or cfg.task, "num_prompts": len(rows), **result}
     print(json.dumps(result))
     if cfg.output_json:
@@ -85,7 +86,8 @@ def generate(argv: list[str]) -> int:
     set_seed(cfg.seed)  # the same seed samples the same completions
     rollout = sample(model, tokenizer, [p for p in prompts for _ in range(cfg.num_samples)], greedy=greedy,
                      max_completion_length=cfg.max_completion_length, temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k,
-                     chat_template_kwargs=cfg.chat_template_kwargs, min_new_tokens=cfg.min_completion_length)
+                     chat_template_kwargs=cfg.chat_template_kwargs, min_new_tokens=cfg.min_completion_length,
+                     repetition_penalty=cfg.repetition_penalty, min_p=cfg.min_p, generation_kwargs=cfg.generation_kwargs)
     shown = render_prompts(tokenizer, prompts, cfg.chat_template_kwargs)  # as the model saw them
     for i, text in enumerate(rollout.texts):
         print(f"{shown[i // cfg.num_samples]}{text}")

@@ -26,6 +26,7 @@ from __future__ import annotations
 import copy
 import math
 import os
+import typing
 from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
@@ -41,10 +42,9 @@ from grpo_lm.config_checks import (
     check_task_options,
     checked_options,
 )
-from grpo_lm.errors import ConfigError
 from grpo_lm.losses import LOSS_TYPES
 from grpo_lm.presets import apply_task_presets, task_presets
-from grpo_lm.trl_options import normalise_trl_values, resolve_trl_names, take_trl_model_options
+from grpo_lm.trl_options import normalise_trl_values, resolve_trl_names, take_generation_kwargs, take_trl_model_options
 
 DEFAULT_NUM_EVAL_PROMPTS = 500
 """Held-out prompts scored at each evaluation when num_eval_prompts is not given."""
@@ -121,18 +121,15 @@ class TaskConfig:
     min_completion_length: int = 1
     """EOS is forbidden before this many new tokens, in training, evaluation and generate (generate's min_new_tokens). Equal to max_completion_length, every completion has that length, as benchmarks want."""
     generation_kwargs: dict | None = None
-    """TRL's extra generate() keywords: only {"min_new_tokens": N} is taken (it sets min_completion_length); other keys are refused."""
+    """TRL's extra generate() keywords, which win over the options they name (min_new_tokens sets min_completion_length; temperature, top_p, top_k, min_p, repetition_penalty set theirs); the others (no_repeat_ngram_size, suppress_tokens, ...) go to generate, which then samples instead of fast_decoder; a key that generate does not know or that would break the rollout (max_new_tokens, num_return_sequences, do_sample false, output_*) is refused."""
     max_prompt_length: int | None = None
     """Prompts longer than this many tokens (after the chat template) are refused before training starts; default none (TRL has no such cap): only the model's context limits a prompt and its completion."""
 
     def __post_init__(self) -> None:
         self.chat_template_kwargs = dict(self.chat_template_kwargs or {})  # TRL's None: no extra keywords
-        kwargs = dict(self.generation_kwargs or {})
-        if "min_new_tokens" in kwargs:
-            self.min_completion_length = coerce("generation_kwargs", kwargs.pop("min_new_tokens"), int)
-        if kwargs:
-            raise ConfigError(f"generation_kwargs: {', '.join(map(repr, kwargs))} not taken here (only min_new_tokens); remove it")
-        self.generation_kwargs = {}  # taken: the value now lives in min_completion_length
+        hints = typing.get_type_hints(type(self))
+        for name, value in take_generation_kwargs(self).items():  # the keys that name an option set it; generate gets the rest
+            setattr(self, name, coerce("generation_kwargs", value, hints[name]))
         check_task_options(self)
 
 
@@ -163,6 +160,10 @@ class SamplingConfig:
     """Nucleus sampling: keep the smallest set of tokens whose probability reaches top_p."""
     top_k: int = 0
     """Keep only the k most likely tokens when sampling; 0 turns it off."""
+    min_p: float | None = None
+    """Min-p sampling: drop the tokens less likely than min_p times the most likely one (after temperature, top_k and top_p); null turns it off, and then a checkpoint's own generation_config min_p applies, as in TRL."""
+    repetition_penalty: float = 1.0
+    """Divide the logits of the tokens already in the prompt or the completion by this (multiply the negative ones), in training and evaluation; 1.0 turns it off, and a checkpoint's own generation_config value is not applied, as in TRL."""
 
     def __post_init__(self) -> None:
         check_sampling_options(self)

@@ -178,10 +178,14 @@ def check_reward_options(cfg: Any) -> None:
 
 
 def check_sampling_options(cfg: Any) -> None:
-    """temperature, top_p and top_k."""
+    """temperature, top_p, top_k, min_p and repetition_penalty."""
     if cfg.temperature <= 0:
         raise ConfigError(f"temperature: must be > 0 (use greedy decoding instead), got {cfg.temperature}")
     if not 0 < cfg.top_p <= 1:
         raise ConfigError(f"top_p: must be in (0, 1], got {cfg.top_p}")
     if cfg.top_k < 0:
         raise ConfigError(f"top_k: must be >= 0, got {cfg.top_k}")
+    if cfg.min_p is not None and not 0 <= cfg.min_p <= 1:
+        raise ConfigError(f"min_p: must be in [0, 1] (or null for none), got {cfg.min_p}")
+    if cfg.repetition_penalty <= 0:
+        raise ConfigError(f"repetition_penalty: must be > 0 (1.0 is none), got {cfg.repetition_penalty}")

@@ -25,7 +25,7 @@ from transformers import (
 
 from grpo_lm.config import GRPOConfig
 from grpo_lm.lm import fast_kernels, fast_weights
-from grpo_lm.lm.generation import sample
+from grpo_lm.lm.generation import generate_keywords, sample
 from grpo_lm.lm.logprobs import token_logprobs
 from grpo_lm.lm.tiny_model import build_tokenizer
 from grpo_lm.lm.trainer import GRPOTrainer
@@ -134,10 +134,69 @@ def test_what_it_does_not_cover_is_named(make, reason):
     assert reason in fast_weights.unsupported_reason(make())
 
 
-def test_a_generation_config_that_only_generate_applies_is_refused():
+def test_a_generation_config_that_only_generate_applies_sends_sampling_to_generate():
+    """The check is sampling's alone (scoring never reads the generation config), and a field that the rollout's own keywords
+    override, as TRL's explicit repetition_penalty 1.0 overrides Qwen2.5-Instruct's 1.05, keeps sampling on fast_decoder."""
     model = gqa_llama()
+    keywords = generate_keywords(greedy=False)
     model.generation_config.repetition_penalty = 1.3
-    assert "generation_config.repetition_penalty" in fast_weights.unsupported_reason(model)
+    assert fast_weights.unsupported_reason(model) is None and fast_weights.generation_reason(model.generation_config, keywords) is None
+    model.generation_config.no_repeat_ngram_size = 2
+    assert "generation_config.no_repeat_ngram_size = 2" in fast_weights.generation_reason(model.generation_config, keywords)
+    assert fast_weights.generation_reason(model.generation_config, {**keywords, "no_repeat_ngram_size": 0}) is None  # overridden: plain
+    assert "generation_kwargs suppress_tokens = [5]" in fast_weights.generation_reason(None, {**keywords, "suppress_tokens": [5]})
+    with pytest.raises(ValueError, match="fast sampling cannot apply generation_config.no_repeat_ngram_size"):
+        sample(model, build_tokenizer(), PROMPTS, max_completion_length=2, fast=True)
+
+
+@pytest.mark.parametrize("sampling", [{"repetition_penalty": 2.0, "temperature": 0.3}, {"repetition_penalty": 0.5, "temperature": 0.5, "top_k": 8},
+                                      {"min_p": 0.3, "temperature": 0.3}, {"min_p": 0.1, "top_p": 0.9, "repetition_penalty": 1.3, "temperature": 0.5},
+                                      {"repetition_penalty": 3.0, "greedy": True}, {"checkpoint_min_p": 0.3, "temperature": 0.3}])
+@pytest.mark.parametrize("group_size", [1, 4])
+def test_decode_applies_repetition_penalty_and_min_p_as_generate(model_and_tokenizer, sampling, group_size):
+    """TRL's repetition_penalty and min_p on fast_decoder: generate's tokens under one seed, and not the tokens drawn without them
+    (so neither side ignores them). A checkpoint's own min_p, which TRL's unset min_p leaves in force, is applied on both sides.
+    A low temperature sharpens the test models' near-uniform distributions, which leave min_p nothing to cut and the penalty
+    little to change."""
+    model, tok = model_and_tokenizer
+    sampling = dict(sampling)
+    checkpoint_min_p = sampling.pop("checkpoint_min_p", None)
+    plain = {k: v for k, v in sampling.items() if k not in ("repetition_penalty", "min_p")}
+    changed = False
+    for seed in range(3):
+        model.generation_config.min_p = checkpoint_min_p
+        torch.manual_seed(seed)
+        ref = sample(model, tok, PROMPTS, max_completion_length=8, group_size=group_size, **sampling)
+        torch.manual_seed(seed)
+        ours = sample(model, tok, PROMPTS, max_completion_length=8, group_size=group_size, fast=True, **sampling)
+        assert torch.equal(ours.completion_ids, ref.completion_ids) and torch.equal(ours.clipped, ref.clipped)
+        model.generation_config.min_p = None
+        torch.manual_seed(seed)
+        without = sample(model, tok, PROMPTS, max_completion_length=8, group_size=group_size, **plain).completion_ids
+        changed |= without.shape != ref.completion_ids.shape or not torch.equal(without, ref.completion_ids)
+    assert changed
+
+
+def test_decode_stops_at_every_eos_id_as_generate(model_and_tokenizer):
+    """A generation_config that lists two EOS ids (an end-of-turn token beside the EOS): each ends a completion, in generate and
+    in decode alike, and the completion mask ends at the first of either."""
+    model, tok = model_and_tokenizer
+    torch.manual_seed(0)
+    drawn = sample(model, tok, PROMPTS, max_completion_length=8).completion_ids[:, 1:].flatten().tolist()
+    second = max(set(drawn) - {tok.eos_token_id, tok.pad_token_id}, key=drawn.count)  # a token the model draws often
+    model.generation_config.eos_token_id = [tok.eos_token_id, second]
+    ended_at_second = 0
+    for seed in range(3):
+        torch.manual_seed(seed)
+        ref = sample(model, tok, PROMPTS, max_completion_length=8, group_size=4)
+        torch.manual_seed(seed)
+        ours = sample(model, tok, PROMPTS, max_completion_length=8, group_size=4, fast=True)
+        assert torch.equal(ours.completion_ids, ref.completion_ids) and torch.equal(ours.clipped, ref.clipped)
+        for ids, n, clipped in zip(ref.completion_ids.tolist(), ref.lengths.tolist(), ref.clipped.tolist()):
+            assert not set(ids[:n - 1]) & {tok.eos_token_id, second}  # nothing before the last kept token ends it
+            assert clipped == (ids[n - 1] not in (tok.eos_token_id, second))
+            ended_at_second += ids[n - 1] == second
+    assert ended_at_second
 
 
 LORA_TARGETS = ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"]

@@ -64,6 +64,23 @@ def check_chat_template(tokenizer: PreTrainedTokenizerBase, model_name: str) -> 
                           "or give the prompts as plain text")
 
 
+def end_of_turn_token_id(tokenizer: PreTrainedTokenizerBase) -> int | None:
+    """The special token the chat template writes last after an assistant's turn, or None, found as TRL 1.20 finds it
+    (``get_chat_template_end_of_turn_token_id``): render a user turn and a reply, tokenize what the template writes after
+    the reply, and take its last token that is not whitespace, if it is one of the tokenizer's added tokens.
+
+    A chat model learns to end its turn there, and its ``generation_config`` does not always list that token among the
+    ones it stops at, so for conversational data TRL, and grpo-lm (:func:`grpo_lm.lm.preparation.prepare_model`), stop there too.
+    """
+    reply = "probe reply"
+    text = tokenizer.apply_chat_template([{"role": "user", "content": "probe"}, {"role": "assistant", "content": reply}], tokenize=False)
+    at = text.rfind(reply)  # type: ignore[union-attr]
+    tail = text[at + len(reply):] if at >= 0 else ""  # type: ignore[index]
+    ids = tokenizer(tail, add_special_tokens=False)["input_ids"]
+    last = next((t for t in reversed(ids) if tokenizer.decode([t]).strip()), None)
+    return last if last in tokenizer.get_added_vocab().values() else None
+
+
 def _message_dicts(prompt: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     # Rows read back from Arrow carry every key of any message (None where a message lacks it); templates test for keys.
     return [{k: v for k, v in m.items() if v is not None} for m in prompt]

@@ -10,7 +10,7 @@ covers both. Conversational prompts go through the chat template turn by turn (:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,7 +20,7 @@ from transformers import PreTrainedModel, PreTrainedTokenizerBase
 from grpo_lm.errors import EnvironmentFailure
 from grpo_lm.lm.chat import render_conversation, turn_delta, with_first_observation
 from grpo_lm.lm.environments import Environment, FactoryEnvironment, Observation, ToolEnvironment, assistant_message, parse_tool_calls
-from grpo_lm.lm.generation import Rollout, sample_encoded
+from grpo_lm.lm.generation import Rollout, eos_token_ids, sample_encoded
 
 
 @dataclass
@@ -94,6 +94,9 @@ def run_episodes(
     top_k: int = 0,
     fast: bool = False,
     min_new_tokens: int = 1,
+    repetition_penalty: float = 1.0,
+    min_p: float | None = None,
+    generation_kwargs: Mapping[str, Any] | None = None,
 ) -> Episodes:
     """Play one episode per row (a group's G rows are G copies), all turns batched.
 
@@ -104,10 +107,11 @@ def run_episodes(
 
     ``row_ids`` name the rows in an environment's error (default: their positions). Each turn
     samples at most ``max_completion_length`` tokens and never past ``max_transcript_length``
-    transcript tokens in all; an observation that would pass it is cut there, and the episode ends.
+    transcript tokens in all; an observation that would pass it is cut there, and the episode ends. A turn ends at any of
+    the model's EOS ids (:func:`grpo_lm.lm.generation.eos_token_ids`); the sampling options are :func:`sample_encoded`'s.
     """
     device = next(model.parameters()).device
-    eos, pad = tokenizer.eos_token_id, tokenizer.pad_token_id
+    eos, pad = set(eos_token_ids(model, tokenizer)), tokenizer.pad_token_id
     b = len(rows)
     row_ids = list(row_ids) if row_ids is not None else list(range(b))
 
@@ -152,12 +156,13 @@ def run_episodes(
         enc = {"input_ids": torch.tensor([[pad] * (width - len(c)) + c for c in contexts], device=device),
                "attention_mask": torch.tensor([[0] * (width - len(c)) + [1] * len(c) for c in contexts], device=device)}
         out = sample_encoded(model, tokenizer, enc, max_completion_length=max(room[i] for i in active), greedy=greedy,
-                             temperature=temperature, top_p=top_p, top_k=top_k, fast=fast, min_new_tokens=min_new_tokens)
+                             temperature=temperature, top_p=top_p, top_k=top_k, fast=fast, min_new_tokens=min_new_tokens,
+                             repetition_penalty=repetition_penalty, min_p=min_p, generation_kwargs=generation_kwargs)
         still = []
         for k, i in enumerate(active):
             n = min(int(out.completion_mask[k].sum()), room[i])
             new = out.completion_ids[k, :n].tolist()
-            ended = bool(new) and new[-1] == eos
+            ended = bool(new) and new[-1] in eos
             text = tokenizer.decode(new, skip_special_tokens=True)
             ids[i] += new
             trained[i] += [1] * len(new)

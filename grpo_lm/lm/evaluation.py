@@ -28,12 +28,15 @@ def evaluate(
     batch_size: int = 256,
     chat_template_kwargs: Mapping[str, Any] | None = None,
     min_new_tokens: int = 1,
+    repetition_penalty: float = 1.0,
+    generation_kwargs: Mapping[str, Any] | None = None,
 ) -> dict[str, float]:
     """Greedy-decode every row's prompt; return ``accuracy`` (where the rows have an ``answer``) and, given rewards, ``reward_mean``
     (the weighted sum's mean) and each function's mean over the samples it scored, ``rewards/<name>/mean`` (None if it abstained on all).
 
     ``rows`` are dataset rows with at least ``prompt``; other columns reach the reward functions
-    as keywords, as in training, and conversational prompts are rendered as in training.
+    as keywords, as in training, and conversational prompts are rendered as in training. ``repetition_penalty`` and
+    ``generation_kwargs`` apply as in training, but for the sampling warpers, which greedy decoding leaves out.
     """
     correct = 0
     reward_sum = 0.0
@@ -43,7 +46,8 @@ def evaluate(
         chunk = list(rows[start:start + batch_size])
         prompts = [r["prompt"] for r in chunk]
         rollout = sample(model, tokenizer, prompts, max_completion_length=max_completion_length, greedy=True,
-                         chat_template_kwargs=dict(chat_template_kwargs or {}), min_new_tokens=min_new_tokens)
+                         chat_template_kwargs=dict(chat_template_kwargs or {}), min_new_tokens=min_new_tokens,
+                         repetition_penalty=repetition_penalty, generation_kwargs=generation_kwargs)
         if answered:
             correct += sum(is_correct(c, r["answer"]) for c, r in zip(rollout.texts, chunk))
         if rewards is not None:

@@ -38,7 +38,7 @@ over dozens of operators per layer. This module computes the same function as ``
 * **Padding skips the per-token operators** (``Segment.real``), and so do the rows that have
   finished decoding.
 * **Decoding writes into a preallocated KV cache** (:class:`StaticKV`) instead of concatenating,
-  builds its mask once, and samples the way ``generate`` does (:func:`decode`).
+  builds its mask once, and samples the way ``generate`` does (:func:`decode`), repetition penalty and min-p included.
 
 Departures from transformers: none in the maths, which matches to float rounding (tests compare
 log-probs, gradients and sampled tokens for each architecture). There is no dropout, so a model
@@ -62,12 +62,20 @@ the coverage check (``unsupported_reason``) and the fused weights, LoRA included
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from transformers import PreTrainedModel
-from transformers.generation.logits_process import LogitsProcessorList, TemperatureLogitsWarper, TopKLogitsWarper, TopPLogitsWarper
+from transformers.generation.logits_process import (
+    LogitsProcessorList,
+    MinPLogitsWarper,
+    RepetitionPenaltyLogitsProcessor,
+    TemperatureLogitsWarper,
+    TopKLogitsWarper,
+    TopPLogitsWarper,
+)
 
 from grpo_lm.lm.fast_kernels import ConcatLinear, embed, key_softmax, swiglu_down
 from grpo_lm.lm.fast_weights import Weights, weights
@@ -265,7 +273,7 @@ def decode(
     positions: torch.Tensor,
     *,
     max_new_tokens: int,
-    eos_token_id: int,
+    eos_token_id: int | Sequence[int],
     pad_token_id: int,
     greedy: bool = False,
     temperature: float = 1.0,
@@ -273,21 +281,24 @@ def decode(
     top_k: int = 0,
     group_size: int = 1,
     min_new_tokens: int = 1,
+    repetition_penalty: float = 1.0,
+    min_p: float | None = None,
 ) -> torch.Tensor:
     """New tokens [B, <= max_new_tokens] after the left-padded prompts [B, P], sampled as ``model.generate`` samples them.
 
-    Per step, as in ``generate``: the last logits in float32, EOS forbidden for the first
-    ``min_new_tokens`` tokens (at least 1), then temperature, top-k and top-p (transformers' own
-    warpers, in generate's order), then softmax and one ``torch.multinomial`` draw per row (or argmax).
-    Finished rows get ``pad_token_id`` and skip the per-token operators, and the loop stops once
-    every row has its EOS. So under one seed the tokens are generate's, up to float rounding in the
-    logits. ``positions`` [B, P] are the prompts' position ids. With ``group_size`` G > 1 the
-    prompts must come in runs of G equal rows; each distinct prompt is prefilled once and its cache
-    written G times.
+    Per step, as in ``generate`` (``_get_logits_processor``'s order): the last logits in float32, the repetition penalty
+    (over the prompt's real tokens and those sampled so far; 1.0 is off), every EOS id (``eos_token_id``: one id or the
+    model's list) forbidden for the first ``min_new_tokens`` tokens (at least 1), then temperature, top-k, top-p and min-p
+    (transformers' own processors), then softmax and one ``torch.multinomial`` draw per row (or argmax, where the warpers
+    do not apply). A row ends at the first of its EOS ids. Finished rows get ``pad_token_id`` and skip the per-token
+    operators, and the loop stops once every row has its EOS. So under one seed the tokens are generate's, up to float
+    rounding in the logits. ``positions`` [B, P] are the prompts' position ids. With ``group_size`` G > 1 the prompts must
+    come in runs of G equal rows; each distinct prompt is prefilled once and its cache written G times.
     """
     w = weights(model)
     b, p = prompt_ids.shape
     dtype = w.embed.dtype
+    eos = torch.tensor([eos_token_id] if isinstance(eos_token_id, int) else list(eos_token_id), device=prompt_ids.device)  # [E]
     cache = StaticKV(w, b, p + max_new_tokens, w.embed)
     if group_size > 1:
         first = slice(None, None, group_size)
@@ -301,6 +312,9 @@ def decode(
     else:
         logits = forward(w, [Segment(prompt_ids, positions, attention_bias(prompt_mask, p, dtype), kv=cache, keep=slice(-1, None),
                                      real=_padded(prompt_mask))])[0][0][:, -1]
+    penalty = LogitsProcessorList()  # before the EOS mask, as in generate; it reads the sequence so far
+    if repetition_penalty != 1.0:  # generate's padding lengths: each row's left padding is not penalised
+        penalty.append(RepetitionPenaltyLogitsProcessor(float(repetition_penalty), prompt_ignore_length=(prompt_mask != 0).int().argmax(dim=1)))
     warpers = LogitsProcessorList()
     if not greedy:
         if temperature != 1.0:
@@ -309,6 +323,10 @@ def decode(
             warpers.append(TopKLogitsWarper(top_k))
         if top_p < 1.0:
             warpers.append(TopPLogitsWarper(top_p))
+        if min_p is not None:
+            warpers.append(MinPLogitsWarper(min_p))
+    # The sequence as generate's input_ids grow, [B, P + N]; only the repetition penalty reads it.
+    sequence = torch.cat([prompt_ids, prompt_ids.new_full((b, max_new_tokens), pad_token_id)], dim=1) if penalty else prompt_ids
     # Every generated position is a real key; the prompts keep their padding masked. [B, 1, 1, P + N]
     key_bias = torch.zeros(b, 1, 1, p + max_new_tokens, dtype=dtype, device=prompt_ids.device)
     key_bias[:, 0, 0, :p].masked_fill_(prompt_mask == 0, float("-inf"))
@@ -317,15 +335,19 @@ def decode(
     tokens = []
     for step in range(max_new_tokens):
         scores = logits.float()  # [B, V]
+        if penalty:
+            scores = penalty(sequence[:, :p + step], scores)
         if step < min_new_tokens:
-            scores[:, eos_token_id] = float("-inf")
+            scores[:, eos] = float("-inf")
         scores = warpers(prompt_ids, scores)  # the warpers ignore input_ids
         new = scores.argmax(dim=-1) if greedy else torch.multinomial(torch.softmax(scores, dim=-1), num_samples=1).squeeze(1)
         new = torch.where(running, new, pad_token_id)  # [B]
         tokens.append(new)
-        running &= new != eos_token_id
+        running &= ~torch.isin(new, eos)
         if step == max_new_tokens - 1 or not bool(running.any()):
             break
+        if penalty:
+            sequence[:, p + step] = new
         position = position + 1
         # Finished rows skip the per-token operators: their logits are ignored, as generate ignores them.
         logits = forward(w, [Segment(new.unsqueeze(1), position, key_bias[..., :cache.length + 1], kv=cache,

@@ -1,8 +1,9 @@
 """What :mod:`grpo_lm.lm.fast_decoder` covers, and the parameters it runs on.
 
 :func:`unsupported_reason` names why a model cannot run there (None when it can): one of the four :data:`COVERED`
-classes, with ``nn.Linear`` projections (or peft LoRA adapters on them), silu, no dropout or sliding window, a rotary
-table that does not depend on the sequence length, and a generation config that only ``generate`` would apply.
+classes, with ``nn.Linear`` projections (or peft LoRA adapters on them), silu, no dropout or sliding window, and a rotary
+table that does not depend on the sequence length. :func:`generation_reason` names why sampling, alone, cannot: a
+``generate`` keyword, or a field of the checkpoint's generation config, that only ``generate`` applies.
 :func:`weights` gathers and fuses the model's own tensors into :class:`Weights`: q, k and v concatenated, their rows
 paired for the complex rotary multiply, the 1/sqrt(d) scale folded into q (or into Qwen3's q norm), gate and up
 concatenated. It is differentiable, so gradients land on the model's own parameters.
@@ -15,7 +16,9 @@ formed; ``down_proj``, whose input lives only inside the SwiGLU kernel, is merge
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -31,13 +34,35 @@ COVERED = (LlamaForCausalLM, MistralForCausalLM, Qwen2ForCausalLM, Qwen3ForCausa
 STATIC_ROPE = ("default", "linear", "llama3", "yarn")  # inv_freq fixed at init; "dynamic" and "longrope" change it with length
 
 
-PLAIN_GENERATION = {  # generation_config fields whose non-default values would make generate() differ from decode()
-    "repetition_penalty": (None, 1.0), "no_repeat_ngram_size": (None, 0), "encoder_repetition_penalty": (None, 1.0),
+PLAIN_GENERATION = {  # generation_config fields whose other values would make generate() differ from decode()
+    "no_repeat_ngram_size": (None, 0), "encoder_repetition_penalty": (None, 1.0),
     "bad_words_ids": (None,), "suppress_tokens": (None,), "begin_suppress_tokens": (None,), "forced_bos_token_id": (None,),
-    "forced_eos_token_id": (None,), "sequence_bias": (None,), "min_p": (None,), "typical_p": (None, 1.0),
-    "epsilon_cutoff": (None, 0.0), "eta_cutoff": (None, 0.0), "exponential_decay_length_penalty": (None,),
+    "forced_eos_token_id": (None,), "sequence_bias": (None,), "typical_p": (None, 1.0), "top_h": (None,),
+    "epsilon_cutoff": (None, 0.0), "eta_cutoff": (None, 0.0), "exponential_decay_length_penalty": (None,), "guidance_scale": (None, 1.0),
     "renormalize_logits": (None, False), "min_length": (None, 0), "watermarking_config": (None,),
 }
+
+
+DECODE_APPLIES = ("temperature", "top_k", "top_p", "min_p", "repetition_penalty", "min_new_tokens")
+"""The generate keywords that fast_decoder's ``decode`` applies itself, with transformers' own processors in generate's order."""
+
+
+def generation_reason(generation_config: Any, keywords: Mapping[str, Any]) -> str | None:
+    """Why ``decode`` cannot sample what ``generate`` samples given these sampling ``keywords`` (None when it can).
+
+    ``generate`` takes each unset value from the checkpoint's ``generation_config`` and the keywords win over it. So
+    ``decode`` matches it when every keyword it does not apply itself (:data:`DECODE_APPLIES`) is at a value that changes
+    nothing (None, or its value in :data:`PLAIN_GENERATION`), and so is every field of the checkpoint's config that no
+    keyword overrides. A checkpoint's ``repetition_penalty`` is always overridden (TRL's 1.0 is passed explicitly), and its
+    ``min_p``, which TRL's unset ``min_p`` leaves in force, is applied by ``decode`` too.
+    """
+    for name, value in keywords.items():
+        if name not in DECODE_APPLIES and value is not None and value not in PLAIN_GENERATION.get(name, ()):
+            return f"generation_kwargs {name} = {value!r}, which only generate() applies"
+    for name, plain in PLAIN_GENERATION.items():
+        if name not in keywords and getattr(generation_config, name, None) not in plain:
+            return f"generation_config.{name} = {getattr(generation_config, name)!r}, which only generate() applies"
+    return None
 
 
 def decoder_of(model: PreTrainedModel | PeftModel) -> PreTrainedModel:
@@ -86,10 +111,6 @@ def unsupported_reason(model: PreTrainedModel | PeftModel) -> str | None:
         return reason
     if type(model.lm_head) is not nn.Linear or model.lm_head.bias is not None:
         return "the output head is not a plain nn.Linear without a bias (an adapter or a quantised layer)"
-    gen = model.generation_config
-    for name, defaults in PLAIN_GENERATION.items():
-        if getattr(gen, name, None) not in defaults:
-            return f"generation_config.{name} = {getattr(gen, name)!r}, which only generate() applies"
     return None
 
 

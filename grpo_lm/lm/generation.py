@@ -1,16 +1,21 @@
 """Sampling completions: the first model call of an LM GRPO step (scoring them is :mod:`grpo_lm.lm.logprobs`).
 
 Sampling goes through ``model.generate`` (KV cache on, left-padded prompts), or ``fast_decoder.decode`` with the same
-draws. Everything after a completion's first EOS is masked out, and the EOS itself is kept, so the policy learns to
-stop. A group's G rows share one prompt, so by default the prompt is prefilled once per group and its keys and values
-are repeated for the G completions (``group_size``; the same samples), as scoring does too. G - 1 of every G prompt
-forwards are saved. Position ids are counted over the unpadded tokens, so a left-padded prompt sees the same positions
-as it would alone.
+draws. A completion ends at any of the model's EOS ids (:func:`stop_token_ids`, TRL 1.20's list). Everything after its
+first EOS is masked out, and the EOS itself is kept, so the policy learns to stop. ``generate`` is given every sampling
+value explicitly (:func:`generate_keywords`), so a checkpoint's own ``generation_config`` (Qwen2.5-Instruct ships a
+``repetition_penalty`` of 1.05) changes nothing that TRL 1.20 would not let it change.
+
+A group's G rows share one prompt, so by default the prompt is prefilled once per group and its keys and values are
+repeated for the G completions (``group_size``; the same samples), as scoring does too. G - 1 of every G prompt forwards
+are saved. Position ids are counted over the unpadded tokens, so a left-padded prompt sees the same positions as it
+would alone.
 """
 
 from __future__ import annotations
 
 import inspect
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,6 +25,7 @@ from transformers import DynamicCache, PreTrainedModel, PreTrainedTokenizerBase
 
 from grpo_lm.lm import fast_decoder
 from grpo_lm.lm.chat import Prompt, render_prompts
+from grpo_lm.lm.fast_weights import generation_reason
 
 
 @dataclass
@@ -86,19 +92,72 @@ def select_rollouts(parts: list[tuple[Rollout, list[int]]], pad_token_id: int) -
     )
 
 
-def completion_mask(completion_ids: torch.Tensor, eos_token_id: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mask [B, T] that is 1 up to and including the first EOS, and a [B] flag for "no EOS".
+def stop_token_ids(tokenizer_eos: int | None, declared: int | Sequence[int] | None, end_of_turn: int | None = None) -> list[int]:
+    """The token ids that end a completion, as TRL 1.20's ``GRPOTrainer`` lists them (its ``eos_token_ids``).
 
-    >>> m, clipped = completion_mask(torch.tensor([[5, 1, 7], [5, 6, 7]]), eos_token_id=1)
-    >>> m.tolist(), clipped.tolist()
-    ([[1, 1, 0], [1, 1, 1]], [False, True])
+    ``declared`` is the model's ``generation_config.eos_token_id`` (one id, a list, or None); ``end_of_turn`` the chat
+    template's end-of-turn token (:func:`grpo_lm.lm.chat.end_of_turn_token_id`), given for conversational data, where TRL
+    appends it to that list when it is not there. The tokenizer's EOS comes first unless the list already has it.
+    Each id ends a completion in generation, in its mask (the first of any of them) and in "clipped".
+
+    >>> stop_token_ids(2, None), stop_token_ids(2, 2), stop_token_ids(2, [5, 2])
+    ([2], [2], [5, 2])
+    >>> stop_token_ids(7, [2, 5], end_of_turn=9)
+    [7, 2, 5, 9]
     """
-    is_eos = completion_ids == eos_token_id  # [B, T]
+    ids = [] if declared is None else [declared] if isinstance(declared, int) else list(declared)
+    if end_of_turn is not None and end_of_turn not in ids:
+        ids.append(end_of_turn)
+    if tokenizer_eos is not None and tokenizer_eos not in ids:
+        ids.insert(0, tokenizer_eos)
+    return ids
+
+
+def eos_token_ids(model: PreTrainedModel, tokenizer: PreTrainedTokenizerBase) -> list[int]:
+    """:func:`stop_token_ids` of this model and tokenizer. A conversational run has already added the template's end-of-turn
+    token to ``model.generation_config.eos_token_id`` (:func:`grpo_lm.lm.preparation.prepare_model`, as TRL does)."""
+    config = getattr(model, "generation_config", None)  # a peft model forwards it to its base model
+    return stop_token_ids(tokenizer.eos_token_id, getattr(config, "eos_token_id", None))
+
+
+def completion_mask(completion_ids: torch.Tensor, eos_token_id: int | Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mask [B, T] that is 1 up to and including the first EOS (of any id in ``eos_token_id``), and a [B] flag for "no EOS".
+
+    >>> m, clipped = completion_mask(torch.tensor([[5, 1, 7], [5, 6, 7], [3, 6, 1]]), eos_token_id=[1, 6])
+    >>> m.tolist(), clipped.tolist()
+    ([[1, 1, 0], [1, 1, 0], [1, 1, 0]], [False, False, False])
+    """
+    ids = [eos_token_id] if isinstance(eos_token_id, int) else list(eos_token_id)
+    is_eos = torch.isin(completion_ids, torch.tensor(ids, device=completion_ids.device))  # [B, T]
     has_eos = is_eos.any(dim=1)  # [B]
     first_eos = torch.where(has_eos, is_eos.int().argmax(dim=1), completion_ids.shape[1])  # [B]
     positions = torch.arange(completion_ids.shape[1], device=completion_ids.device).unsqueeze(0)  # [1, T]
     mask = (positions <= first_eos.unsqueeze(1)).long()
     return mask, ~has_eos
+
+
+SAMPLING_ONLY = ("temperature", "top_p", "top_k", "min_p", "typical_p", "epsilon_cutoff", "eta_cutoff", "top_h")
+"""generate keywords that only shape sampling (its warpers): greedy decoding leaves them out."""
+
+
+def generate_keywords(*, greedy: bool, temperature: float = 1.0, top_p: float = 1.0, top_k: int = 0, repetition_penalty: float = 1.0,
+                      min_p: float | None = None, generation_kwargs: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The sampling keywords ``generate`` is given beside the lengths and token ids, as TRL 1.20 gives them.
+
+    Every value that TRL sets is explicit, so the checkpoint's ``generation_config`` cannot change it: temperature, top_p,
+    top_k (0, not None, which would fall back to 50) and ``repetition_penalty``. ``min_p`` is passed only when set: TRL's
+    None leaves a checkpoint's own ``min_p`` in force, as generate fills unset values from it. ``generation_kwargs`` (the
+    config's, already checked by :func:`grpo_lm.trl_options.take_generation_kwargs`) come last and win, as in TRL. Greedy
+    decoding keeps only the keywords that are not sampling warpers (:data:`SAMPLING_ONLY`).
+
+    >>> generate_keywords(greedy=True, repetition_penalty=1.1, generation_kwargs={"top_h": 0.5, "no_repeat_ngram_size": 2})
+    {'repetition_penalty': 1.1, 'no_repeat_ngram_size': 2}
+    """
+    out: dict[str, Any] = {"temperature": temperature, "top_p": top_p, "top_k": top_k, "repetition_penalty": repetition_penalty}
+    if min_p is not None:
+        out["min_p"] = min_p
+    out.update(generation_kwargs or {})
+    return {k: v for k, v in out.items() if k not in SAMPLING_ONLY} if greedy else out
 
 
 def position_ids_from_mask(attention_mask: torch.Tensor) -> torch.Tensor:
@@ -121,6 +180,9 @@ def sample(
     group_size: int = 1,
     fast: bool = False,
     min_new_tokens: int = 1,
+    repetition_penalty: float = 1.0,
+    min_p: float | None = None,
+    generation_kwargs: Mapping[str, Any] | None = None,
 ) -> Rollout:
     """Sample (or greedily decode) one completion per prompt; repeat prompts for a group.
 
@@ -129,8 +191,9 @@ def sample(
     (:func:`grpo_lm.lm.chat.render_prompts`, with ``chat_template_kwargs``); text is used as it is.
     With ``group_size`` G > 1 and the prompts in runs of G equal ones, each distinct prompt is
     prefilled once (see :func:`shared_prompt_cache`); the samples are drawn as without it. With
-    ``fast`` (the caller checks ``fast_decoder.unsupported_reason``) the tokens come from
-    :func:`fast_decoder.decode` instead of ``model.generate``: the same draws, fewer operators.
+    ``fast`` (the caller checks ``fast_weights.unsupported_reason`` and ``fast_weights.generation_reason``) the tokens
+    come from :func:`fast_decoder.decode` instead of ``model.generate``: the same draws, fewer operators.
+    ``repetition_penalty``, ``min_p`` and ``generation_kwargs`` are TRL's (:func:`generate_keywords`).
     """
     device = next(model.parameters()).device
     tokenizer.padding_side = "left"
@@ -144,7 +207,8 @@ def sample(
     else:
         enc = tokenizer(prompts, return_tensors="pt", padding=True, add_special_tokens=False).to(device)
     return sample_encoded(model, tokenizer, enc, max_completion_length=max_completion_length, greedy=greedy, temperature=temperature,
-                          top_p=top_p, top_k=top_k, group_size=group_size if grouped else 1, fast=fast, min_new_tokens=min_new_tokens)
+                          top_p=top_p, top_k=top_k, group_size=group_size if grouped else 1, fast=fast, min_new_tokens=min_new_tokens,
+                          repetition_penalty=repetition_penalty, min_p=min_p, generation_kwargs=generation_kwargs)
 
 
 @torch.no_grad()
@@ -161,20 +225,29 @@ def sample_encoded(
     group_size: int = 1,
     fast: bool = False,
     min_new_tokens: int = 1,
+    repetition_penalty: float = 1.0,
+    min_p: float | None = None,
+    generation_kwargs: Mapping[str, Any] | None = None,
 ) -> Rollout:
     """:func:`sample` from left-padded token ids (``enc``: ``input_ids`` and ``attention_mask`` [B, P] on the model's device),
     ``group_size`` G > 1 only where the rows come in runs of G equal ones. An episode's later turns start here, from the
     transcript's own ids, so that no turn is re-tokenized differently from how it was sampled."""
     grouped = group_size > 1
-    # top_k=0 switches top-k off; None would fall back to generation_config's default of 50.
-    sampling = {} if greedy else {"temperature": temperature, "top_p": top_p, "top_k": top_k}
+    eos = eos_token_ids(model, tokenizer)
+    keywords = generate_keywords(greedy=greedy, temperature=temperature, top_p=top_p, top_k=top_k, repetition_penalty=repetition_penalty,
+                                 min_p=min_p, generation_kwargs=generation_kwargs)
     if fast:  # no dropout in fast_decoder, so no switch to eval mode (transformers' train() and eval() cost 2 ms each here)
+        checkpoint = getattr(model, "generation_config", None)
+        reason = generation_reason(checkpoint, keywords)
+        if reason is not None:
+            raise ValueError(f"fast sampling cannot apply {reason}; sample with fast=False")
         out = fast_decoder.decode(model, enc["input_ids"], enc["attention_mask"], position_ids_from_mask(enc["attention_mask"]),
-                                max_new_tokens=max_completion_length, eos_token_id=tokenizer.eos_token_id,
-                                pad_token_id=tokenizer.pad_token_id, greedy=greedy,
-                                temperature=temperature, top_p=top_p, top_k=top_k, group_size=group_size,
-                                min_new_tokens=min_new_tokens)
-        return _rollout(tokenizer, enc, out)
+                                  max_new_tokens=max_completion_length, eos_token_id=eos, pad_token_id=tokenizer.pad_token_id,
+                                  greedy=greedy, temperature=keywords.get("temperature", 1.0), top_p=keywords.get("top_p", 1.0),
+                                  top_k=keywords.get("top_k", 0), group_size=group_size, min_new_tokens=min_new_tokens,
+                                  repetition_penalty=keywords["repetition_penalty"],
+                                  min_p=keywords.get("min_p", getattr(checkpoint, "min_p", None)))  # unset: the checkpoint's, as generate
+        return _rollout(tokenizer, enc, out, eos)
     was_training = model.training
     model.eval()
     cache: dict[str, DynamicCache] = {}
@@ -188,22 +261,22 @@ def sample_encoded(
         min_new_tokens=min_new_tokens,
         do_sample=not greedy,
         pad_token_id=tokenizer.pad_token_id,
-        eos_token_id=tokenizer.eos_token_id,
+        eos_token_id=eos,
         use_cache=True,
         **cache,
-        **sampling,
+        **keywords,
     )
     model.train(was_training)
-    return _rollout(tokenizer, enc, out[:, enc["input_ids"].shape[1]:])
+    return _rollout(tokenizer, enc, out[:, enc["input_ids"].shape[1]:], eos)
 
 
-def _rollout(tokenizer: PreTrainedTokenizerBase, enc: Any, completion_ids: torch.Tensor) -> Rollout:
-    """The Rollout of the encoded prompts and the new tokens [B, <= max_completion_length].
+def _rollout(tokenizer: PreTrainedTokenizerBase, enc: Any, completion_ids: torch.Tensor, eos: list[int]) -> Rollout:
+    """The Rollout of the encoded prompts and the new tokens [B, <= max_completion_length], which end at any id of ``eos``.
 
     Generation stops once every row has its EOS, so a batch narrower than max_completion_length
     means every completion ended (none is clipped).
     """
-    mask, clipped = completion_mask(completion_ids, tokenizer.eos_token_id)
+    mask, clipped = completion_mask(completion_ids, eos)
     completion_ids = completion_ids.masked_fill(mask == 0, tokenizer.pad_token_id)
     texts = tokenizer.batch_decode(completion_ids, skip_special_tokens=True)
     return Rollout(enc["input_ids"], enc["attention_mask"], completion_ids, mask, texts, clipped)

@@ -16,8 +16,9 @@ from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
 from grpo_lm.errors import ConfigError
 from grpo_lm.lm import fast_weights
-from grpo_lm.lm.chat import check_chat_template, check_chat_tools, is_conversational, render_prompts
+from grpo_lm.lm.chat import check_chat_template, check_chat_tools, end_of_turn_token_id, is_conversational, render_prompts
 from grpo_lm.lm.episodes import ChatEpisodes
+from grpo_lm.lm.generation import generate_keywords, stop_token_ids
 from grpo_lm.lm.models import load_model_and_tokenizer, load_tokenizer, ready_tokenizer, resolve_model_path
 from grpo_lm.lm.tasks import builtin_task_data, get_task, has_answers, load_user_data, prepare_splits
 from grpo_lm.lm.tiny_model import BUILTIN_TINY
@@ -83,7 +84,18 @@ def prepare_model(cfg: Any, data: DatasetDict, data_key: str, log: Any = print, 
         model, tokenizer = load_model_and_tokenizer(path, dtype=cfg.dtype, trust_remote_code=cfg.trust_remote_code, tokenizer=tokenizer)
     if is_conversational(data["train"][0]["prompt"]):
         check_chat_template(tokenizer, path)
+        stop_at_end_of_turn(model, tokenizer)
     return model, tokenizer, path
+
+
+def stop_at_end_of_turn(model: Any, tokenizer: PreTrainedTokenizerBase) -> None:
+    """For conversational data the chat template's end-of-turn token (:func:`grpo_lm.lm.chat.end_of_turn_token_id`) ends a
+    completion too: as TRL 1.20 does, it is appended to ``model.generation_config.eos_token_id`` where it is not there, so
+    the saved model lists it as TRL's does, and :func:`grpo_lm.lm.generation.eos_token_ids` reads it from there."""
+    end_of_turn = end_of_turn_token_id(tokenizer)
+    config = model.generation_config
+    if end_of_turn is not None and end_of_turn not in stop_token_ids(None, config.eos_token_id):
+        config.eos_token_id = stop_token_ids(None, config.eos_token_id, end_of_turn)
 
 
 def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prompt_length: int | None, max_completion_length: int,
@@ -143,3 +155,22 @@ def forward_reason(cfg: Any, model: Any, sharded: bool) -> str | None:
     return ("fast_decoder is off" if not cfg.fast_decoder else "gradient_checkpointing" if cfg.gradient_checkpointing
             else "fsdp: its layers must gather their parameters in their own forwards" if sharded
             else fast_weights.unsupported_reason(model))
+
+
+def sampling_reason(cfg: Any, model: Any) -> str | None:
+    """Why sampling runs on the model's ``generate`` although the forward runs on fast_decoder (None: it does not): a
+    ``generation_kwargs`` key, or a field of the checkpoint's generation config, that fast_decoder does not apply exactly
+    (:func:`grpo_lm.lm.fast_weights.generation_reason`). Held-out evaluation is greedy, which needs no more than sampling."""
+    keywords = generate_keywords(greedy=False, temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k,
+                                 repetition_penalty=cfg.repetition_penalty, min_p=cfg.min_p, generation_kwargs=cfg.generation_kwargs)
+    return fast_weights.generation_reason(model.generation_config, keywords)
+
+
+def choose_forward(cfg: Any, model: Any, sharded: bool, log: Any) -> tuple[bool, bool]:
+    """Whether the forward (scoring) and the sampling run on fast_decoder; the log says which runs, and why not."""
+    reason = forward_reason(cfg, model, sharded)
+    log("forward: grpo_lm fast_decoder" if reason is None else f"forward: the model's own ({reason})")
+    sampling = sampling_reason(cfg, model) if reason is None else None
+    if sampling is not None:  # scoring stays on fast_decoder
+        log(f"sampling: the model's generate ({sampling})")
+    return reason is None, reason is None and sampling is None

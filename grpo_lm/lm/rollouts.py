@@ -43,7 +43,7 @@ class Sampler:
         autocast: a fresh autocast context (bf16, or disabled) per call.
         env, env_name, chat: the episodes' environment class, its name and the chat rendering (None: single-turn).
         has_answers: whether the data has answers (else correctness is zeros).
-        fast: whether sampling runs through fast_decoder.
+        fast: whether sampling runs through fast_decoder (the trainer checks the forward and the sampling options).
         prompt_group_size: rows that share one prompt forward (G with share_prompt_forward, else 1).
         num_shards: processes x gradient accumulation steps.
     """
@@ -99,7 +99,8 @@ class Sampler:
             else:
                 rollout = sample(policy, self.tokenizer, prompts, max_completion_length=cfg.max_completion_length,
                                  temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k, group_size=self.prompt_group_size,
-                                 fast=self.fast, chat_template_kwargs=cfg.chat_template_kwargs, min_new_tokens=cfg.min_completion_length)
+                                 fast=self.fast, chat_template_kwargs=cfg.chat_template_kwargs, min_new_tokens=cfg.min_completion_length,
+                                 repetition_penalty=cfg.repetition_penalty, min_p=cfg.min_p, generation_kwargs=cfg.generation_kwargs)
         # Every sampled completion counts, also those dynamic sampling drops; the processes sample equal shares.
         self.completions_sampled += len(prompts) * self.accelerator.num_processes
         state = {"step": step, "epoch": self.prompts_consumed / len(self.train_rows)}
@@ -123,7 +124,8 @@ class Sampler:
         return run_episodes(policy, self.tokenizer, rows, self.env, self.env_name, max_turns=cfg.max_turns, chat=self.chat,
                             max_completion_length=cfg.max_completion_length, max_transcript_length=cfg.max_transcript_length,
                             greedy=greedy, temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k, fast=self.fast,
-                            min_new_tokens=cfg.min_completion_length, row_ids=[r.get("prompt") for r in rows])
+                            min_new_tokens=cfg.min_completion_length, repetition_penalty=cfg.repetition_penalty, min_p=cfg.min_p,
+                            generation_kwargs=cfg.generation_kwargs, row_ids=[r.get("prompt") for r in rows])
 
     def episode_rewards(self, episodes: Episodes, prompts: list[Any], columns: dict[str, list[Any]],
                         state: dict[str, Any]) -> tuple[torch.Tensor, dict[str, list[float | None]]]:

@@ -58,7 +58,7 @@ from grpo_lm.lm.episodes import ChatEpisodes
 from grpo_lm.lm.evaluation import evaluate, evaluate_episodes
 from grpo_lm.lm.generation import Rollout
 from grpo_lm.lm.models import add_lora_adapter, enable_gradient_checkpointing, load_adapter_weights
-from grpo_lm.lm.preparation import check_episodes_and_prompts, check_parallel_layout, forward_reason, load_data, prepare_model
+from grpo_lm.lm.preparation import check_episodes_and_prompts, check_parallel_layout, choose_forward, load_data, prepare_model
 from grpo_lm.lm.rollouts import Sampler
 from grpo_lm.lm.run_log import RunLog
 from grpo_lm.lm.tasks import has_answers, overlapping_prompts
@@ -167,9 +167,7 @@ class GRPOTrainer:
 
         self.resume_from, self.resume_state = resume_checkpoint(self.output_dir, load_weights, self.log) if cfg.resume else (None, None)
         prompt_group_size = cfg.num_generations if cfg.share_prompt_forward else 1
-        reason = forward_reason(cfg, model, self.sharded)
-        self.log("forward: grpo_lm fast_decoder" if reason is None else f"forward: the model's own ({reason})")
-        fast = reason is None
+        fast, fast_sampling = choose_forward(cfg, model, self.sharded, self.log)
         if self.sharded:  # before the optimizer is built: it must hold the sharded parameters
             model = fsdp.shard(model, device, self.reshard)
             if ref_model is not None:
@@ -181,7 +179,7 @@ class GRPOTrainer:
         self.model = model.to(device)
         autocast = functools.partial(torch.autocast, device.type, dtype=torch.bfloat16, enabled=cfg.bf16)  # bf16: TRL's mixed precision
         self.sampler = Sampler(cfg, self.tokenizer, self.accelerator, self.rewards, self.data["train"], self._generation_view, autocast,
-                               env=self.env, env_name=self.env_name, chat=chat, has_answers=self.has_answers, fast=fast,
+                               env=self.env, env_name=self.env_name, chat=chat, has_answers=self.has_answers, fast=fast_sampling,
                                prompt_group_size=prompt_group_size, num_shards=num_shards)
         self.updater = Updater(cfg, self.accelerator, self.model, ref_model, optimizer, scheduler, trainable, autocast,
                                sharded=self.sharded, fast=fast, prompt_group_size=prompt_group_size)
@@ -269,7 +267,8 @@ class GRPOTrainer:
             if self.env is not None:
                 return evaluate_episodes(self.sampler, policy, self.eval_rows) if self.is_main else {}
             scores = evaluate(policy, self.tokenizer, self.eval_rows, max_completion_length=self.cfg.max_completion_length, rewards=self.rewards,
-                              chat_template_kwargs=self.cfg.chat_template_kwargs, min_new_tokens=self.cfg.min_completion_length)
+                              chat_template_kwargs=self.cfg.chat_template_kwargs, min_new_tokens=self.cfg.min_completion_length,
+                              repetition_penalty=self.cfg.repetition_penalty, generation_kwargs=self.cfg.generation_kwargs)
         return scores if self.is_main else {}
 
     @property
