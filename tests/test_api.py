@@ -172,6 +172,7 @@ def test_trl_options_we_do_not_implement_are_refused_by_name(kw, message):
     ({"trl.yaml": "use_vllm: true\n"}, ["--config", "{trl}"], "use_vllm: a TRL GRPOConfig option that grpo-lm does not implement"),
     ({}, ["--loss_type", "cispo"], "loss_type: 'cispo' is a TRL variant that grpo-lm does not implement"),
     ({}, ["--reward_funcs", "no_such_reward"], "reward_funcs: unknown reward function 'no_such_reward'"),
+    ({}, ["--generation_kwargs", '{{"num_return_sequences": 2}}'], "generation_kwargs: num_return_sequences=2 is not taken here"),
 ])
 def test_cli_refuses_bad_input_with_one_line(tmp_path, tiny_model_dir, files, flags, message):
     """The console script, as users launch it, with the default device: exit 2, one line, no run directory."""
@@ -280,8 +281,8 @@ def test_the_final_line_and_summary_report_each_reward_and_completions_show_the_
 def test_min_new_tokens_fixes_the_completion_length(tmp_path, tiny_model_dir):
     """TRL's generation_kwargs={"min_new_tokens": N} sets min_completion_length; at max_completion_length every completion has that
     length (EOS is forbidden until then), in training and in evaluation."""
-    with pytest.raises(ConfigError, match="generation_kwargs: 'repetition_penalty' not taken here"):
-        GRPOConfig(generation_kwargs={"repetition_penalty": 1.1})
+    with pytest.raises(ConfigError, match="generation_kwargs: max_new_tokens=4 is not taken here"):
+        GRPOConfig(generation_kwargs={"max_new_tokens": 4})
     with pytest.raises(ConfigError, match="min_completion_length: 9 is more than max_completion_length"):
         GRPOConfig(min_completion_length=9, max_completion_length=8)
     cfg = trl_config(tmp_path / "run", generation_kwargs={"min_new_tokens": 6})
@@ -291,6 +292,20 @@ def test_min_new_tokens_fixes_the_completion_length(tmp_path, tiny_model_dir):
                 log=lambda *_: None).train()
     metrics = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
     assert all(r["completions/min_length"] == r["completions/max_length"] == 6 for r in metrics)
+
+
+def test_the_log_says_when_generation_kwargs_send_sampling_to_generate(tmp_path, tiny_model_dir):
+    """A generate keyword that fast_decoder does not apply sends sampling alone to generate; repetition_penalty and min_p do not."""
+    rows = Dataset.from_list([{"prompt": f"{i}+1=", "answer": str(i + 1)} for i in range(16)])
+    for kwargs, line in [({"no_repeat_ngram_size": 2}, "sampling: the model's generate (generation_kwargs no_repeat_ngram_size = 2, "
+                                                       "which only generate() applies)"),
+                         ({"repetition_penalty": 1.2, "min_p": 0.1}, None)]:
+        lines: list[str] = []
+        trainer = GRPOTrainer(model=str(tiny_model_dir), reward_funcs=completion_length, train_dataset=rows,
+                              args=trl_config(tmp_path / str(len(kwargs)), max_steps=1, generation_kwargs=kwargs),
+                              log=lambda *a, lines=lines: lines.append(" ".join(map(str, a))))
+        assert "forward: grpo_lm fast_decoder" in lines and trainer.updater.fast
+        assert trainer.sampler.fast == (line is None) and (line in lines if line else not any(x.startswith("sampling:") for x in lines))
 
 
 def test_held_out_prompts_that_are_also_train_prompts_are_counted_in_a_warning(tmp_path, tiny_model_dir):

@@ -201,8 +201,9 @@ def test_the_console_script_trains_a_chat_environment_and_logs_marked_transcript
                   "--max_turns", 3, "--max_transcript_length", 80, "--max_prompt_length", 400, "--num_eval_prompts", 2, "--eval_strategy", "no",
                   "--logging_steps", 1)
     assert done.returncode == 0 and "Traceback" not in done.stderr, done.stdout + done.stderr[-3000:]
-    # The fixture's EOS bias is a generation_config.sequence_bias: the default fast path steps aside for it by itself.
-    assert "forward: the model's own (generation_config.sequence_bias" in done.stdout + done.stderr
+    # The fixture's EOS bias is a generation_config.sequence_bias: sampling steps aside from fast_decoder for it by itself, scoring not.
+    assert "forward: grpo_lm fast_decoder" in done.stdout + done.stderr
+    assert "sampling: the model's generate (generation_config.sequence_bias" in done.stdout + done.stderr
     assert [r["step"] for r in read_jsonl(out / "metrics.jsonl")] == [1, 2]
     logged = read_jsonl(out / "completions.jsonl")
     assert logged and all(r["completion"] == "".join(t["text"] for t in r["turns"]) for r in logged)

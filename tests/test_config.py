@@ -100,6 +100,17 @@ def test_a_python_config_too_short_for_the_tasks_turns_is_refused_in_one_line(tm
         ([""], None, "command line: unexpected argument ''"),
         (["--seed"], None, "command line: argument --seed: expected one argument"),
         ([], '"bad\\nkey": 1\n', "unknown option 'bad\\nkey'"),  # a newline in a key is escaped, so still one line
+        (["--min_p", "1.5"], None, "min_p: must be in [0, 1] (or null for none), got 1.5"),
+        (["--repetition_penalty", "0"], None, "repetition_penalty: must be > 0 (1.0 is none), got 0.0"),
+        ([], "generation_kwargs: {min_p: 2}\n", "min_p: must be in [0, 1]"),  # a key that names an option is checked as that option
+        ([], "generation_kwargs: {max_new_tokens: 4}\n", "generation_kwargs: max_new_tokens=4 is not taken here: max_completion_length sets"),
+        ([], "generation_kwargs: {num_return_sequences: 2}\n", "generation_kwargs: num_return_sequences=2 is not taken here: num_generations"),
+        ([], "generation_kwargs: {do_sample: false}\n", "generation_kwargs: do_sample=False is not taken here"),
+        ([], "generation_kwargs: {output_scores: true}\n", "generation_kwargs: output_scores=True is not taken here: it changes what generate"),
+        ([], "generation_kwargs: {num_beams: 4}\n", "generation_kwargs: num_beams=4 is not taken here: beam search"),
+        ([], "generation_kwargs: {eos_token_id: 3}\n", "generation_kwargs: eos_token_id=3 is not taken here: the rollout sets it"),
+        ([], "generation_kwargs: {no_repeat_ngram: 2}\n",
+         "generation_kwargs: 'no_repeat_ngram' is not a generate() option (did you mean 'no_repeat_ngram_size'?); remove it"),
     ],
 )
 def test_bad_input_names_the_field(tmp_path, argv, yaml_text, message):
@@ -229,3 +240,16 @@ def test_any_bytes_as_the_yaml_file_never_escape_as_anything_but_configerror(con
     path = tmp_path / "any.yaml"
     path.write_bytes(content)
     parses_or_one_line_error(["--config", str(path)])
+
+
+def test_generation_kwargs_set_the_options_they_name_and_pass_the_rest_to_generate():
+    """TRL's generation_kwargs win over the options they name (and are then checked as those options); generate's other keys pass
+    through as they are; the rollout's own values (do_sample true, num_beams 1) are accepted and dropped."""
+    cfg = GRPOConfig(temperature=0.9, generation_kwargs={"temperature": 0.5, "min_new_tokens": 3, "repetition_penalty": 1, "min_p": 0.05,
+                                                         "no_repeat_ngram_size": 2, "suppress_tokens": [4], "do_sample": True, "num_beams": 1})
+    assert (cfg.temperature, cfg.min_completion_length, cfg.repetition_penalty, cfg.min_p) == (0.5, 3, 1.0, 0.05)
+    assert isinstance(cfg.repetition_penalty, float)  # transformers' processor takes only a float
+    assert cfg.generation_kwargs == {"no_repeat_ngram_size": 2, "suppress_tokens": [4]}
+    cfg.apply_presets()  # checked again from the split: the same split
+    assert cfg.generation_kwargs == {"no_repeat_ngram_size": 2, "suppress_tokens": [4]} and cfg.temperature == 0.5
+    assert GRPOConfig().generation_kwargs == {} and (GRPOConfig().repetition_penalty, GRPOConfig().min_p) == (1.0, None)  # TRL's

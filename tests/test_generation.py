@@ -4,8 +4,20 @@ import torch
 from support import assert_same_scores, scores_and_grads
 from transformers import AutoModelForCausalLM, AutoTokenizer
 
-from grpo_lm.lm.generation import Rollout, completion_mask, position_ids_from_mask, prompts_in_groups, sample, select_rollouts
+from grpo_lm.lm.chat import end_of_turn_token_id
+from grpo_lm.lm.generation import (
+    Rollout,
+    completion_mask,
+    eos_token_ids,
+    generate_keywords,
+    position_ids_from_mask,
+    prompts_in_groups,
+    sample,
+    select_rollouts,
+    stop_token_ids,
+)
 from grpo_lm.lm.logprobs import token_logprobs
+from grpo_lm.lm.preparation import stop_at_end_of_turn
 
 
 def load(path):
@@ -116,3 +128,85 @@ def test_prompts_in_groups_needs_runs_of_equal_rows():
     assert prompts_in_groups(ids, mask, 2)
     assert not prompts_in_groups(ids, mask, 4)  # [1, 2] and [3, 4] are not one prompt
     assert not prompts_in_groups(ids[:3], mask[:3], 2)  # 3 rows are no whole number of groups
+
+
+def test_stop_token_ids_are_trls_list():
+    """TRL 1.20's eos_token_ids: the generation config's ids (one or a list), the end-of-turn token appended for chat data, and
+    the tokenizer's EOS first unless the list has it; no id twice."""
+    assert stop_token_ids(2, None) == [2]
+    assert stop_token_ids(2, 2) == [2]
+    assert stop_token_ids(2, [5, 2]) == [5, 2]  # the tokenizer's EOS is already listed: the order stays the config's
+    assert stop_token_ids(2, [5, 6]) == [2, 5, 6]
+    assert stop_token_ids(2, 5, end_of_turn=9) == [2, 5, 9]
+    assert stop_token_ids(2, [2, 9], end_of_turn=9) == [2, 9]
+    assert stop_token_ids(None, None, end_of_turn=9) == [9]
+
+
+def test_completion_mask_ends_at_the_first_of_two_eos_ids():
+    ids = torch.tensor([[4, 7, 4, 1], [1, 7, 5, 5], [4, 4, 4, 4], [4, 4, 4, 7]])
+    mask, clipped = completion_mask(ids, eos_token_id=[1, 7])
+    assert mask.tolist() == [[1, 1, 0, 0], [1, 0, 0, 0], [1, 1, 1, 1], [1, 1, 1, 1]]
+    assert clipped.tolist() == [False, False, True, False]
+
+
+def test_a_model_that_declares_two_eos_ids_stops_at_each(tiny_model_dir):
+    """A generation_config listing a second EOS id (an end-of-turn token, say): generate stops a row there too, and the mask
+    and "clipped" agree, where the tokenizer's EOS alone would run past it."""
+    model, tok = load(tiny_model_dir)
+    torch.manual_seed(0)
+    drawn = sample(model, tok, ["1+1="] * 16, max_completion_length=6).completion_ids[:, 1:].flatten().tolist()
+    second = max(set(drawn) - {tok.eos_token_id, tok.pad_token_id}, key=drawn.count)  # a token the model draws often
+    model.generation_config.eos_token_id = [tok.eos_token_id, second]
+    assert eos_token_ids(model, tok) == [tok.eos_token_id, second]
+    torch.manual_seed(0)
+    r = sample(model, tok, ["1+1="] * 16, max_completion_length=6)
+    ends = [ids[n - 1] for ids, n in zip(r.completion_ids.tolist(), r.lengths.tolist())]
+    assert second in ends
+    assert all(not {tok.eos_token_id, second} & set(ids[:n - 1]) for ids, n in zip(r.completion_ids.tolist(), r.lengths.tolist()))
+    assert r.clipped.tolist() == [e not in (tok.eos_token_id, second) for e in ends]
+
+
+def test_the_chat_templates_end_of_turn_token_joins_the_eos_ids(tiny_model_dir):
+    """TRL 1.20 also stops conversational completions at the token the chat template ends an assistant's turn with, where that
+    is not the EOS: it is appended to the model's generation_config (once). The built-in template ends the turn with the EOS."""
+    model, tok = load(tiny_model_dir)
+    assert end_of_turn_token_id(tok) in (None, tok.eos_token_id)
+    stop_at_end_of_turn(model, tok)
+    assert eos_token_ids(model, tok) == [tok.eos_token_id]
+    tok.add_special_tokens({"additional_special_tokens": ["<end>"]})
+    end = tok.convert_tokens_to_ids("<end>")
+    tok.chat_template = ("{% for m in messages %}{{ m['role'] + ': ' + m['content'] }}{% if m['role'] == 'assistant' %}<end> {% endif %}"
+                         "{% endfor %}")
+    assert end_of_turn_token_id(tok) == end != tok.eos_token_id  # the last token after the reply that is not whitespace
+    stop_at_end_of_turn(model, tok)
+    stop_at_end_of_turn(model, tok)
+    assert model.generation_config.eos_token_id == [tok.eos_token_id, end] and eos_token_ids(model, tok) == [tok.eos_token_id, end]
+    tok.chat_template = "{% for m in messages %}{{ m['role'] + ': ' + m['content'] + ' ' }}{% endfor %}"
+    assert end_of_turn_token_id(tok) is None  # nothing special after the reply
+
+
+def test_a_checkpoints_repetition_penalty_does_not_apply_and_generation_kwargs_do(tiny_model_dir):
+    """TRL passes repetition_penalty (1.0) explicitly, so a checkpoint's own (Qwen2.5-Instruct ships 1.05) is not applied, in
+    sampling or greedy decoding; the config's repetition_penalty and generation_kwargs reach generate."""
+    model, tok = load(tiny_model_dir)
+    prompts = ["1+1=", "12+34=", "7+5="] * 4
+
+    def draw(**kw):
+        torch.manual_seed(0)
+        return sample(model, tok, prompts, max_completion_length=8, temperature=0.3, **kw).completion_ids
+
+    plain, greedy = draw(), draw(greedy=True)
+    model.generation_config.repetition_penalty = 3.0
+    assert torch.equal(draw(), plain) and torch.equal(draw(greedy=True), greedy)
+    model.generation_config.repetition_penalty = None
+    assert not torch.equal(draw(greedy=True, repetition_penalty=3.0), greedy)
+    digits = tok.convert_tokens_to_ids(list("0123456789"))
+    suppressed = draw(generation_kwargs={"suppress_tokens": digits})
+    assert not set(suppressed.flatten().tolist()) & set(digits) and set(plain.flatten().tolist()) & set(digits)
+
+
+def test_generate_keywords_are_explicit_and_greedy_drops_the_warpers():
+    assert generate_keywords(greedy=False) == {"temperature": 1.0, "top_p": 1.0, "top_k": 0, "repetition_penalty": 1.0}  # no min_p
+    assert generate_keywords(greedy=False, min_p=0.1, generation_kwargs={"top_k": 5, "typical_p": 0.9}) == {
+        "temperature": 1.0, "top_p": 1.0, "top_k": 5, "repetition_penalty": 1.0, "min_p": 0.1, "typical_p": 0.9}  # the kwargs win
+    assert generate_keywords(greedy=True, temperature=0.5, min_p=0.1, generation_kwargs={"typical_p": 0.9}) == {"repetition_penalty": 1.0}
