@@ -81,7 +81,8 @@ def script(monkeypatch: pytest.MonkeyPatch, turns: list[str]) -> None:
             k = tokenizer.decode(context).count("<|im_start|>assistant") - 1
             rows.append(tokenizer(turns[min(k, len(turns) - 1)], add_special_tokens=False)["input_ids"] + [tokenizer.eos_token_id])
         width = max(map(len, rows))
-        return generation._rollout(tokenizer, enc, torch.tensor([r + [tokenizer.pad_token_id] * (width - len(r)) for r in rows]))
+        ids = torch.tensor([r + [tokenizer.pad_token_id] * (width - len(r)) for r in rows])
+        return generation._rollout(tokenizer, enc, ids, generation.eos_token_ids(model, tokenizer))
 
     monkeypatch.setattr(episodes, "sample_encoded", sample)
 
