@@ -114,14 +114,3 @@ def tiny_tool_chat_model_dir(tmp_path_factory) -> Path:
               for a in range(0, 100, 7) for b in range(0, 100, 11)]
     return build_chat_model(tmp_path_factory.mktemp("tiny_tool_chat_model"), CHATML_TOOLS, corpus, vocab_size=600, context=1024, eos_bias=4.0)
 
-
-# The files that run longest (each over 40 s on 2 cores), longest first. `make test` hands whole files to two workers
-# (pytest-xdist, --dist loadfile) in collection order; starting these first keeps one worker from being left with a long
-# file at the end while the other idles. Order only: every test still runs, and none depends on another's order.
-SLOW_FILES = ("test_resume_further.py", "test_environments.py", "test_trackers.py", "test_distributed.py", "test_fsdp.py",
-              "test_launch.py", "test_api.py", "test_classic.py", "test_report.py", "test_trainer.py")
-
-
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    rank = {name: i for i, name in enumerate(SLOW_FILES)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(SLOW_FILES)))  # stable: the rest keep their order
