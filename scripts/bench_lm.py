@@ -38,6 +38,7 @@ Writes ``lm.json`` and ``lm.md`` under ``out``; runs, child logs and the model c
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -268,7 +269,7 @@ def run_ours(spec: dict[str, Any]) -> dict[str, Any]:
         "train_reward_last10": statistics.mean(r["reward"] for r in rows[-10:]),
         "generate_seconds": generate["seconds"],
         "step_seconds": [r["step_time"] for r in rows],
-        "full_config": vars(trainer.cfg),  # every option, defaults included, as the trainer resolved them
+        "full_config": {f.name: getattr(trainer.cfg, f.name) for f in dataclasses.fields(trainer.cfg)},  # every option, as resolved
     }
 
 
