@@ -240,6 +240,15 @@ def load_scheduler_state(scheduler: torch.optim.lr_scheduler.LRScheduler, state:
         group["lr"] = base * fn(scheduler.last_epoch)
 
 
+def read_checkpoint(checkpoint: Path, load_files: Callable[[Path], None] | None = None) -> dict[str, Any]:
+    """A checkpoint's trainer state, after ``load_files`` (LM mode's weights) has read the rest; raises
+    :class:`UnreadableCheckpoint` naming the first file that cannot be read."""
+    state = load_trainer_state(checkpoint)
+    if load_files is not None:
+        load_files(checkpoint)
+    return state
+
+
 def resume_checkpoint(output_dir: Path, load_files: Callable[[Path], None] | None = None,
                       log: Callable[[str], Any] = print, names: dict[str, str] = FLAGS) -> tuple[Path, dict[str, Any]]:
     """The newest checkpoint in ``output_dir`` that reads in full, and its trainer state.
@@ -252,9 +261,7 @@ def resume_checkpoint(output_dir: Path, load_files: Callable[[Path], None] | Non
     problems: list[str] = []
     for checkpoint in reversed(checkpoint_dirs(output_dir)):
         try:
-            state = load_trainer_state(checkpoint)
-            if load_files is not None:
-                load_files(checkpoint)
+            state = read_checkpoint(checkpoint, load_files)
         except UnreadableCheckpoint as exc:
             problems.append(str(exc))
             continue
@@ -318,9 +325,7 @@ def given_checkpoint(output_dir: Path, path: str | Path, load_files: Callable[[P
         raise ConfigError(f"resume_from_checkpoint: '{path}' is not a checkpoint of output_dir '{output_dir}'; a run resumes in its own "
                           "directory, so set output_dir to the checkpoint's")
     try:
-        state = load_trainer_state(checkpoint)
-        if load_files is not None:
-            load_files(checkpoint)
+        state = read_checkpoint(checkpoint, load_files)
     except UnreadableCheckpoint as exc:
         raise ConfigError(f"resume_from_checkpoint: {exc}; give another checkpoint, or True for the newest that reads") from None
     return output_dir / checkpoint.name, state
