@@ -129,3 +129,38 @@ def test_two_process_resume_continues_the_same_run(tiny_model_dir, sevens_jsonl,
     assert max(float((a[k] - b[k]).abs().max()) for k in a) < 1e-6
     rows = [json.loads(line) for line in (tmp_path / "resumed" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2, 3]
+
+
+def test_a_callback_that_stops_on_one_process_stops_both_after_the_same_step(tiny_model_dir, sevens_jsonl, tmp_path):
+    # Only rank 1's callback asks to stop, at step 2 of 4: the flag is agreed between the processes, so both end after step 2,
+    # save it as a last step and write final/; a process that went on alone would hang in the next step's collectives.
+    out = tmp_path / "run"
+    script = write(tmp_path / "stop_on_rank_1.py", (
+        "import json, os, sys\n"
+        "from transformers import TrainerCallback\n"
+        "from grpo_lm import GRPOConfig, GRPOTrainer\n"
+        "class StopOnRank1(TrainerCallback):\n"
+        "    def on_step_end(self, args, state, control, **kwargs):\n"
+        "        if os.environ['RANK'] == '1' and state.global_step == 2:\n"
+        "            control.should_training_stop = True\n"
+        "class Saves(TrainerCallback):\n"
+        "    def on_save(self, args, state, control, **kwargs):\n"
+        "        print(f\"rank {os.environ['RANK']} saved step {state.global_step}\")\n"
+        "def zero(completions, **kwargs):\n"
+        "    return [0.0] * len(completions)\n"
+        f"args = GRPOConfig(output_dir={str(out)!r}, dataset_name={str(sevens_jsonl)!r}, max_steps=4, save_steps=1,\n"
+        "                  prompts_per_step=4, num_generations=4, max_completion_length=4, eval_strategy='no', num_eval_prompts=4,\n"
+        "                  logging_steps=1, report_to='none', use_cpu=True)\n"
+        f"trainer = GRPOTrainer(model={str(tiny_model_dir)!r}, reward_funcs=[zero], args=args, callbacks=[StopOnRank1, Saves])\n"
+        "trainer.train()  # the summary is the main process's; every process has its state\n"
+        "print(f\"rank {os.environ['RANK']} stopped after step {trainer.state.global_step}\")\n"))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).parent.parent)}
+    done = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", str(script)],
+                          capture_output=True, text=True, timeout=300, env=env)
+    assert done.returncode == 0, done.stderr[-3000:]
+    for rank in (0, 1):
+        assert f"rank {rank} stopped after step 2" in done.stdout
+        assert f"rank {rank} saved step 2" in done.stdout and f"rank {rank} saved step 3" not in done.stdout
+    assert sorted(p.name for p in out.glob("checkpoint-*")) == ["checkpoint-1", "checkpoint-2"] and (out / "final").is_dir()
+    assert [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()] == [1, 2]
+    assert json.loads((out / "summary.json").read_text())["stopped_early"] is True
