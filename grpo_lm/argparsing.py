@@ -34,7 +34,7 @@ from typing import Any, TypeVar
 import yaml
 
 from grpo_lm.errors import ConfigError
-from grpo_lm.trl_options import UNIMPLEMENTED, UNIMPLEMENTED_VALUES, is_trl_default
+from grpo_lm.trl_options import UNIMPLEMENTED, UNIMPLEMENTED_VALUES, changes_nothing, why_not
 
 T = TypeVar("T")
 
@@ -189,7 +189,7 @@ def coerce(name: str, value: Any, tp: Any) -> Any:
 def unknown_option(key: str, valid: list[str], where: str) -> ConfigError:
     """The one-line error for a name that is not an option: a TRL option grpo-lm does not implement, or a likely typo."""
     if key in UNIMPLEMENTED:
-        return ConfigError(f"{key}: a TRL GRPOConfig option that grpo-lm does not implement; remove it "
+        return ConfigError(f"{key}: a TRL GRPOConfig option that grpo-lm does not take ({why_not(key)}); remove it "
                            f"(it is accepted only at TRL's default, {UNIMPLEMENTED[key]!r})")
     close = difflib.get_close_matches(key, valid, n=1, cutoff=0.6)
     hint = f"; did you mean '{close[0]}'?" if close else "; run with --help to list the options"
@@ -253,7 +253,7 @@ def resolve(cls: type[T], yaml_values: dict[str, Any], flag_values: dict[str, An
     names = [f.name for f in dataclasses.fields(cls) if f.init]
     values: dict[str, Any] = {}
     for key, value in yaml_values.items():
-        if key not in hints and is_trl_default(str(key), value):
+        if key not in hints and changes_nothing(str(key), value):
             continue  # a TRL option at TRL's default: leaving it out changes nothing
         if key not in hints:
             raise unknown_option(str(key), names, yaml_name)
@@ -293,7 +293,7 @@ def _drop_trl_defaults(extras: list[str]) -> list[str]:
             parsed = yaml.safe_load(value) if (eq or width == 2) else None
         except yaml.YAMLError:
             parsed = value
-        if token.startswith("--") and (eq or width == 2) and is_trl_default(name, parsed):
+        if token.startswith("--") and (eq or width == 2) and changes_nothing(name, parsed):
             i += width
             continue
         out.append(token)

@@ -42,10 +42,12 @@ from grpo_lm.config_checks import (
     check_task_options,
     checked_options,
 )
+from grpo_lm.generation_kwargs import take_generation_kwargs
 from grpo_lm.losses import LOSS_TYPES
 from grpo_lm.objective_config import ObjectiveConfig
 from grpo_lm.presets import apply_task_presets, task_presets
-from grpo_lm.trl_options import normalise_trl_values, resolve_trl_names, take_generation_kwargs, take_trl_model_options
+from grpo_lm.trainer_config import TrainerConfig, resolve_trainer_options
+from grpo_lm.trl_options import normalise_trl_values, resolve_trl_names, take_trl_model_options
 
 DEFAULT_NUM_EVAL_PROMPTS = 500
 """Held-out prompts scored at each evaluation when num_eval_prompts is not given."""
@@ -172,7 +174,7 @@ class SamplingConfig:
 
 @checked_options
 @dataclass
-class GRPOConfig(ObjectiveConfig, SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
+class GRPOConfig(TrainerConfig, ObjectiveConfig, SamplingConfig, RewardConfig, TaskConfig, ModelConfig):
     """Options of ``grpo-lm train``."""
 
     # --- groups and batch ---
@@ -332,6 +334,7 @@ class GRPOConfig(ObjectiveConfig, SamplingConfig, RewardConfig, TaskConfig, Mode
         SamplingConfig.__post_init__(self)
         check_batch_shape(self)  # before resolve_trl_names, which divides by both
         resolve_trl_names(self)
+        resolve_trainer_options(self)
         check_grpo_options(self)
         object.__setattr__(self, "_resolved", {f.name: copy.deepcopy(getattr(self, f.name)) for f in fields(self)})  # see apply_presets
         assert self.scale_rewards in SCALES and self.baseline in BASELINES

@@ -10,7 +10,7 @@ from typing import Any
 
 from grpo_lm.argparsing import coerce, unknown_option
 from grpo_lm.errors import ConfigError
-from grpo_lm.trl_options import is_trl_default
+from grpo_lm.trl_options import changes_nothing
 
 LORA_FIELDS = ("lora_r", "lora_alpha", "lora_dropout", "lora_target_modules", "merge_adapter_on_save")
 """GRPOConfig options that only mean something with use_peft; setting one without it is refused rather than ignored."""
@@ -28,7 +28,7 @@ def checked_options(cls: type) -> type:
         if args:
             raise ConfigError(f"{cls.__name__}: give options by name, e.g. {cls.__name__}(output_dir='runs/x')")
         for key in [k for k in kwargs if k not in names]:
-            if is_trl_default(key, kwargs[key]):
+            if changes_nothing(key, kwargs[key]):
                 del kwargs[key]
             else:
                 raise unknown_option(key, names, cls.__name__)

@@ -55,10 +55,12 @@ def check_tracker(report_to: str) -> None:
                           f"pip install {package}, or set report_to: none")
 
 
-def start_tracker(report_to: str, output_dir: Path, config: Mapping[str, Any], *, resume_step: int | None = None) -> Tracker:
+def start_tracker(report_to: str, output_dir: Path, config: Mapping[str, Any], *, resume_step: int | None = None,
+                  name: str | None = None) -> Tracker:
     """Start ``report_to``'s run for ``output_dir`` with ``config`` as its hyperparameters.
 
-    ``resume_step`` is the last step a resumed run had done (None for a new run): steps after it are logged again.
+    ``resume_step`` is the last step a resumed run had done (None for a new run): steps after it are logged again. ``name`` is
+    the wandb or trackio run's name (TRL's ``run_name``); None names it after ``output_dir``.
     """
     check_tracker(report_to)
     # A plain JSON copy: the trackers store a config of str, numbers, lists and dicts only.
@@ -66,9 +68,9 @@ def start_tracker(report_to: str, output_dir: Path, config: Mapping[str, Any], *
     if report_to == "tensorboard":
         return TensorBoardTracker(output_dir, plain, resume_step)
     if report_to == "wandb":
-        return WandbTracker(output_dir, plain)
+        return WandbTracker(output_dir, plain, name or output_dir.name)
     if report_to == "trackio":
-        return TrackioTracker(output_dir, plain, resume_step)
+        return TrackioTracker(plain, resume_step, name or output_dir.name)
     return Tracker()
 
 
@@ -155,14 +157,14 @@ class RunTracker(Tracker):
 class WandbTracker(RunTracker):
     """A wandb run in output_dir/wandb, offline unless WANDB_MODE says otherwise; completions as a ``wandb.Table``."""
 
-    def __init__(self, output_dir: Path, config: dict[str, Any]):
+    def __init__(self, output_dir: Path, config: dict[str, Any], name: str):
         import wandb
 
         self.Table = wandb.Table
         # Offline unless the user chose a mode: a run never needs a login or a network, and `wandb sync` uploads it later.
         mode = None if os.environ.get("WANDB_MODE") else "offline"
         try:
-            self.run = wandb.init(project=os.environ.get("WANDB_PROJECT") or PROJECT, name=output_dir.name, dir=str(output_dir),
+            self.run = wandb.init(project=os.environ.get("WANDB_PROJECT") or PROJECT, name=name, dir=str(output_dir),
                                   config=config, mode=mode)
         except wandb.errors.Error as exc:  # WANDB_MODE=online without a login, a server that refuses the run, ...
             reason = " ".join(str(exc).split()).rstrip(".")
@@ -176,11 +178,11 @@ class WandbTracker(RunTracker):
 class TrackioTracker(RunTracker):
     """A trackio run in trackio's local store (TRACKIO_DIR); completions as a ``trackio.Table``."""
 
-    def __init__(self, output_dir: Path, config: dict[str, Any], resume_step: int | None):
+    def __init__(self, config: dict[str, Any], resume_step: int | None, name: str):
         import trackio
 
         self.trackio, self.Table = trackio, trackio.Table
-        self.run = trackio.init(project=os.environ.get("TRACKIO_PROJECT") or PROJECT, name=output_dir.name, config=config,
+        self.run = trackio.init(project=os.environ.get("TRACKIO_PROJECT") or PROJECT, name=name, config=config,
                                 resume="never" if resume_step is None else "allow")
 
     def finish(self) -> None:

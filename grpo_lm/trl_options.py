@@ -1,10 +1,12 @@
 """TRL 1.20's ``GRPOConfig`` beside ours: the options grpo-lm does not implement, TRL's spellings of our values, the TRL
-names that set ours, the ``generation_kwargs`` that generate may take, and the defaults that are not TRL's.
+names that set ours, and the defaults that are not TRL's (``generation_kwargs``: :mod:`grpo_lm.generation_kwargs`).
 
-A TRL script passes the unimplemented options (:data:`UNIMPLEMENTED`) by habit. Given at TRL's default value, which changes
-nothing in TRL, or at a value in :data:`SAME_HERE`, which describes what grpo-lm does anyway, such an option is
-accepted and dropped. Any other value stops with a one-line :class:`ConfigError` that names it, so
-no setting is ever silently ignored. The names and defaults were read off
+A TRL script passes the unimplemented options (:data:`UNIMPLEMENTED`) by habit. Each has its reason: it needs what
+grpo-lm does not have (:data:`CANNOT_RUN_HERE`: vLLM, Liger, DeepSpeed, the hub, CUDA-only modes), it is not built
+(:data:`NOT_IMPLEMENTED`), or it changes nothing here (:data:`NO_EFFECT`, accepted at any value). The first two are
+accepted and dropped at TRL's default value, which changes nothing in TRL, or at a value in :data:`SAME_HERE`, which
+describes what grpo-lm does anyway; any other value stops with a one-line :class:`ConfigError` that names the option and
+its reason, so no setting is ever silently ignored. The names and defaults were read off
 ``dataclasses.fields(trl.GRPOConfig)`` of trl 1.20.0; the options grpo-lm implements (see
 :mod:`grpo_lm.config`) are left out. :func:`normalise_trl_values` and :func:`resolve_trl_names` run in every
 ``GRPOConfig``'s ``__post_init__``.
@@ -12,7 +14,6 @@ no setting is ever silently ignored. The names and defaults were read off
 
 from __future__ import annotations
 
-import difflib
 import typing
 from typing import Any
 
@@ -22,9 +23,6 @@ TRL_VERSION = "1.20.0"
 
 
 UNIMPLEMENTED: dict[str, Any] = {
-    'lr_scheduler_kwargs': None,
-    'optim': 'adamw_torch_fused',
-    'optim_args': None,
     'optim_target_modules': None,
     'average_tokens_across_devices': True,
     'label_smoothing_factor': 0.0,
@@ -44,14 +42,11 @@ UNIMPLEMENTED: dict[str, Any] = {
     'torch_empty_cache_steps': None,
     'auto_find_batch_size': False,
     'logging_strategy': 'steps',
-    'logging_first_step': False,
     'log_on_each_node': True,
     'logging_nan_inf_filter': True,
     'include_num_input_tokens_seen': 'no',
     'log_level': 'passive',
     'log_level_replica': 'warning',
-    'disable_tqdm': None,
-    'run_name': None,
     'project': 'huggingface',
     'trackio_space_id': None,
     'trackio_bucket_id': None,
@@ -66,7 +61,6 @@ UNIMPLEMENTED: dict[str, Any] = {
     'include_for_metrics': [],
     'batch_eval_metrics': False,
     'save_only_model': False,
-    'save_strategy': 'steps',
     'save_on_each_node': False,
     'enable_jit_checkpoint': False,
     'push_to_hub': False,
@@ -81,7 +75,6 @@ UNIMPLEMENTED: dict[str, Any] = {
     'greater_is_better': None,
     'ignore_data_skip': False,
     'restore_callback_states_from_checkpoint': False,
-    'full_determinism': False,
     'data_seed': None,
     'accelerator_config': None,
     'parallelism_config': None,
@@ -112,7 +105,6 @@ UNIMPLEMENTED: dict[str, Any] = {
     'resume_from_checkpoint': None,
     'local_rank': -1,
     'router_aux_loss_coef': None,
-    'disable_dropout': False,
     'cast_lm_head_to_fp32': False,
     'num_generations_eval': None,
     'ds3_gather_for_generation': True,
@@ -134,7 +126,6 @@ UNIMPLEMENTED: dict[str, Any] = {
     'vllm_gpu_memory_utilization': 0.3,
     'vllm_max_model_length': None,
     'vllm_tensor_parallel_size': 1,
-    'max_tool_calling_iterations': None,
     'vllm_importance_sampling_correction': True,
     'vllm_importance_sampling_mode': 'sequence_mask',
     'vllm_importance_sampling_clip_max': 3.0,
@@ -150,9 +141,92 @@ UNIMPLEMENTED: dict[str, Any] = {
 """TRL option name -> its default in TRL."""
 
 
+def _each(names: str, reason: str) -> dict[str, str]:
+    return dict.fromkeys(names.split(), reason)
+
+
+CANNOT_RUN_HERE: dict[str, str] = {
+    **_each("use_vllm vllm_mode vllm_model_impl vllm_enable_sleep_mode vllm_structured_outputs_regex vllm_server_base_url "
+            "vllm_server_host vllm_server_port vllm_server_timeout vllm_group_port vllm_gpu_memory_utilization vllm_max_model_length "
+            "vllm_tensor_parallel_size vllm_importance_sampling_correction vllm_importance_sampling_mode vllm_importance_sampling_clip_max "
+            "vllm_importance_sampling_clip_min vllm_importance_sampling_cap",
+            "vLLM is a CUDA inference server, not a dependency here; grpo-lm samples with its fast_decoder or transformers' generate"),
+    **_each("use_liger_kernel liger_kernel_config", "Liger's kernels are Triton programs for CUDA GPUs; the fused loss here is fast_decoder's"),
+    **_each("deepspeed ds3_gather_for_generation", "DeepSpeed is not a dependency here; grpo-lm shards a model with FSDP2 (fsdp)"),
+    **_each("push_to_hub hub_token hub_private_repo hub_model_id hub_strategy hub_always_push hub_revision log_completions_hub_repo "
+            "trackio_space_id trackio_bucket_id trackio_static_space_id",
+            "an upload to the Hugging Face Hub; grpo-lm runs offline and writes everything into output_dir"),
+    "fp16": "float16 training needs CUDA's gradient scaler; bf16 is the mixed precision here",
+    "fp16_full_eval": "a float16 copy of the model for evaluation needs a CUDA GPU; bf16 covers the evaluation's forwards",
+    "tf32": "TF32 is a matmul mode of NVIDIA Ampere and later GPUs",
+}
+"""Unimplemented TRL options that need what grpo-lm does not have (vLLM, Liger, DeepSpeed, the hub, CUDA-only modes), each
+with its reason; each is accepted only at TRL's default."""
+
+
+NOT_IMPLEMENTED: dict[str, str] = {
+    **_each("torch_compile torch_compile_backend torch_compile_mode",
+            "not implemented: fast_decoder's own kernels are the fast path here, and a compiled model would leave it"),
+    **_each("use_transformers_continuous_batching transformers_continuous_batching_config use_transformers_paged cache_implementation",
+            "not implemented: another of transformers' generation engines; grpo-lm samples with fast_decoder or generate"),
+    "auto_find_batch_size": "not implemented: a batch that does not fit in memory stops the run; set gradient_accumulation_steps",
+    "bf16_full_eval": "not implemented: evaluation runs the training model itself, so that its scores are the policy's; bf16 covers its forwards",
+    "neftune_noise_alpha": "not implemented: NEFTune's embedding noise is a supervised fine-tuning method",
+    "router_aux_loss_coef": "not implemented: a mixture-of-experts router's loss; no such model family is covered here",
+    "optim_target_modules": "not implemented: it selects the layers of GaLore / APOLLO optimizers, which are not taken here",
+    "ignore_data_skip": "not implemented: a resumed run restores its prompt stream exactly, as it was at the checkpoint",
+    "restore_callback_states_from_checkpoint": "not implemented: callbacks start fresh in a resumed run",
+    "save_on_each_node": "not implemented: the main process writes the checkpoints, on one node",
+    "eval_delay": "not implemented: evaluation runs on eval_strategy's schedule from the first step",
+    "log_unique_prompts": "not implemented: completions.jsonl and the tracker's table log every completion",
+    "logging_strategy": "not implemented: a run writes a metrics row every logging_steps",
+    "per_device_eval_batch_size": "not implemented: the greedy evaluation decodes 256 prompts at a time",
+    "save_only_model": "not implemented: a checkpoint holds what resuming needs (optimizer, schedule, RNG)",
+    "cast_lm_head_to_fp32": "not implemented: the log-probs are float32 already unless dtype is bfloat16 / float16",
+    **_each("data_seed shuffle_dataset train_sampling_strategy",
+            "not implemented: the prompt stream is shuffled with seed, and the run is repeatable from it"),
+    **_each("load_best_model_at_end metric_for_best_model greater_is_better", "not implemented: final/ is the last step's model"),
+    **_each("num_generations_eval generation_batch_size steps_per_generation",
+            "not implemented: one generation round per optimizer step, and a greedy evaluation"),
+    "project": "not implemented: a tracker's project is grpo-lm, or WANDB_PROJECT / TRACKIO_PROJECT",
+    "torch_empty_cache_steps": "not implemented: the CUDA cache is left to PyTorch",
+    "average_tokens_across_devices": "not implemented: the loss is normalised by the token count over all processes (TRL's default, true)",
+    **_each("activation_checkpointing_kwargs gradient_checkpointing_kwargs",
+            "not implemented: activation checkpointing is non-reentrant ({'use_reentrant': False} is taken)"),
+    **_each("accelerator_config parallelism_config fsdp_config ddp_backend ddp_timeout",
+            "not implemented: the launcher and accelerate's config file set up the processes (fsdp shards the model)"),
+    "remove_unused_columns": "not implemented: every dataset column reaches the reward functions (TRL's default, false)",
+}
+"""Unimplemented TRL options that could run here but are not built, each with what grpo-lm does instead; each is accepted
+only at TRL's default."""
+
+
+NO_EFFECT: dict[str, str] = {
+    **_each("do_train do_eval do_predict", "read by example scripts, never by the Trainer"),
+    "resume_from_checkpoint": "the Trainer never reads it; pass it to train(resume_from_checkpoint=...), or set resume",
+    "local_rank": "the launcher's; each process reads LOCAL_RANK from its environment",
+    **_each("label_smoothing_factor label_names prediction_loss_only include_for_metrics batch_eval_metrics eval_do_concat_batches "
+            "eval_use_gather_object eval_accumulation_steps",
+            "Trainer's supervised loss and prediction loop, which GRPO's loss and grpo-lm's greedy evaluation do not use"),
+    "length_column_name": "only read for length-grouped sampling, which is not taken here",
+    **_each("dataloader_drop_last dataloader_num_workers dataloader_pin_memory dataloader_persistent_workers dataloader_prefetch_factor "
+            "dataloader_multiprocessing_context dataloader_in_order",
+            "the prompts are drawn from memory in the run's own order; there is no DataLoader"),
+    **_each("ddp_find_unused_parameters ddp_bucket_cap_mb ddp_broadcast_buffers ddp_static_graph",
+            "DDP wrapper settings; grpo-lm sums the processes' gradients with one all-reduce of its own, with no DDP wrapper"),
+    **_each("debug skip_memory_metrics log_level log_level_replica log_on_each_node logging_nan_inf_filter include_num_input_tokens_seen",
+            "what the Trainer prints; grpo-lm's log, metric names and num_tokens are fixed (docs/metrics.md)"),
+    "pad_to_multiple_of": "padding is masked out of every loss and metric; the batch is padded to its longest sequence",
+    "log_multimodal": "there are no image inputs to log",
+    "use_cache": "sampling always keeps a KV cache, and the training forwards never need one",
+    "eval_on_start": "a run that evaluates always evaluates before its first step",
+    "enable_jit_checkpoint": "a run always saves a checkpoint when it is sent SIGTERM or SIGINT",
+}
+"""TRL options that change nothing here, each with the reason: accepted at any value."""
+
+
 SAME_HERE: dict[str, tuple[Any, ...]] = {
     "gradient_checkpointing_kwargs": ({"use_reentrant": False},),  # gradient_checkpointing is always non-reentrant here
-    "optim": ("adamw_torch",),  # AdamW's maths; the fused kernel only changes float rounding
 }
 """Values of unimplemented TRL options, other than TRL's default, that describe what grpo-lm does anyway."""
 
@@ -164,21 +238,26 @@ UNIMPLEMENTED_VALUES: dict[str, tuple[str, ...]] = {
 """Values of options grpo-lm implements that name a TRL variant it does not."""
 
 
-def is_trl_default(name: str, value: Any) -> bool:
-    """Whether ``name`` is a TRL option grpo-lm does not implement, given at TRL's default or at a value in
-    :data:`SAME_HERE` (so leaving it out changes nothing).
+def changes_nothing(name: str, value: Any) -> bool:
+    """Whether ``name`` is a TRL option grpo-lm does not implement that leaves the run as it is at ``value``: one with no
+    effect here (:data:`NO_EFFECT`, any value), or one given at TRL's default or at a value in :data:`SAME_HERE`.
 
-    >>> is_trl_default("use_vllm", False), is_trl_default("use_vllm", True), is_trl_default("no_such_option", None)
+    >>> changes_nothing("use_vllm", False), changes_nothing("use_vllm", True), changes_nothing("no_such_option", None)
     (True, False, False)
-    >>> is_trl_default("gradient_checkpointing_kwargs", {"use_reentrant": False})
-    True
+    >>> changes_nothing("gradient_checkpointing_kwargs", {"use_reentrant": False}), changes_nothing("dataloader_num_workers", 4)
+    (True, True)
     """
     if name not in UNIMPLEMENTED:
         return False
-    return any(_same(value, v) for v in (UNIMPLEMENTED[name], *SAME_HERE.get(name, ())))
+    return name in NO_EFFECT or any(same_value(value, v) for v in (UNIMPLEMENTED[name], *SAME_HERE.get(name, ())))
 
 
-def _same(value: Any, expected: Any) -> bool:
+def why_not(name: str) -> str:
+    """The reason an unimplemented TRL option is refused at any value but TRL's default."""
+    return CANNOT_RUN_HERE.get(name) or NOT_IMPLEMENTED[name]
+
+
+def same_value(value: Any, expected: Any) -> bool:
     if isinstance(value, bool) or isinstance(expected, bool):
         return value is expected
     try:
@@ -262,68 +341,3 @@ def take_trl_model_options(cfg: Any) -> None:
         if cfg.device == "cuda":
             raise ConfigError("use_cpu: contradicts device: cuda; set one of them")
         cfg.device = "cpu"
-
-
-GENERATE_OPTIONS: dict[str, str] = {"min_new_tokens": "min_completion_length", "temperature": "temperature", "top_p": "top_p",
-                                    "top_k": "top_k", "min_p": "min_p", "repetition_penalty": "repetition_penalty"}
-"""generation_kwargs keys that set an option of ours, where the command has it (TRL's generation_kwargs win over its fields)."""
-
-
-ROLLOUT_VALUES: dict[str, Any] = {"do_sample": True, "num_beams": 1, "num_return_sequences": 1, "use_cache": True, "disable_compile": True,
-                                  "return_dict_in_generate": False, "output_scores": False, "output_logits": False,
-                                  "output_attentions": False, "output_hidden_states": False}
-"""generate keywords that the rollout sets itself: accepted (and dropped) at the rollout's own value, refused at any other."""
-
-
-_BEAMS = ("num_beams", "num_beam_groups", "diversity_penalty", "length_penalty", "early_stopping", "constraints", "force_words_ids", "low_memory")
-_ASSISTED = ("assistant_confidence_threshold", "assistant_early_exit", "assistant_ensemble_weight", "assistant_lookbehind", "target_lookbehind",
-             "num_assistant_tokens", "num_assistant_tokens_schedule", "prompt_lookup_num_tokens", "max_matching_ngram_size", "is_assistant",
-             "speculation_type", "use_mtp")
-_CACHE = ("use_cache", "cache_implementation", "cache_config", "max_cache_len", "compile_config", "disable_compile", "prefill_chunk_size",
-          "continuous_batching_config")
-REFUSED_GENERATE_KEYS: dict[str, str] = {
-    **dict.fromkeys(("max_new_tokens", "max_length"), "max_completion_length sets the completions' length; set it instead"),
-    "num_return_sequences": "num_generations sets the completions per prompt; set it instead",
-    "do_sample": "training samples (and evaluation decodes greedily) whatever it says; remove it",
-    **dict.fromkeys(("eos_token_id", "pad_token_id", "bos_token_id", "decoder_start_token_id"),
-                    "the rollout sets it, and every EOS id of the model's generation_config ends a completion; set them there"),
-    "stop_strings": "a completion ends at an EOS id, and its mask would run past a stop string; remove it",
-    **dict.fromkeys(("return_dict_in_generate", "output_scores", "output_logits", "output_attentions", "output_hidden_states"),
-                    "it changes what generate returns to the rollout; remove it"),
-    **dict.fromkeys(_BEAMS, "beam search ranks sequences instead of sampling them; remove it"),
-    **dict.fromkeys(("penalty_alpha", "dola_layers", "token_healing", "guidance_scale"), "a decoding method other than sampling; remove it"),
-    **dict.fromkeys(_ASSISTED, "assisted (speculative) decoding is not implemented; remove it"),
-    **dict.fromkeys(_CACHE, "the rollout manages generate's KV cache (a group's prompt is prefilled once); remove it"),
-}
-"""generate keywords that would break the rollout, each with the reason and the fix (``ROLLOUT_VALUES`` are let through at those values)."""
-
-
-def take_generation_kwargs(cfg: Any) -> dict[str, Any]:
-    """Check TRL's ``generation_kwargs`` and split them: the keys that name an option of ``cfg`` (:data:`GENERATE_OPTIONS`) are
-    returned as ``{option: value}`` for the caller to coerce into those fields, and ``cfg.generation_kwargs`` keeps the rest,
-    which :func:`grpo_lm.lm.generation.generate_keywords` passes to ``generate`` as they are.
-
-    Refused in one line: a key that ``transformers.GenerationConfig`` does not know (with the nearest name), and one that
-    would break the rollout (:data:`REFUSED_GENERATE_KEYS`), unless it is at the rollout's own value (:data:`ROLLOUT_VALUES`).
-    """
-    kwargs = dict(cfg.generation_kwargs or {})
-    cfg.generation_kwargs = {}
-    if not kwargs:
-        return {}
-    from transformers import GenerationConfig  # here: a second of import, paid only by a config that has generation_kwargs
-
-    known = {k for k in vars(GenerationConfig()) if not k.startswith("_")} - {"transformers_version"}
-    taken: dict[str, Any] = {}
-    for key, value in kwargs.items():
-        if key in GENERATE_OPTIONS and hasattr(cfg, GENERATE_OPTIONS[key]):
-            taken[GENERATE_OPTIONS[key]] = value
-        elif key in ROLLOUT_VALUES and _same(value, ROLLOUT_VALUES[key]):
-            continue
-        elif key in REFUSED_GENERATE_KEYS:
-            raise ConfigError(f"generation_kwargs: {key}={value!r} is not taken here: {REFUSED_GENERATE_KEYS[key]}")
-        elif key not in known:
-            near = difflib.get_close_matches(key, sorted(known), n=1)
-            raise ConfigError(f"generation_kwargs: {key!r} is not a generate() option{f' (did you mean {near[0]!r}?)' if near else ''}; remove it")
-        else:
-            cfg.generation_kwargs[key] = value
-    return taken

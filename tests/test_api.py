@@ -154,7 +154,7 @@ def test_bad_input_is_one_config_error_and_writes_nothing(tmp_path, tiny_chat_mo
 
 
 @pytest.mark.parametrize("kw, message", [
-    (dict(use_vllm=True), "use_vllm: a TRL GRPOConfig option that grpo-lm does not implement"),
+    (dict(use_vllm=True), "use_vllm: a TRL GRPOConfig option that grpo-lm does not take .vLLM is a CUDA inference server"),
     (dict(lr_scheduler_type="polynomial"), "lr_scheduler_type: 'polynomial' is a TRL variant that grpo-lm does not implement"),
     (dict(lerning_rate=1e-3), "unknown option 'lerning_rate'; did you mean 'learning_rate'"),
     (dict(per_device_train_batch_size=6), "per_device_train_batch_size: 6 completions"),
@@ -168,8 +168,8 @@ def test_trl_options_we_do_not_implement_are_refused_by_name(kw, message):
 @pytest.mark.parametrize("files, flags, message", [
     ({"bad.jsonl": (json.dumps({"prompt": [{"role": "user"}], "answer": "1"}) + "\n") * 4}, ["--dataset_name", "{bad}"],
      "message 0 has no 'content'"),
-    ({}, ["--use_vllm", "true"], "use_vllm: a TRL GRPOConfig option that grpo-lm does not implement"),
-    ({"trl.yaml": "use_vllm: true\n"}, ["--config", "{trl}"], "use_vllm: a TRL GRPOConfig option that grpo-lm does not implement"),
+    ({}, ["--use_vllm", "true"], "use_vllm: a TRL GRPOConfig option that grpo-lm does not take (vLLM is a CUDA"),
+    ({"trl.yaml": "use_vllm: true\n"}, ["--config", "{trl}"], "use_vllm: a TRL GRPOConfig option that grpo-lm does not take (vLLM is a CUDA"),
     ({}, ["--lr_scheduler_type", "polynomial"], "lr_scheduler_type: 'polynomial' is a TRL variant that grpo-lm does not implement"),
     ({}, ["--reward_funcs", "no_such_reward"], "reward_funcs: unknown reward function 'no_such_reward'"),
     ({}, ["--generation_kwargs", '{{"num_return_sequences": 2}}'], "generation_kwargs: num_return_sequences=2 is not taken here"),

@@ -48,9 +48,8 @@ def test_train_help_lists_every_option_once_in_its_section(capsys):
     sections = help_sections("train", capsys)
     assert list(sections) == ["options", "model, device and seed", "built-in model (builtin:tiny)", "data", "completion and prompt lengths",
                               "rewards and evaluation", "sampling", "algorithm: TRL's loss variants, masks and entropy bonus",
-                              "groups and batch", "multi-turn environments",
-                              "algorithm: advantages, loss and clipping",
-                              "memory and speed", "LoRA (peft)", "optimisation", "training length", "outputs, evaluation and logging"]
+                              "optimisation", "outputs, evaluation and logging", "groups and batch", "multi-turn environments",
+                              "algorithm: advantages, loss and clipping", "memory and speed", "LoRA (peft)", "training length"]
     listed = [name for names in sections.values() for name in names]
     assert sorted(listed) == sorted(["config", *(f.name for f in dataclasses.fields(GRPOConfig))])
     assert {"learning_rate", "adam_beta1", "warmup_steps"} <= set(sections["optimisation"])

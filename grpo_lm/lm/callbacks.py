@@ -161,7 +161,8 @@ class Callbacks:
         A row is written every logging_steps and at each evaluation and checkpoint."""
         self.last, step, every = last, self.state.global_step, self.cfg.save_steps
         saves = every > 0 and (step % every == 0 or last)
-        plan = dict(should_log=step % self.cfg.logging_steps == 0 or evaluate or (every > 0 and step % every == 0), should_evaluate=evaluate,
+        logs = step % self.cfg.logging_steps == 0 or (step == 1 and self.cfg.logging_first_step)
+        plan = dict(should_log=logs or evaluate or last or (every > 0 and step % every == 0), should_evaluate=evaluate,
                     should_save=saves, should_training_stop=last)
         for flag, value in plan.items():
             setattr(self.control, flag, getattr(self.control, flag) or value)

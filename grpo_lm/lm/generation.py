@@ -147,7 +147,7 @@ def generate_keywords(*, greedy: bool, temperature: float = 1.0, top_p: float = 
     Every value that TRL sets is explicit, so the checkpoint's ``generation_config`` cannot change it: temperature, top_p,
     top_k (0, not None, which would fall back to 50) and ``repetition_penalty``. ``min_p`` is passed only when set: TRL's
     None leaves a checkpoint's own ``min_p`` in force, as generate fills unset values from it. ``generation_kwargs`` (the
-    config's, already checked by :func:`grpo_lm.trl_options.take_generation_kwargs`) come last and win, as in TRL. Greedy
+    config's, already checked by :func:`grpo_lm.generation_kwargs.take_generation_kwargs`) come last and win, as in TRL. Greedy
     decoding keeps only the keywords that are not sampling warpers (:data:`SAMPLING_ONLY`).
 
     >>> generate_keywords(greedy=True, repetition_penalty=1.1, generation_kwargs={"top_h": 0.5, "no_repeat_ngram_size": 2})

@@ -11,6 +11,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import torch
 from datasets import Dataset, DatasetDict
 from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
@@ -88,7 +89,17 @@ def prepare_model(cfg: Any, data: DatasetDict, data_key: str, log: Any = print, 
     if is_conversational(data["train"][0]["prompt"]):
         check_chat_template(tokenizer, path)
         stop_at_end_of_turn(model, tokenizer)
+    if getattr(cfg, "disable_dropout", False):  # training's option; before the reference is copied from the policy
+        disable_dropout(model)
     return model, tokenizer, path
+
+
+def disable_dropout(model: torch.nn.Module) -> None:
+    """TRL's ``disable_dropout``: every ``torch.nn.Dropout`` module's p set to 0. As in TRL, a dropout that a model applies
+    functionally from its config (Llama's ``attention_dropout``) is left as it is; it is 0 in the models trained here."""
+    for module in model.modules():
+        if isinstance(module, torch.nn.Dropout):
+            module.p = 0.0
 
 
 def stop_at_end_of_turn(model: Any, tokenizer: PreTrainedTokenizerBase) -> None:

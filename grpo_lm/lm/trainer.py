@@ -147,7 +147,7 @@ class GRPOTrainer:
             prepare_run_dir(self.output_dir, own=OWN_FILES, overwrite=cfg.overwrite)
         self.accelerator = Accelerator(cpu=on_cpu, project_dir=str(self.output_dir))
         # Seeded after the model is ready: whether it was built or loaded from the cache, the run then samples the same way.
-        set_seed(cfg.seed)
+        set_seed(cfg.seed, deterministic=cfg.full_determinism)
         self._build_parts(model, chat, own_rewards, num_shards)
 
     def _build_parts(self, model: Any, chat: ChatEpisodes | None, own_rewards: bool, num_shards: int) -> None:
@@ -300,9 +300,10 @@ class GRPOTrainer:
             self.log(f"No held-out evaluation (eval_strategy no); training {cfg.max_steps} steps of {plan}")
         if self.is_main:
             run_log.tracker = start_tracker(cfg.report_to, self.output_dir, run_config(cfg, self.reward_specs, self.builtin_data),
-                                            resume_step=self.step if self.resume_from is not None else None)
+                                            resume_step=self.step if self.resume_from is not None else None, name=cfg.run_name)
         last_eval = dict(self.initial_eval or {})
-        bar = tqdm(total=cfg.max_steps, initial=self.step, desc="grpo", unit="step", dynamic_ncols=True, disable=not self.is_main)
+        bar = tqdm(total=cfg.max_steps, initial=self.step, desc="grpo", unit="step", dynamic_ncols=True,
+                   disable=not self.is_main or bool(cfg.disable_tqdm))
         try:
             with StopSignals() as stop:
                 while not (self.finished or cb.control.should_training_stop):

@@ -25,6 +25,7 @@ from transformers import get_scheduler
 
 from grpo_lm.checkpoints import load_scheduler_state
 from grpo_lm.config import GRPOConfig
+from grpo_lm.errors import ConfigError
 from grpo_lm.lm import distributed as dist
 from grpo_lm.lm import fsdp
 from grpo_lm.lm.generation import Rollout
@@ -38,6 +39,7 @@ from grpo_lm.loss_variants import (
     mix_reference_,
 )
 from grpo_lm.losses import policy_loss
+from grpo_lm.trainer_config import parse_optim_args
 
 
 class Updater:
@@ -253,9 +255,32 @@ def build_optimizer(cfg: GRPOConfig, trainable: list[torch.nn.Parameter], *, fus
     """
     optimizer, scheduler = given
     if optimizer is None:
-        optimizer = torch.optim.AdamW(trainable, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, betas=(cfg.adam_beta1, cfg.adam_beta2),
-                                      eps=cfg.adam_epsilon, fused=fused or None)
+        optimizer = make_optimizer(cfg, trainable, fused=fused)
     if scheduler is None:
-        scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.num_warmup_updates(),
-                                  num_training_steps=cfg.max_steps * cfg.num_iterations)
+        try:
+            scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.num_warmup_updates(),
+                                      num_training_steps=cfg.max_steps * cfg.num_iterations, scheduler_specific_kwargs=cfg.lr_scheduler_kwargs)
+        except TypeError as exc:
+            raise ConfigError(f"lr_scheduler_kwargs: {cfg.lr_scheduler_type} does not take them: {exc}") from None
     return optimizer, scheduler
+
+
+def make_optimizer(cfg: GRPOConfig, params: Any, *, fused: bool) -> torch.optim.Optimizer:
+    """``cfg.optim``'s optimizer over ``params`` (tensors or parameter groups), as transformers builds it: AdamW from the
+    adam_* options (fused where ``fused``, the for-each kernel under ``adamw_torch``), the others from learning_rate,
+    weight_decay and ``optim_args`` (Adafactor with transformers' defaults for a fixed learning rate)."""
+    extra = parse_optim_args(cfg.optim_args)
+    if cfg.optim.startswith("adamw"):
+        return torch.optim.AdamW(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, betas=(cfg.adam_beta1, cfg.adam_beta2),
+                                 eps=cfg.adam_epsilon, fused=(fused and cfg.optim == "adamw_torch_fused") or None)
+    if cfg.optim == "adafactor":
+        from transformers.optimization import Adafactor
+
+        cls: Any = Adafactor
+        extra = {"scale_parameter": False, "relative_step": False, **extra}
+    else:
+        cls = {"sgd": torch.optim.SGD, "adagrad": torch.optim.Adagrad, "rmsprop": torch.optim.RMSprop}[cfg.optim]
+    try:
+        return cls(params, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, **extra)
+    except TypeError as exc:
+        raise ConfigError(f"optim_args: {cfg.optim} does not take them: {exc}") from None
