@@ -20,10 +20,12 @@ The trainers also save the last step, so that ``--resume`` with a larger ``max_s
 ``total_timesteps``) trains a finished run further; the learning-rate schedule is then the longer
 run's (:func:`load_scheduler_state`).
 
-``--resume`` takes the newest checkpoint that reads in full (:func:`resume_checkpoint`): its
-``trainer_state.pt`` and, in LM mode, its weights. One that cannot be read (missing, truncated or
-corrupt, as a partial copy between machines leaves it) is named in a one-line warning and the
-one before it is taken; when none can be read the run stops with one line naming each.
+Every checkpoint ends with ``manifest.json`` (:mod:`grpo_lm.manifests`): the size and SHA-256 of each of its files,
+written last. ``--resume`` takes the newest checkpoint that is intact and reads in full (:func:`resume_checkpoint`): its
+files as the manifest lists them (checked before anything is loaded, so a byte flipped inside a tensor is found), then
+its ``trainer_state.pt`` and, in LM mode, its weights. One that fails (a file missing, truncated or corrupt, as a partial
+copy between machines or a bad disk leaves it) is named in a one-line warning and the one before it is taken; when none
+is intact the run stops with one line naming each. A checkpoint written before manifests is read unverified.
 """
 
 from __future__ import annotations
@@ -47,10 +49,13 @@ import numpy as np
 import torch
 
 from grpo_lm.errors import ConfigError
+from grpo_lm.manifests import MANIFEST, known, mismatch, remember, write_manifest
 
 CHECKPOINT_RE = re.compile(r"^checkpoint-(\d+)$")
 FLAGS = {"resume": "--resume", "overwrite": "--overwrite"}
 """How the messages below name the resume and overwrite options: the command line's flags, unless given the Python API's names."""
+WITH_MANIFEST = "manifest"
+"""The key of ``trainer_state.pt`` that marks a checkpoint written with a manifest, so that one which lost it is not read unverified."""
 
 
 class UnreadableCheckpoint(Exception):
@@ -102,9 +107,9 @@ def write_checkpoint(output_dir: Path, step: int, state: dict[str, Any], keep: i
                      write_files: Callable[[Path], None] | None = None) -> Path:
     """Write ``checkpoint-<step>`` atomically and keep only the newest ``keep`` (0 keeps all).
 
-    It holds whatever ``write_files`` puts in the temporary directory it is given, and
-    ``trainer_state.pt``: ``state`` (tensors and plain values only, so that it loads with
-    ``weights_only=True``) plus every global RNG state.
+    It holds whatever ``write_files`` puts in the temporary directory it is given, ``trainer_state.pt``: ``state``
+    (tensors and plain values only, so that it loads with ``weights_only=True``) plus every global RNG state, and, written
+    last, ``manifest.json``, which lists them all.
     """
     final = output_dir / f"checkpoint-{step}"
     tmp = output_dir / f".checkpoint-{step}.tmp"
@@ -112,17 +117,43 @@ def write_checkpoint(output_dir: Path, step: int, state: dict[str, Any], keep: i
     tmp.mkdir(parents=True)
     if write_files is not None:
         write_files(tmp)
-    torch.save({**state, "rng": rng_state()}, tmp / "trainer_state.pt")
+    torch.save({**state, "rng": rng_state(), WITH_MANIFEST: True}, tmp / "trainer_state.pt")
     _fsync_tree(tmp)
+    write_manifest(tmp)
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
+    remember(final, True)
     if keep > 0:
-        # Only checkpoints up to this step take part: a later one is left from before a resume that fell back past it
-        # (it could not be read), so counting it would delete the checkpoint just written and keep the damaged one.
-        for old in [p for p in list_checkpoints(output_dir) if checkpoint_step(p) <= step][:-keep]:
-            shutil.rmtree(old, ignore_errors=True)
+        rotate(output_dir, step, keep)
     return final
+
+
+def rotate(output_dir: Path, step: int, keep: int) -> None:
+    """Keep the newest ``keep`` intact checkpoints up to ``checkpoint-<step>`` (:func:`intact`) and delete the other ones up
+    to it, a damaged one whatever its age: it never takes the place of an intact one. The older ones are not checked.
+
+    A later checkpoint is left from before a resume that fell back past it (it could not be read): counting it would
+    delete the one just written, so it stays, for the user to inspect, until its step is saved again.
+    """
+    kept = 0
+    for old in reversed([p for p in checkpoint_dirs(output_dir) if checkpoint_step(p) <= step]):
+        if kept < keep and intact(old):
+            kept += 1
+        else:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def intact(checkpoint: Path) -> bool:
+    """Whether rotation may keep ``checkpoint``: its files are as its manifest lists them, which is hashed only if this process
+    has not already found it (written, or checked by a resume) with no file changed since; a checkpoint with no manifest
+    (written before manifests) counts as intact if its ``trainer_state.pt`` is there."""
+    found = known(checkpoint)
+    if found is not None:
+        return found
+    if (checkpoint / MANIFEST).is_file():
+        return mismatch(checkpoint) is None
+    return (checkpoint / "trainer_state.pt").is_file()
 
 
 def checkpoint_step(path: Path) -> int:
@@ -242,10 +273,23 @@ def load_scheduler_state(scheduler: torch.optim.lr_scheduler.LRScheduler, state:
 
 def read_checkpoint(checkpoint: Path, load_files: Callable[[Path], None] | None = None) -> dict[str, Any]:
     """A checkpoint's trainer state, after ``load_files`` (LM mode's weights) has read the rest; raises
-    :class:`UnreadableCheckpoint` naming the first file that cannot be read."""
-    state = load_trainer_state(checkpoint)
-    if load_files is not None:
-        load_files(checkpoint)
+    :class:`UnreadableCheckpoint` naming the first file that cannot be read.
+
+    Its files are checked against its manifest first, so nothing of a damaged checkpoint is loaded. One without a manifest
+    is read unverified if it was written before manifests, and refused if its trainer state says it had one.
+    """
+    try:
+        verified = (checkpoint / MANIFEST).is_file()
+        if verified and (found := mismatch(checkpoint)) is not None:
+            raise UnreadableCheckpoint(*found)
+        state = load_trainer_state(checkpoint)
+        if not verified and state.get(WITH_MANIFEST):
+            raise UnreadableCheckpoint(checkpoint / MANIFEST, "is missing")
+        if load_files is not None:
+            load_files(checkpoint)
+    except UnreadableCheckpoint:
+        remember(checkpoint, False)  # the rotation deletes it first
+        raise
     return state
 
 
@@ -255,8 +299,9 @@ def resume_checkpoint(output_dir: Path, load_files: Callable[[Path], None] | Non
 
     ``load_files`` loads the rest of a checkpoint (LM mode's weights) and raises :class:`UnreadableCheckpoint` if it
     cannot. Newer checkpoints that could not be read are named in one warning line; when none can be read, a
-    ConfigError names each. Nothing is deleted: a damaged checkpoint stays for the user to inspect, until the
-    resumed run saves that step again. ``names``: how the message names the options (:data:`FLAGS`).
+    ConfigError names each. Nothing is deleted here: a damaged checkpoint stays for the user to inspect, until the
+    resumed run saves that step again or its rotation reaches it (:func:`rotate`). ``names``: how the message names the
+    options (:data:`FLAGS`).
     """
     problems: list[str] = []
     for checkpoint in reversed(checkpoint_dirs(output_dir)):

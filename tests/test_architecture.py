@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parent.parent
 LINE_BAR = 400
 # The pure maths and the foundations, which the modes build on and which import neither mode.
 FOUNDATIONS = ("grpo_lm.advantages", "grpo_lm.losses", "grpo_lm.loss_variants", "grpo_lm.errors", "grpo_lm.outputs", "grpo_lm.trackers",
-               "grpo_lm.checkpoints", "grpo_lm.launch", "grpo_lm.argparsing", "grpo_lm.trl_options", "grpo_lm.presets",
+               "grpo_lm.checkpoints", "grpo_lm.manifests", "grpo_lm.launch", "grpo_lm.argparsing", "grpo_lm.trl_options", "grpo_lm.presets",
                "grpo_lm.config_checks", "grpo_lm.config", "grpo_lm.inference_config", "grpo_lm.objective_config")
 
 

@@ -99,7 +99,7 @@ def test_checkpoint_holds_the_whole_trainer_state_as_plain_data(tmp_path):
     assert len([p for p in out.iterdir() if "checkpoint" in p.name]) == 2
     state = torch.load(out / f"checkpoint-{last - 1}" / "trainer_state.pt", weights_only=True)
     assert state.keys() == {"update", "env_steps", "wall_seconds", "run", "policy", "critic", "optimizer", "generator", "collector",
-                            "tracker", "ema", "nonfinite_streak", "rng"}
+                            "tracker", "ema", "nonfinite_streak", "rng", "manifest"}
     assert state["update"] == last - 1 and state["env_steps"] == rows[-2]["env_steps"]
     assert len(state["tracker"]["history"]) == sum(r["episodes"] for r in rows[:-1])
     assert state["ema"]["count"] == last - 1 and state["collector"]["seed_rng"]["bit_generator"] == "PCG64"

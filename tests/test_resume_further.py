@@ -142,26 +142,42 @@ def without_a_tensor(path: Path) -> None:
     save_file(weights, path, metadata={"format": "pt"})
 
 
+def as_before_manifests(checkpoint: Path) -> None:
+    """Make ``checkpoint`` one that grpo-lm wrote before manifests: no manifest.json, and no mark of one in trainer_state.pt."""
+    (checkpoint / "manifest.json").unlink()
+    state = load_trainer_state(checkpoint)
+    del state["manifest"]
+    torch.save(state, checkpoint / "trainer_state.pt")
+
+
 # Each case: the file of checkpoint-4 that is damaged, how, and what the warning says of it (a prefix, where the
-# exception's own words follow).
-LM_DAMAGE: dict[str, tuple[str, Callable[[Path], object], str]] = {
-    "truncated_trainer_state": ("trainer_state.pt", truncate,
+# sizes or the exception's own words follow): from the manifest, and, for a checkpoint written before manifests, from the
+# loaders.
+LM_DAMAGE: dict[str, tuple[str, Callable[[Path], object], str, str]] = {
+    "truncated_trainer_state": ("trainer_state.pt", truncate, "is truncated or corrupt (100 bytes, where manifest.json lists ",
                                 "is truncated or corrupt (RuntimeError: PytorchStreamReader failed reading zip archive"),
-    "garbage_trainer_state": ("trainer_state.pt", garbage, "is truncated or corrupt ("),
-    "missing_trainer_state": ("trainer_state.pt", Path.unlink, "is missing"),
-    "missing_weights": ("model/model.safetensors", Path.unlink, "is missing"),
+    "garbage_trainer_state": ("trainer_state.pt", garbage, "is corrupt (its SHA-256 is not the one manifest.json lists)",
+                              "is truncated or corrupt ("),
+    "missing_trainer_state": ("trainer_state.pt", Path.unlink, "is missing", "is missing"),
+    "missing_weights": ("model/model.safetensors", Path.unlink, "is missing", "is missing"),
     "truncated_weights": ("model/model.safetensors", lambda path: truncate(path, 100_000),
+                          "is truncated or corrupt (100000 bytes, where manifest.json lists ",
                           "is truncated or corrupt (SafetensorError: Error while deserializing header"),
-    "weights_lacking_a_tensor": ("model/model.safetensors", without_a_tensor,
+    "weights_lacking_a_tensor": ("model/model.safetensors", without_a_tensor, "is truncated or corrupt (",
                                  "lacks 1 of the model's weights (model.layers.0.mlp.down_proj.weight, ...)"),
 }
 
 
-@pytest.mark.parametrize("name, damage, problem", [pytest.param(*v, id=k) for k, v in LM_DAMAGE.items()])
-def test_each_kind_of_damage_is_named_in_one_warning_and_falls_back(name, damage, problem, lm, tmp_path, tiny_model_dir):
+@pytest.mark.parametrize("with_manifest", [True, False], ids=["manifest", "before_manifests"])
+@pytest.mark.parametrize("name, damage, found, loaders_found", [pytest.param(*v, id=k) for k, v in LM_DAMAGE.items()])
+def test_each_kind_of_damage_is_named_in_one_warning_and_falls_back(name, damage, found, loaders_found, with_manifest, lm, tmp_path,
+                                                                    tiny_model_dir):
     """What --resume reads first (resume_checkpoint, with LM mode's weight check): every kind of damage is one warning."""
     out = lm_copy(lm, tmp_path)
     damaged = out / "checkpoint-4" / name
+    if not with_manifest:
+        as_before_manifests(out / "checkpoint-4")
+    problem = found if with_manifest else loaders_found
     damage(damaged)
     model = AutoModelForCausalLM.from_pretrained(tiny_model_dir)
     lines: list[str] = []
@@ -205,7 +221,8 @@ def test_no_readable_lm_checkpoint_is_one_line_and_exit_2(lm, tmp_path):
     done = launch(*lm.args(out, 6), "--resume")
     assert done.returncode == 2 and done.stdout == "", done.stdout
     [line] = done.stderr.splitlines()
-    assert line.startswith(f"grpo-lm train: error: resume: '{out}/checkpoint-4/trainer_state.pt' is truncated or corrupt (RuntimeError: ")
+    assert line.startswith(f"grpo-lm train: error: resume: '{out}/checkpoint-4/trainer_state.pt' is truncated or corrupt (100 bytes, where "
+                           "manifest.json lists ")
     assert line.endswith(f"; '{out}/checkpoint-2/model/model.safetensors' is missing; no checkpoint in '{out}' can be read, so there is "
                          "nothing to resume from: restore one, or use --overwrite to start again")
     assert snapshot(out) == files
@@ -280,7 +297,7 @@ def test_a_finished_classic_run_continues_to_a_larger_total_timesteps_without_re
 
 def test_a_damaged_classic_checkpoint_falls_back_to_the_one_before(classic, tmp_path):
     """The console script in classic mode; the other kinds of damage to trainer_state.pt are the LM cases above (the same reader)."""
-    damage, problem = truncate, "is truncated or corrupt (RuntimeError: PytorchStreamReader failed reading zip archive"
+    damage, problem = truncate, "is truncated or corrupt (100 bytes, where manifest.json lists "
     out = Path(shutil.copytree(classic.finished, tmp_path / "run"))
     previous = list_checkpoints(out)[-2]
     update = load_trainer_state(previous)["update"]
@@ -302,7 +319,8 @@ def test_no_readable_classic_checkpoint_is_one_line_and_exit_2(classic, tmp_path
     done = launch(*classic.args(out, 900), "--resume")
     assert done.returncode == 2 and done.stdout == "", done.stdout
     [line] = done.stderr.splitlines()
-    assert line.startswith(f"grpo-lm classic: error: resume: '{last}/trainer_state.pt' is truncated or corrupt (")
+    assert line.startswith(f"grpo-lm classic: error: resume: '{last}/trainer_state.pt' is corrupt (its SHA-256 is not the one manifest.json "
+                           "lists)")
     assert line.endswith(f"; '{first}/trainer_state.pt' is missing; no checkpoint in '{out}' can be read, so there is nothing to resume "
                          "from: restore one, or use --overwrite to start again")
     assert snapshot(out) == files

@@ -21,8 +21,10 @@ What is sharded, and how:
   fit on one device for that moment (as under DeepSpeed's ZeRO-3 with TRL's ``ds3_gather_for_generation``).
 * **Checkpoints** are DCP's (``torch.distributed.checkpoint``): each process writes its own shards
   of the weights and the optimizer state, in parallel, into ``checkpoint-<step>/sharded/``, beside the
-  main process's ``trainer_state.pt``, with the same atomic rename as every checkpoint here. A DCP
-  checkpoint loads onto any number of processes. ``final/`` is assembled whole on the main
+  main process's ``trainer_state.pt``, with the same atomic rename as every checkpoint here. DCP's save
+  returns on the main process only once every process has reported its shards written, so the main
+  process then lists them all, with their SHA-256, in the checkpoint's ``manifest.json``; a resume
+  checks them before DCP loads them. A DCP checkpoint loads onto any number of processes. ``final/`` is assembled whole on the main
   process and is a plain ``from_pretrained`` directory.
 """
 
@@ -178,7 +180,8 @@ def full_state_dict(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 def save_checkpoint(output_dir: Path, step: int, model: torch.nn.Module, optimizer: torch.optim.Optimizer, state: dict[str, Any],
                     keep: int, is_main: bool) -> Path:
     """Write ``checkpoint-<step>``: every process's shards of the weights and optimizer state through DCP, then, on the main
-    process, ``trainer_state.pt`` (``state``: everything but those) and the atomic rename. Every process must call it."""
+    process, ``trainer_state.pt`` (``state``: everything but those), the manifest of every file (all the shards included)
+    and the atomic rename. Every process must call it."""
     staged = output_dir / f".checkpoint-{step}.{SHARDED_DIR}.tmp"  # a kill leaves it behind, never a checkpoint that looks whole
     if is_main:
         shutil.rmtree(staged, ignore_errors=True)
