@@ -145,6 +145,8 @@ class RewardConfig:
     """One weight per reward function for their weighted sum; default all 1."""
     reward_kwargs: dict = field(default_factory=dict)
     """Factory parameters per reward_funcs entry, e.g. {"numeric_match": {"tolerance": 0.5}} (JSON on the command line)."""
+    reward_timeout: float = 300.0
+    """Seconds each call of a reward function (or reward model) may run, in training and evaluation; one that runs past it stops the run with one line naming it (its checkpoints intact, so --resume continues). 0 waits forever, as TRL does."""
 
     def __post_init__(self) -> None:
         check_reward_options(self)

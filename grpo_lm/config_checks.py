@@ -216,9 +216,11 @@ def check_task_options(cfg: Any) -> None:
 
 
 def check_reward_options(cfg: Any) -> None:
-    """num_eval_prompts (where the command has it) and one weight per reward function."""
+    """num_eval_prompts (where the command has it), reward_timeout and one weight per reward function."""
     if getattr(cfg, "num_eval_prompts", None) is not None and cfg.num_eval_prompts < 1:  # type: ignore[attr-defined]
         raise ConfigError(f"num_eval_prompts: must be >= 1, got {cfg.num_eval_prompts}")  # type: ignore[attr-defined]
+    if not cfg.reward_timeout >= 0:
+        raise ConfigError(f"reward_timeout: must be >= 0 seconds (0 waits forever), got {cfg.reward_timeout}")
     if cfg.reward_weights is not None and cfg.reward_funcs and len(cfg.reward_weights) != len(cfg.reward_funcs):
         raise ConfigError(
             f"reward_weights: {len(cfg.reward_weights)} weights for {len(cfg.reward_funcs)} reward_funcs; give one per function"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+from collections.abc import Sequence
 from pathlib import Path
 
 
@@ -11,7 +12,12 @@ class ConfigError(ValueError):
 
 
 class RewardFunctionError(ConfigError):
-    """A reward function raised, or returned something that is not one finite number (or None) per sample."""
+    """A reward function raised, ran past ``reward_timeout``, or returned something that is not one finite number (or None) per
+    sample. ``frames``: where in the user's own code it raised, as traceback lines, which the CLI prints under the message."""
+
+    def __init__(self, message: str, frames: Sequence[str] = ()):
+        super().__init__(message)
+        self.frames = list(frames)
 
 
 class EnvironmentFailure(ConfigError):

@@ -60,7 +60,7 @@ if "test_crash_at_step_3" not in REWARD_FUNCS:
     @register("test_crash_at_step_3")
     def crash_at_step_3(prompts, completions, completion_ids=None, *, trainer_state, **kwargs):
         """Zero reward, but raises the first time it sees step 3 after CRASHED was cleared: a run that dies mid-way."""
-        if trainer_state["step"] == 3 and not CRASHED:
+        if trainer_state.global_step == 3 and not CRASHED:
             CRASHED.append(True)
             raise RuntimeError("simulated crash")
         return [0.0] * len(completions)

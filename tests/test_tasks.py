@@ -5,7 +5,7 @@ import json
 import pytest
 
 from grpo_lm.errors import ConfigError
-from grpo_lm.lm.tasks import TASKS, builtin_task_data, get_task, load_user_data
+from grpo_lm.lm.tasks import TASKS, builtin_task_data, get_task, is_correct, load_user_data
 from grpo_lm.presets import TASK_SETTINGS, task_presets
 
 
@@ -48,7 +48,8 @@ def test_jsonl_without_test_split_gets_a_held_out_slice(tmp_path):
     data = load_user_data(str(path), prompt_column="question", answer_column="solution", eval_fraction=0.2)
     assert len(data["train"]) == 40 and len(data["test"]) == 10
     assert {"prompt", "answer", "extra"} <= set(data["train"].column_names)
-    assert isinstance(data["test"][0]["answer"], str)  # numbers become strings for exact match
+    answer = data["test"][0]["answer"]
+    assert isinstance(answer, int) and is_correct(f" {answer}", answer)  # kept as the data holds it (TRL's); matched as text
 
 
 def test_csv_works_too(tmp_path):

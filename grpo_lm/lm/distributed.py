@@ -87,6 +87,14 @@ def sum_over_processes(accelerator: Accelerator, values: dict[str, float]) -> di
     return dict(zip(values, t.tolist()))
 
 
+def mean_over_processes(accelerator: Accelerator, values: dict[str, list[float]]) -> dict[str, float]:
+    """Each name's mean over every process's values (a name may be missing on some), in sorted order of the names."""
+    names = sorted(set(gather_list(accelerator, list(values))))
+    sums = sum_over_processes(accelerator, {f"{part}:{name}": float(sum(values.get(name, [])) if part == "sum" else len(values.get(name, [])))
+                                            for name in names for part in ("sum", "count")})
+    return {name: sums[f"sum:{name}"] / sums[f"count:{name}"] for name in names}
+
+
 def max_over_processes(accelerator: Accelerator, value: float) -> float:
     if accelerator.num_processes == 1:
         return value

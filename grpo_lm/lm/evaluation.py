@@ -6,11 +6,11 @@ from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import torch
-from transformers import PreTrainedModel, PreTrainedTokenizerBase
+from transformers import PreTrainedModel, PreTrainedTokenizerBase, TrainerState
 
 from grpo_lm.lm.chat import reward_completions
 from grpo_lm.lm.generation import sample
-from grpo_lm.lm.scoring import RewardSet
+from grpo_lm.lm.scoring import RewardLog, RewardSet, add_metrics
 from grpo_lm.lm.tasks import is_correct
 
 if TYPE_CHECKING:  # for the type alone: the built-in model's warm start imports this module, which stays below the sampler
@@ -30,18 +30,22 @@ def evaluate(
     min_new_tokens: int = 1,
     repetition_penalty: float = 1.0,
     generation_kwargs: Mapping[str, Any] | None = None,
+    trainer_state: TrainerState | None = None,
 ) -> dict[str, float]:
     """Greedy-decode every row's prompt; return ``accuracy`` (where the rows have an ``answer``) and, given rewards, ``reward_mean``
     (the weighted sum's mean) and each function's mean over the samples it scored, ``rewards/<name>/mean`` (None if it abstained on all).
 
     ``rows`` are dataset rows with at least ``prompt``; other columns reach the reward functions
     as keywords, as in training, and conversational prompts are rendered as in training. ``repetition_penalty`` and
-    ``generation_kwargs`` apply as in training, but for the sampling warpers, which greedy decoding leaves out.
+    ``generation_kwargs`` apply as in training, but for the sampling warpers, which greedy decoding leaves out. The reward
+    functions get ``trainer_state`` (the trainer's; None: a fresh one), and what they give ``log_metric`` is returned as
+    scores too, each name's mean (``log_extra``'s columns are not kept: evaluation logs no completions).
     """
     correct = 0
     reward_sum = 0.0
     per_func: dict[str, list[float]] = {name: [] for name in (rewards.names if rewards is not None else [])}
     answered = bool(rows) and "answer" in rows[0]
+    state, log = trainer_state if trainer_state is not None else TrainerState(), RewardLog()
     for start in range(0, len(rows), batch_size):
         chunk = list(rows[start:start + batch_size])
         prompts = [r["prompt"] for r in chunk]
@@ -53,7 +57,7 @@ def evaluate(
         if rewards is not None:
             columns = {k: [r[k] for r in chunk] for k in chunk[0] if k != "prompt"}
             total, values = rewards.score(prompts, reward_completions(prompts, rollout.texts), rollout.completion_id_lists(), columns,
-                                          {"step": -1})
+                                          state, log, " in the held-out evaluation")
             reward_sum += float(total.nansum())
             for name, scored in values.items():
                 per_func[name] += [v for v in scored if v is not None]
@@ -61,20 +65,22 @@ def evaluate(
     if rewards is not None:
         out["reward_mean"] = reward_sum / len(rows)
         out.update({f"rewards/{name}/mean": sum(v) / len(v) if v else None for name, v in per_func.items()})
+        add_metrics(out, log.means())
     return out
 
 
 def evaluate_episodes(sampler: Sampler, policy: Any, rows: Sequence[dict], batch_size: int = 256) -> dict[str, float]:
     """Held-out greedy episodes in ``sampler``'s environment: accuracy (the last turn against the answer), the mean episode
-    reward and the turn and tool counts."""
+    reward, the turn and tool counts, and what the reward functions gave ``log_metric`` (as :func:`evaluate`)."""
     correct, reward, counts = 0.0, 0.0, torch.zeros(3)
     scored: dict[str, list[float]] = {name: [] for name in sampler.rewards.names}
+    log = RewardLog()
     for start in range(0, len(rows), batch_size):
         chunk = rows[start:start + batch_size]
         episodes = sampler.episodes(policy, chunk, greedy=True)
         prompts = [r["prompt"] for r in chunk]
         columns = {k: [r[k] for r in chunk] for k in chunk[0] if k != "prompt"}
-        total, values = sampler.episode_rewards(episodes, prompts, columns, {"step": -1})
+        total, values = sampler.episode_rewards(episodes, prompts, columns, log, " in the held-out evaluation")
         reward += float(total.nansum())
         for name in scored:
             scored[name] += [v for v in values[name] if v is not None]
@@ -86,4 +92,5 @@ def evaluate_episodes(sampler: Sampler, policy: Any, rows: Sequence[dict], batch
     means = (counts / n).tolist()
     out.update({"reward_mean": reward / n, "turns/mean": means[0], "tool_calls/mean": means[1], "tool_errors/mean": means[2]})
     out.update({f"rewards/{name}/mean": sum(v) / len(v) if v else None for name, v in scored.items()})
+    add_metrics(out, log.means())
     return out

@@ -27,6 +27,8 @@ Departures, on purpose:
   function (TRL ignores it). Weights load from safetensors only, as the policy's (:mod:`grpo_lm.lm.models`).
 - It is frozen (``eval()``, no gradients) and moved to the run's device, but not wrapped by accelerate: under data parallel
   or ``fsdp`` each process holds a whole copy and scores its own rows.
+- It is called as a reward function is (:mod:`grpo_lm.lm.scoring`): in a worker thread, under ``reward_timeout`` (ours, TRL
+  has none), so a forward that runs past it stops the run in one line naming the model.
 """
 
 from __future__ import annotations
@@ -95,10 +97,10 @@ def model_location(spec: str) -> str | None:
 
 
 def reward_set(entries: Sequence[Any], weights: Sequence[float] | None = None, params: Mapping[str, dict[str, Any]] | None = None,
-               processing_classes: Any = None, options: RewardModelOptions | None = None) -> RewardSet:
+               processing_classes: Any = None, options: RewardModelOptions | None = None, timeout: float = 0.0) -> RewardSet:
     """The reward set of ``reward_funcs`` entries (:meth:`RewardSet.from_specs`), each reward model among them loaded with its
     entry of ``processing_classes`` (TRL's ``reward_processing_classes``: one tokenizer, or one per entry, None for a function)
-    and run as ``options`` says."""
+    and run as ``options`` says; each call, a reward model's too, may run ``timeout`` seconds (``reward_timeout``)."""
     params = dict(params or {})
     tokenizers = _one_per_entry(processing_classes, len(entries))
     funcs: list[Any] = []
@@ -113,7 +115,7 @@ def reward_set(entries: Sequence[Any], weights: Sequence[float] | None = None, p
         if isinstance(entry, str) and entry in params:
             raise ConfigError(f"reward_kwargs: '{entry}' is a reward model, which takes no parameters")
         funcs.append(load_reward_model(location or entry, tokenizer, options or RewardModelOptions(), f"entry {i}"))
-    return RewardSet.from_specs(funcs, weights, params)
+    return RewardSet.from_specs(funcs, weights, params, timeout)
 
 
 def _one_per_entry(processing_classes: Any, n: int) -> list[Any]:

@@ -16,7 +16,7 @@ from typing import Any
 import torch
 from accelerate import Accelerator
 from datasets import Dataset
-from transformers import PreTrainedTokenizerBase
+from transformers import PreTrainedTokenizerBase, TrainerState
 
 from grpo_lm.advantages import EMABaseline, group_advantages, informative_groups, normalize_then_sum_advantages
 from grpo_lm.config import GRPOConfig
@@ -26,7 +26,7 @@ from grpo_lm.lm.chat import reward_completions
 from grpo_lm.lm.environments import Environment
 from grpo_lm.lm.episodes import ChatEpisodes, Episodes, run_episodes
 from grpo_lm.lm.generation import Rollout, sample, select_rollouts
-from grpo_lm.lm.scoring import RewardSet
+from grpo_lm.lm.scoring import RewardLog, RewardSet
 from grpo_lm.lm.tasks import is_correct
 
 
@@ -46,17 +46,19 @@ class Sampler:
         fast: whether sampling runs through fast_decoder (the trainer checks the forward and the sampling options).
         prompt_group_size: rows that share one prompt forward (G with share_prompt_forward, else 1).
         num_shards: processes x gradient accumulation steps.
+        trainer_state: the trainer's ``TrainerState``, which reward functions get (None: a fresh one).
     """
 
     def __init__(self, cfg: GRPOConfig, tokenizer: PreTrainedTokenizerBase, accelerator: Accelerator, rewards: RewardSet,
                  train_rows: Dataset, policy_view: Callable[[], contextlib.AbstractContextManager[Any]],
                  autocast: Callable[[], contextlib.AbstractContextManager[Any]], *, env: Callable[[], Environment] | None,
                  env_name: str | None, chat: ChatEpisodes | None, has_answers: bool, fast: bool, prompt_group_size: int,
-                 num_shards: int) -> None:
+                 num_shards: int, trainer_state: TrainerState | None = None) -> None:
         self.cfg, self.tokenizer, self.accelerator, self.rewards = cfg, tokenizer, accelerator, rewards
         self.train_rows, self.policy_view, self.autocast = train_rows, policy_view, autocast
         self.env, self.env_name, self.chat, self.has_answers = env, env_name, chat, has_answers
         self.fast, self.prompt_group_size, self.num_shards = fast, prompt_group_size, num_shards
+        self.trainer_state = trainer_state if trainer_state is not None else TrainerState()
         self.prompts_consumed = 0
         self.completions_sampled = 0
         self.ema = EMABaseline(cfg.baseline_ema_decay) if cfg.baseline == "ema" else None
@@ -103,16 +105,17 @@ class Sampler:
                                  repetition_penalty=cfg.repetition_penalty, min_p=cfg.min_p, generation_kwargs=cfg.generation_kwargs)
         # Every sampled completion counts, also those dynamic sampling drops; the processes sample equal shares.
         self.completions_sampled += len(prompts) * self.accelerator.num_processes
-        state = {"step": step, "epoch": self.prompts_consumed / len(self.train_rows)}
+        log, where = RewardLog(), f" at step {step + 1}"
         if episodes is not None:
-            total, per_func = self.episode_rewards(episodes, prompts, columns, state)
+            total, per_func = self.episode_rewards(episodes, prompts, columns, log, where)
         else:
             total, per_func = self.rewards.score(prompts, reward_completions(prompts, rollout.texts), rollout.completion_id_lists(), columns,
-                                                 state)
+                                                 self.trainer_state, log, where)
         # Without answers there is no correctness; zeros keep the batch's shape and no accuracy is reported.
         correct = (torch.tensor([is_correct(c, a) for c, a in zip(rollout.texts, columns["answer"])], dtype=torch.float32)
                    if self.has_answers else torch.zeros(len(prompts)))
-        batch = {"prompts": prompts, "columns": columns, "total": total, "per_func": per_func, "correct": correct}
+        batch = {"prompts": prompts, "columns": columns, "total": total, "per_func": per_func, "correct": correct,
+                 "reward_metrics": log.metrics, "reward_extra": log.extra}
         if episodes is not None:
             batch.update(turns=episodes.turns, episode_stats=episodes.counts())
         return rollout, batch
@@ -127,17 +130,18 @@ class Sampler:
                             min_new_tokens=cfg.min_completion_length, repetition_penalty=cfg.repetition_penalty, min_p=cfg.min_p,
                             generation_kwargs=cfg.generation_kwargs, row_ids=[r.get("prompt") for r in rows])
 
-    def episode_rewards(self, episodes: Episodes, prompts: list[Any], columns: dict[str, list[Any]],
-                        state: dict[str, Any]) -> tuple[torch.Tensor, dict[str, list[float | None]]]:
+    def episode_rewards(self, episodes: Episodes, prompts: list[Any], columns: dict[str, list[Any]], log: RewardLog,
+                        where: str) -> tuple[torch.Tensor, dict[str, list[float | None]]]:
         """Each episode's reward [B]: the environment's summed rewards plus the weighted reward_funcs over the whole transcript
-        (NaN where none has an opinion), and each source's values, the environment's as ``environment``."""
+        (NaN where none has an opinion), and each source's values, the environment's as ``environment``; ``log`` and ``where``
+        as :meth:`RewardSet.score`'s."""
         per_func: dict[str, list[float | None]] = {"environment": list(episodes.rewards)}
         total = torch.tensor([math.nan if r is None else r for r in episodes.rewards], dtype=torch.float32)
         if self.rewards.names:
             # TRL's arguments: a conversation's messages after the prompt as completions, and the environment objects.
             completions = episodes.messages if episodes.messages is not None else episodes.transcripts
             funcs, values = self.rewards.score(prompts, completions, episodes.rollout.completion_id_lists(),
-                                               {**columns, "environments": episodes.environments}, state)
+                                               {**columns, "environments": episodes.environments}, self.trainer_state, log, where)
             per_func.update(values)
             total = torch.where(total.isnan(), funcs, torch.where(funcs.isnan(), total, total + funcs))
         return total, per_func
@@ -197,6 +201,11 @@ class Sampler:
             "per_func": {k: [b["per_func"][k][i] for _, b, idx in parts for i in idx] for k in first["per_func"]},
             "total": torch.cat([b["total"][idx] for _, b, idx in parts]),
             "correct": torch.cat([b["correct"][idx] for _, b, idx in parts]),
+            # Every call's logged metrics count, a dropped group's too; an extra column is None where a part did not log it.
+            "reward_metrics": {k: [v for _, b, _ in parts for v in b["reward_metrics"].get(k, [])]
+                               for k in dict.fromkeys(k for _, b, _ in parts for k in b["reward_metrics"])},
+            "reward_extra": {k: [b["reward_extra"][k][i] if k in b["reward_extra"] else None for _, b, idx in parts for i in idx]
+                             for k in dict.fromkeys(k for _, b, _ in parts for k in b["reward_extra"])},
         }
         if "turns" in first:
             batch["turns"] = [b["turns"][i] for _, b, idx in parts for i in idx]
@@ -206,10 +215,11 @@ class Sampler:
     def generate_and_score(self, step: int) -> tuple[Rollout, dict[str, Any]]:
         """One step's batch: sample and score (dynamically, if asked), gather the rewards, then attach advantages.
 
-        ``batch`` then holds this process's rows (``prompts``, ``columns``, the rollout) and the whole
-        step's statistics, gathered in shard order: ``rewards``, ``advantages``, ``correct``,
-        ``per_func``, ``lengths``, ``clipped``, ``num_tokens`` (prompt and completion). ``local`` is this process's rows among those, and
-        ``shards`` its shards' rows in its own batch.
+        ``batch`` then holds this process's rows (``prompts``, ``columns``, ``reward_extra`` (what the reward functions gave
+        ``log_extra``), the rollout) and the whole step's statistics, gathered in shard order: ``rewards``, ``advantages``,
+        ``correct``, ``per_func``, ``lengths``, ``clipped``, ``num_tokens`` (prompt and completion), and ``reward_metrics``
+        (each ``log_metric`` name's mean over every call). ``local`` is this process's rows among those, and ``shards`` its
+        shards' rows in its own batch.
         """
         cfg, g = self.cfg, self.cfg.num_generations
         rollout, batch, shards = self.sample_local_shards(step)
@@ -227,6 +237,7 @@ class Sampler:
             per_func={k: dist.gather_list(acc, v) for k, v in batch["per_func"].items()},
             lengths=dist.gather_tensor(acc, rollout.lengths.float().cpu()), clipped=dist.gather_tensor(acc, rollout.clipped.cpu().float()).bool(),
             num_tokens=dist.sum_over_processes(acc, {"n": float(rollout.prompt_mask.sum() + rollout.attend_mask.sum())})["n"],
+            reward_metrics=dist.mean_over_processes(acc, batch["reward_metrics"]),
         )
         if "episode_stats" in batch:
             batch["episode_stats"] = dist.gather_tensor(acc, batch["episode_stats"])

@@ -18,6 +18,7 @@ from transformers import PreTrainedTokenizerBase
 from grpo_lm.config import GRPOConfig
 from grpo_lm.lm.chat import render_prompts
 from grpo_lm.lm.generation import Rollout
+from grpo_lm.lm.scoring import add_metrics
 from grpo_lm.outputs import JsonlWriter, plot_training_curves, write_json
 from grpo_lm.trackers import Tracker
 
@@ -81,7 +82,7 @@ class RunLog:
     def step_metrics(self, batch: dict[str, Any], losses: dict[str, float], *, step: int, completions_sampled: int, num_tokens: int,
                      learning_rate: float, step_time: float, peak_mb: float) -> dict[str, Any]:
         """The per-step row of metrics.jsonl (names as TRL's where the concept is the same), over the whole step; ``peak_mb`` is
-        the step's peak memory over the processes."""
+        the step's peak memory over the processes; then what the reward functions gave ``log_metric``, under their names."""
         rewards = batch["rewards"]  # [B], NaN where every function abstained
         scored = rewards[~rewards.isnan()]
         lengths = batch["lengths"]  # before mask_truncated_completions, so they describe what was sampled
@@ -110,6 +111,7 @@ class RunLog:
             "step_time": step_time,
             "memory/peak_mb": peak_mb,
         })
+        add_metrics(row, batch.get("reward_metrics", {}))
         return row
 
     def progress(self, row: Mapping[str, Any], last_eval: Mapping[str, Any]) -> dict[str, str]:
@@ -144,7 +146,8 @@ class RunLog:
 
     def completion_rows(self, batch: dict[str, Any], rollout: Rollout, n: int, step: int) -> list[dict[str, Any]]:
         """``n`` completions of this process's batch, two per group from the first groups (so several prompts show, each beside a
-        sibling to compare its advantage with), with their prompt, answer, rewards and advantage."""
+        sibling to compare its advantage with), with their prompt, answer, rewards, the reward functions' ``log_extra`` columns
+        and advantage."""
         g = self.cfg.num_generations
         groups = len(rollout.texts) // g
         per_group = max(1, min(g, -(-n // max(1, min(groups, n // 2)))))  # ceil(n / groups shown)
@@ -157,6 +160,7 @@ class RunLog:
             if self.has_answers:
                 row["answer"] = batch["columns"]["answer"][i]
             row.update({f"rewards/{k}": v[i] for k, v in batch["per_func"].items()})
+            row.update({k: v[i] for k, v in batch.get("reward_extra", {}).items()})
             reward = float(batch["rewards"][i])
             row.update(reward=None if math.isnan(reward) else reward, advantage=float(batch["advantages"][i]))  # None: all abstained
             if self.has_answers:

@@ -19,6 +19,7 @@ import random
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from datasets import Dataset, DatasetDict
 
@@ -53,8 +54,9 @@ def overlapping_prompts(data: DatasetDict) -> int:
     return sum(json.dumps(p, sort_keys=True) in seen for p in data["test"]["prompt"])
 
 
-def is_correct(completion: str, answer: str) -> bool:
-    """The correctness check of every built-in task and of user datasets: exact match, stripped."""
+def is_correct(completion: str, answer: Any) -> bool:
+    """The correctness check of every built-in task and of user datasets: exact match, stripped, with the answer as text (the
+    column reaches the reward functions as the dataset holds it, an int as an int, as in TRL)."""
     return normalize(completion) == normalize(str(answer))
 
 
@@ -248,8 +250,6 @@ def prepare_splits(
     or well-formed messages, the same kind in both splits; errors name the option the data came
     from (``dataset_name``, or the API's ``train_dataset``), the data (``name``), split and row.
     """
-    import datasets
-
     for ds, argument in ((train, "train_dataset"), (test, "eval_dataset")):
         if ds is not None and not isinstance(ds, Dataset):
             raise ConfigError(f"{argument}: expected a datasets.Dataset, got {type(ds).__name__}")
@@ -267,8 +267,6 @@ def prepare_splits(
     for split_name, ds in (("train", train), ("test", test)):
         renames = {c: n for c, n in ((prompt_column, "prompt"), (answer_column, "answer")) if c != n and c in ds.column_names}
         ds = ds.rename_columns(renames) if renames else ds
-        if "answer" in ds.column_names and ds.features["answer"].dtype != "string":
-            ds = ds.cast_column("answer", datasets.Value("string"))
         out[split_name] = ds
     kinds = set()
     for split_name, ds in out.items():

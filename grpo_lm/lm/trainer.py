@@ -180,9 +180,11 @@ class GRPOTrainer:
         # Data parallel without a DDP wrapper: gradients are summed by dist.all_reduce_gradients, or by FSDP2's reduce-scatter.
         self.model = model.to(device)
         autocast = functools.partial(torch.autocast, device.type, dtype=torch.bfloat16, enabled=cfg.bf16)  # bf16: TRL's mixed precision
+        self.callbacks = Callbacks(self.given_callbacks, cfg, self.accelerator, self.output_dir, len(self.data["train"]), model=self.model,
+                                   processing_class=self.tokenizer, optimizer=optimizer, lr_scheduler=scheduler)
         self.sampler = Sampler(cfg, self.tokenizer, self.accelerator, self.rewards, self.data["train"], self._generation_view, autocast,
                                env=self.env, env_name=self.env_name, chat=chat, has_answers=self.has_answers, fast=fast_sampling,
-                               prompt_group_size=prompt_group_size, num_shards=num_shards)
+                               prompt_group_size=prompt_group_size, num_shards=num_shards, trainer_state=self.callbacks.state)
         self.updater = Updater(cfg, self.accelerator, self.model, ref_model, optimizer, scheduler, trainable, autocast,
                                sharded=self.sharded, fast=fast, prompt_group_size=prompt_group_size)
         self.eval_rows = (self.data["test"].select(range(min(cfg.eval_size, len(self.data["test"])))).to_list() if cfg.evaluates else [])
@@ -192,8 +194,6 @@ class GRPOTrainer:
                      "scores partly measure recall; give a test split of distinct prompts (dataset_test_split or eval_dataset)")
         self.run_log = RunLog(cfg, self.output_dir, self.tokenizer, self.rewards.names, has_answers=self.has_answers,
                               own_rewards=own_rewards, is_main=self.is_main, log=self.log)
-        self.callbacks = Callbacks(self.given_callbacks, cfg, self.accelerator, self.output_dir, len(self.data["train"]), model=self.model,
-                                   processing_class=self.tokenizer, optimizer=optimizer, lr_scheduler=scheduler)
         self.state, self.run_log.on_write = self.callbacks.state, self.callbacks.logged  # Trainer's state; each row written is logged
         self.step = self.num_tokens = 0
         self.initial_eval: dict[str, float] | None = None
@@ -258,7 +258,8 @@ class GRPOTrainer:
                 return evaluate_episodes(self.sampler, policy, self.eval_rows) if self.is_main else {}
             scores = evaluate(policy, self.tokenizer, self.eval_rows, max_completion_length=self.cfg.max_completion_length, rewards=self.rewards,
                               chat_template_kwargs=self.cfg.chat_template_kwargs, min_new_tokens=self.cfg.min_completion_length,
-                              repetition_penalty=self.cfg.repetition_penalty, generation_kwargs=self.cfg.generation_kwargs)
+                              repetition_penalty=self.cfg.repetition_penalty, generation_kwargs=self.cfg.generation_kwargs,
+                              trainer_state=self.state)
         return scores if self.is_main else {}
 
     @property

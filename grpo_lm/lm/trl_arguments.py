@@ -149,10 +149,11 @@ def load_rewards(cfg: GRPOConfig, reward_funcs: RewardFuncs | None, reward_proce
     """The reward set, and what summary.json's config records as reward_funcs: the specs that ran (the task's default ones
     included), a Python callable or a loaded model by its name. With TRL's ``tools`` or ``environment_factory`` and no reward
     functions anywhere, the environment owns the reward, as a named one does. Reward models (with TRL's
-    ``reward_processing_classes``) run on this process's device, in the policy's dtype, ``micro_batch_size`` rows a forward."""
+    ``reward_processing_classes``) run on this process's device, in the policy's dtype, ``micro_batch_size`` rows a forward. Each
+    call may run ``reward_timeout`` seconds."""
     given_env = bool(tools) or environment_factory is not None
     entries = [] if reward_funcs is None and given_env and not cfg.reward_funcs else reward_entries(cfg, reward_funcs)
     models = RewardModelOptions(device=PartialState().device, dtype=cfg.dtype, trust_remote_code=cfg.trust_remote_code,
                                 batch_size=cfg.micro_batch_size, chat_template_kwargs=dict(cfg.chat_template_kwargs or {}))
-    rewards = reward_set(entries, cfg.reward_weights, cfg.reward_kwargs, reward_processing_classes, models)
+    rewards = reward_set(entries, cfg.reward_weights, cfg.reward_kwargs, reward_processing_classes, models, cfg.reward_timeout)
     return rewards, [e if isinstance(e, str) else name for e, name in zip(entries, rewards.names)]
