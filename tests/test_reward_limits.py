@@ -143,6 +143,25 @@ def test_a_reward_model_is_under_the_same_limit(release):
         rewards.score(["1+1=", "2+2="], ["2", "4"], None, {}, TrainerState())
 
 
+def test_a_reward_stuck_in_c_code_holding_the_gil_ends_the_process_soon_after_the_limit(tmp_path):
+    # re's matcher never releases the GIL, so the waiting thread cannot run to report the timeout: faulthandler's watchdog
+    # (a C thread) ends the process GIL_GRACE_S after the limit, with each thread's stack.
+    script = write(tmp_path / "backtrack.py", (
+        "import re\n"
+        "from grpo_lm.lm.scoring import RewardSet\n"
+        "def backtracks(completions, **kwargs):\n"
+        "    return [float(bool(re.match(r'(a+)+$', 'a' * 40 + 'b'))) for _ in completions]\n"
+        "import time\n"
+        "from transformers import TrainerState\n"
+        "print(time.monotonic(), flush=True)\n"
+        "RewardSet.from_specs([backtracks], timeout=0.5).score(['p'], ['c'], [[1]], {}, TrainerState())\n"))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).parent.parent)})
+    elapsed = time.monotonic() - float(done.stdout.split()[0])  # from the call (CLOCK_MONOTONIC is the machine's)
+    assert done.returncode == 1 and done.stderr.startswith("Timeout (0:00:04.5") and "backtrack.py" in done.stderr
+    assert 4.5 <= elapsed < 0.5 + 4.0 + 1.0  # the limit, the grace, and a second
+
+
 def test_timeout_zero_waits_as_long_as_the_function_takes():
     def slow(completions, **kwargs):
         time.sleep(0.3)

@@ -15,9 +15,10 @@ same time limit.
 A call past it stops the run with :class:`RewardFunctionError` naming the function, where it was (the step) and the batch's
 first prompt. Python cannot kill a thread, so the late call is left running; being a daemon, it holds neither the caller
 nor the interpreter's exit, and the event loop's executor (``asyncio.to_thread``) runs daemon threads too (a
-``ThreadPoolExecutor``'s workers are joined at exit). Not covered: C code that holds the GIL for ever (the waiting thread
-cannot run either), a process the function started, and a thread pool of the user's own. So every function runs outside
-the main thread, where ``signal.signal`` is refused.
+``ThreadPoolExecutor``'s workers are joined at exit). C code that holds the GIL for ever (a regex that backtracks without
+end) stops the waiting thread too; for it, :data:`GIL_GRACE_S` seconds past the limit, ``faulthandler`` ends the process
+(exit 1, each thread's stack on stderr), since no Python code can run any more. Not covered: a process the function
+started, and a thread pool of the user's own. Every function runs outside the main thread, where ``signal.signal`` is refused.
 
 A reward function that raises, returns the wrong number of values, or returns something that is
 not a finite number stops the run with :class:`RewardFunctionError`, naming the function and the
@@ -28,11 +29,13 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import faulthandler
 import inspect
 import json
 import math
 import numbers
 import os
+import sys
 import sysconfig
 import threading
 import traceback
@@ -52,6 +55,9 @@ COMPLETION_COLUMNS = frozenset({"step", "prompt", "completion", "turns", "answer
 """The logged completions table's own columns (:meth:`grpo_lm.lm.run_log.RunLog.completion_rows`, with ``rewards/<name>``),
 which ``log_extra`` may not take."""
 
+
+GIL_GRACE_S = 4.0
+"""Seconds past ``reward_timeout`` after which a reward call that holds the GIL ends the process (faulthandler's watchdog)."""
 
 @dataclass
 class RewardLog:
@@ -275,8 +281,28 @@ def _call_in_thread(call: Callable[[], Any], timeout: float) -> tuple[bool, Any]
         finally:
             ended.set()
 
+    if timeout:
+        # The backstop for a call that never lets this thread run again (C code holding the GIL, as a regex that backtracks
+        # for ever): faulthandler's watchdog is a C thread, which ends the process without the GIL. Armed before the start,
+        # since the new thread may take the GIL before start() returns.
+        _arm_backstop(timeout + GIL_GRACE_S)
     threading.Thread(target=run, name="reward function", daemon=True).start()
-    return (True, out[0]) if ended.wait(timeout or None) else (False, None)
+    try:
+        return (True, out[0]) if ended.wait(timeout or None) else (False, None)
+    finally:
+        if timeout:
+            faulthandler.cancel_dump_traceback_later()
+
+
+def _arm_backstop(seconds: float) -> None:
+    """faulthandler's exit after ``seconds``, its stacks on stderr's file descriptor (the process's own where sys.stderr has
+    none, as under a capturing test runner); without a descriptor to write to, no backstop."""
+    for stream in (sys.stderr, sys.__stderr__):
+        try:
+            faulthandler.dump_traceback_later(seconds, exit=True, file=stream)
+            return
+        except (AttributeError, ValueError, OSError):  # io.UnsupportedOperation is an OSError and a ValueError
+            continue
 
 
 def _await_in_thread(calls: list[tuple[int, Callable[[], Awaitable[Any]]]], timeout: float) -> dict[int, Any]:
