@@ -302,6 +302,10 @@ class GRPOConfig(ObjectiveConfig, SamplingConfig, RewardConfig, TaskConfig, Mode
     """With eval_strategy steps, evaluate every N steps; a value in (0, 1) is a fraction of max_steps; unset or 0 takes logging_steps, as in TRL. Ignored with eval_strategy no. The built-in tasks' preset: 100."""
     num_eval_prompts: int | None = None
     """Held-out prompts scored, greedily, at each evaluation (the first N of the held-out split); default 500. Given with eval_strategy no, it turns on the evaluation before the first step and after the last."""
+    metric_for_best_model: str | None = None
+    """Trainer's: the held-out score that state.best_metric tracks from the first step's evaluation on, and transformers' EarlyStoppingCallback watches: accuracy, reward_mean or rewards/<fn>/mean (Trainer's eval_ prefix taken too)."""
+    greater_is_better: bool | None = None
+    """Whether a larger metric_for_best_model is better; null: true unless its name ends in loss, as Trainer."""
     save_steps: int = 500
     """Save a checkpoint every N steps; 0 saves only the final model."""
     save_total_limit: int | None = None

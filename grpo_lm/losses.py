@@ -211,8 +211,12 @@ def reg_grpo_per_sequence(
 
 @dataclass
 class PolicyLossOutput:
-    """The loss to back-propagate and the statistics the trainers log (all masked token means).
+    """The loss to back-propagate and the statistics the trainers log (masked token means).
 
+    The clip fractions are over ``clip_count`` units: masked tokens, or at the sequence level (GSPO, one ratio per sequence)
+    the batch's sequences, as TRL counts them, so a trainer weights micro-batches by it. ``seq_clip_low`` / ``seq_clip_high``
+    [B] are each sequence's own clipped fraction (NaN for a sequence with no tokens at the token level), from which TRL's
+    ``clip_ratio/low_min`` and ``clip_ratio/high_max`` are the batch's least and greatest.
     ``extra`` holds a loss type's own statistics as (sum, count) pairs, so a trainer can add them over micro-batches and
     processes before dividing: ``cispo_clip_ratio`` (tokens whose ratio passed the cap with A > 0) and
     ``vespo/phi_seq_mean`` (the mean VESPO weight over sequences), TRL's names.
@@ -225,6 +229,9 @@ class PolicyLossOutput:
     approx_kl: float
     kl: float | None
     extra: dict[str, tuple[float, float]] = field(default_factory=dict)
+    clip_count: float = 0.0
+    seq_clip_low: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
+    seq_clip_high: torch.Tensor = field(default_factory=lambda: torch.zeros(0))
 
 
 def token_policy_losses(
@@ -325,10 +332,17 @@ def policy_loss(
     with torch.no_grad():
         log_ratio = torch.log(ratio)
         approx_kl = float((((ratio - 1.0) - log_ratio) * m).sum() / n)
-        clip_low = float((low.to(m.dtype) * m).sum() / n)
-        clip_high = float((high.to(m.dtype) * m).sum() / n)
+        if importance_sampling_level == "sequence":  # one ratio per sequence (equal along T): TRL counts every sequence once
+            seq_low, seq_high = low[:, 0].to(m.dtype), high[:, 0].to(m.dtype)  # [B]
+            count = float(low.shape[0])
+            clip_low, clip_high = float(seq_low.sum()) / max(count, 1.0), float(seq_high.sum()) / max(count, 1.0)
+        else:
+            per_seq = m.sum(dim=1)  # [B]; 0 tokens give NaN fractions, which the batch's min and max leave out
+            seq_low, seq_high = (low.to(m.dtype) * m).sum(dim=1) / per_seq, (high.to(m.dtype) * m).sum(dim=1) / per_seq
+            count = float(m.sum())
+            clip_low, clip_high = float((low.to(m.dtype) * m).sum() / n), float((high.to(m.dtype) * m).sum() / n)
         kl_value = float((kl.detach() * m).sum() / n) if kl is not None else None
     return PolicyLossOutput(
         loss=loss, clip_low=clip_low, clip_high=clip_high, clip_region=clip_low + clip_high,
-        approx_kl=approx_kl, kl=kl_value, extra=extra,
+        approx_kl=approx_kl, kl=kl_value, extra=extra, clip_count=count, seq_clip_low=seq_low, seq_clip_high=seq_high,
     )

@@ -77,8 +77,6 @@ UNIMPLEMENTED: dict[str, Any] = {
     'hub_always_push': False,
     'hub_revision': None,
     'load_best_model_at_end': False,
-    'metric_for_best_model': None,
-    'greater_is_better': None,
     'ignore_data_skip': False,
     'restore_callback_states_from_checkpoint': False,
     'full_determinism': False,
@@ -210,7 +208,8 @@ def normalise_trl_values(cfg: Any) -> None:
 
 
 def resolve_trl_names(cfg: Any) -> None:
-    """Turn TRL's names into ours where they overlap: batch size, warm-up ratio, checkpointing; refuse the two given at odds."""
+    """Turn TRL's names into ours where they overlap: batch size, warm-up ratio, checkpointing, greater_is_better's default;
+    refuse the two given at odds."""
     if cfg.activation_checkpointing is not None:
         cfg.gradient_checkpointing = cfg.activation_checkpointing
     if cfg.warmup_ratio is not None:
@@ -219,6 +218,8 @@ def resolve_trl_names(cfg: Any) -> None:
         if cfg.warmup_steps not in (0, cfg.warmup_ratio):
             raise ConfigError("warmup_ratio: set warmup_ratio or warmup_steps, not both")
         cfg.warmup_steps = cfg.warmup_ratio
+    if cfg.greater_is_better is None and cfg.metric_for_best_model is not None:  # TrainingArguments' rule
+        cfg.greater_is_better = not cfg.metric_for_best_model.endswith("loss")
     if cfg.num_train_epochs is not None and cfg.num_train_epochs <= 0:
         raise ConfigError(f"num_train_epochs: must be > 0, got {cfg.num_train_epochs}")
     given = getattr(cfg, "_given", None)

@@ -465,7 +465,7 @@ def run_profile(spec: dict[str, Any]) -> dict[str, Any]:
         t2 = time.perf_counter()
         trainer.step += 1
         trainer.run_log.step_metrics(batch, losses, step=trainer.step, completions_sampled=trainer.sampler.completions_sampled,
-                                     num_tokens=trainer.num_tokens, learning_rate=float(trainer.updater.scheduler.get_last_lr()[0]),
+                                     num_tokens=trainer.num_tokens, epoch=trainer.sampler.prompts_consumed / len(trainer.data["train"]),
                                      step_time=t2 - t0, peak_mb=peak_memory_mb(trainer.accelerator.device))
         t3 = time.perf_counter()
         totals["generate_and_score"] += t1 - t0

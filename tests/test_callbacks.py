@@ -290,7 +290,7 @@ def test_optimizers_a_users_optimizer_and_schedule_train_and_resume(tiny_model_d
     run.train()
     assert run.updater.optimizer is opt and run.updater.scheduler is sched
     reference = read_jsonl(tmp_path / "ref" / "metrics.jsonl")
-    assert [r["learning_rate"] for r in reference] == pytest.approx([0.1, 0.05, 0.025, 0.0125])  # StepLR's, after each update
+    assert [r["learning_rate"] for r in reference] == pytest.approx([0.2, 0.1, 0.05, 0.025])  # StepLR's, each update's own (as Trainer)
     # Stopped after step 2, resumed with a fresh pair: the schedule goes on where it was, as the optimizer's state.
     out = tmp_path / "resumed"
     model = AutoModelForCausalLM.from_pretrained(tiny_model_dir)

@@ -43,7 +43,7 @@ def parts(model_dir, reward, *, seed=0, **options):
     sampler = Sampler(cfg, tokenizer, acc, RewardSet.from_specs([reward]), rows, lambda: contextlib.nullcontext(model), autocast,
                       env=None, env_name=None, chat=None, has_answers=True, fast=True, prompt_group_size=4, num_shards=1)
     trainable = [p for p in model.parameters() if p.requires_grad]
-    optimizer, scheduler = build_optimizer(cfg, trainable, fused=False)
+    optimizer, scheduler = build_optimizer(cfg, model, fused=False)
     updater = Updater(cfg, acc, model, None, optimizer, scheduler, trainable, autocast, sharded=False, fast=True, prompt_group_size=4)
     return cfg, model, sampler, updater
 
@@ -92,16 +92,17 @@ def test_the_run_log_alone_writes_one_row_per_logging_window(tmp_path):
              "per_func": {"r": [1.0, 1.0, 0.0, 2.0]}, "lengths": torch.tensor([1.0, 2.0, 3.0, 4.0]),
              "clipped": torch.tensor([False, False, False, True]), "sampling_stats": {}}
     for step, (peak, lr) in enumerate([(100.0, 1e-3), (300.0, 3e-3)], start=1):
-        row = log.step_metrics(batch, {"loss": float(step)}, step=step, completions_sampled=4 * step, num_tokens=10 * step,
-                               learning_rate=lr, step_time=0.5, peak_mb=peak)
+        row = log.step_metrics(batch, {"loss": float(step), "learning_rate": lr}, step=step, completions_sampled=4 * step,
+                               num_tokens=10 * step, epoch=step / 4, step_time=0.5, peak_mb=peak)
         log.add(row)
     assert row["frac_reward_zero_std"] == 0.5  # the first group's two rewards are equal
     assert row["reward_std"] == pytest.approx((2 / 3) ** 0.5)  # the batch's sample std, as TRL logs it: mean 1, squares 0+0+1+1 over 3
     assert row["completions/clipped_ratio"] == 0.25 and row["rewards/r/mean"] == 1.0
     log.write_metrics(step=2)
     [written] = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-    # Means over the window, the counters as they stand at its last step, and memory's peak.
-    assert (written["loss"], written["learning_rate"], written["memory/peak_mb"]) == (1.5, pytest.approx(2e-3), 300.0)
-    assert (written["step"], written["completions_sampled"], written["num_tokens"]) == (2, 8, 20)
+    # Means over the window, the counters and the last update's learning rate as they stand at its last step (as Trainer logs
+    # them), and memory's peak.
+    assert (written["loss"], written["learning_rate"], written["memory/peak_mb"]) == (1.5, 3e-3, 300.0)
+    assert (written["step"], written["completions_sampled"], written["num_tokens"], written["epoch"]) == (2, 8, 20, 0.5)
     log.write_metrics(step=2)  # nothing new since: no second row
     assert len((tmp_path / "metrics.jsonl").read_text().splitlines()) == 1

@@ -156,7 +156,7 @@ def test_all_abstaining_sample_gets_zero_advantage(tiny_model_dir, sevens_jsonl,
         centred = scored - scored.mean()
         expect = torch.zeros(2) if scored[0] == scored[1] else centred / (scored.std(unbiased=cfg.unbiased_std) + 1e-4)
         assert torch.allclose(batch["advantages"][4 * k:4 * k + 4:2], expect)
-    row = trainer.run_log.step_metrics(batch, {}, step=1, completions_sampled=8, num_tokens=0, learning_rate=0.0, step_time=0.0, peak_mb=0.0)
+    row = trainer.run_log.step_metrics(batch, {}, step=1, completions_sampled=8, num_tokens=0, epoch=0.0, step_time=0.0, peak_mb=0.0)
     assert row["reward"] == pytest.approx(float(batch["rewards"][::2].mean()))
     assert row["reward_std"] == pytest.approx(float(batch["rewards"][::2].std()))  # Bessel-corrected, over the batch, as TRL logs it
     logged = trainer.run_log.completion_rows(batch, rollout, 4, step=1)

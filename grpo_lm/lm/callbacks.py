@@ -19,6 +19,12 @@ other default callback is added: the progress bar, the printed lines and the tra
 (``process_index``, ``should_save``, ...), and TRL's default for every TRL option grpo-lm does not implement, which is
 the only value such an option can have here. A callback that raises stops the run with a :class:`~grpo_lm.errors.CallbackError`
 naming it and the event; the checkpoints already written are left as they are.
+
+With ``metric_for_best_model`` the state keeps ``best_metric`` and ``best_global_step`` as Trainer's ``_determine_best_metric``
+does: after each step's ``on_evaluate`` (not the one before the first step, as Trainer's ``eval_on_start``), and, on resuming,
+from the rows logged before. So transformers' ``EarlyStoppingCallback`` works as in Trainer; what it needs
+(``metric_for_best_model``, an ``eval_strategy``, a score the evaluation reports) is checked before anything is written
+(:func:`check_best_metric`). ``load_best_model_at_end`` is not implemented (refused).
 """
 
 from __future__ import annotations
@@ -31,7 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from accelerate import Accelerator
-from transformers import TrainerCallback, TrainerControl, TrainerState
+from transformers import EarlyStoppingCallback, TrainerCallback, TrainerControl, TrainerState
 from transformers.trainer_callback import CallbackHandler
 
 from grpo_lm.checkpoints import last_checkpoint_note
@@ -50,6 +56,43 @@ def check_callbacks(callbacks: Sequence[Any] | None) -> list[Any]:
         if not (isinstance(callback, TrainerCallback) or (isinstance(callback, type) and issubclass(callback, TrainerCallback))):
             raise ConfigError(f"callbacks: expected transformers.TrainerCallback instances or classes, got {callback!r}")
     return list(callbacks or [])
+
+
+def held_out_metrics(has_answers: bool, reward_names: Sequence[str], episodes: bool) -> list[str]:
+    """The scores the run's held-out evaluation reports (:mod:`grpo_lm.lm.evaluation`), as ``on_evaluate`` names them."""
+    names = ["accuracy"] if has_answers else []
+    names += ["reward_mean", *(f"rewards/{name}/mean" for name in reward_names)]
+    names += ["turns/mean", "tool_calls/mean", "tool_errors/mean"] if episodes else []
+    return [f"eval_{name}" for name in names]
+
+
+def check_best_metric(cfg: GRPOConfig, callbacks: Sequence[Any], metrics: Sequence[str]) -> None:
+    """Refuse in one line, before anything is written, what Trainer would only meet once training runs: an
+    ``EarlyStoppingCallback`` without ``metric_for_best_model`` or without evaluations during training (``eval_strategy``), and a
+    ``metric_for_best_model`` that the held-out evaluation does not report (``metrics``: :func:`held_out_metrics`)."""
+    stoppers = [c for c in callbacks if isinstance(c, EarlyStoppingCallback) or (isinstance(c, type) and issubclass(c, EarlyStoppingCallback))]
+    if stoppers and cfg.metric_for_best_model is None:
+        raise ConfigError(f"metric_for_best_model: EarlyStoppingCallback stops when it stops improving, and it is not set; set it to one "
+                          f"of {', '.join(metrics)}, with eval_strategy steps or epoch")
+    if stoppers and cfg.eval_strategy == "no":
+        raise ConfigError("eval_strategy: EarlyStoppingCallback needs held-out evaluations during training; set eval_strategy steps or epoch")
+    if cfg.metric_for_best_model is None:
+        return
+    if not cfg.evaluates:
+        raise ConfigError(f"metric_for_best_model: '{cfg.metric_for_best_model}' is a held-out score, and the run has no held-out "
+                          "evaluation; set eval_strategy steps or epoch")
+    if best_metric_key(cfg.metric_for_best_model) not in metrics:
+        raise ConfigError(f"metric_for_best_model: '{cfg.metric_for_best_model}' is not a held-out score of this run; choose one of "
+                          f"{', '.join(metrics)}")
+
+
+def best_metric_key(name: str) -> str:
+    """``metric_for_best_model`` as ``on_evaluate`` names the score, with Trainer's ``eval_`` prefix.
+
+    >>> best_metric_key("accuracy"), best_metric_key("eval_accuracy")
+    ('eval_accuracy', 'eval_accuracy')
+    """
+    return name if name.startswith("eval_") else f"eval_{name}"
 
 
 class CallbackArgs:
@@ -151,8 +194,11 @@ class Callbacks:
         self.state.num_input_tokens_seen = num_tokens
 
     def train_begin(self, history: list[dict[str, Any]]) -> None:
-        """``on_train_begin``, with ``log_history`` the rows already logged (a resumed run's, up to its checkpoint)."""
+        """``on_train_begin``, with ``log_history`` the rows already logged (a resumed run's, up to its checkpoint), and the best
+        metric of their held-out scores, which Trainer would read back from its checkpoint's state."""
         self.state.log_history = history
+        for row in history:
+            self.track_best({k[len("eval/"):]: v for k, v in row.items() if k.startswith("eval/")}, row["step"])
         self.event("on_train_begin")
 
     def step_end(self, *, evaluate: bool, last: bool) -> None:
@@ -175,8 +221,21 @@ class Callbacks:
         """``on_evaluate``, the scores named as Trainer names them (``eval_accuracy``, ``eval_reward_mean``, ...). The row that holds
         them is written, as Trainer logs every evaluation."""
         self.event("on_evaluate", metrics={f"eval_{k}": v for k, v in scores.items()})
+        self.track_best(scores, self.state.global_step)
         self.control.should_log = True
         self.settle()
+
+    def track_best(self, scores: dict[str, Any], step: int) -> None:
+        """Trainer's ``_determine_best_metric`` after a step's evaluation (step 0's, the one before training, is not one): a
+        ``metric_for_best_model`` better than ``best_metric`` becomes it, at ``best_global_step``."""
+        cfg, state = self.cfg, self.state
+        value = scores.get(best_metric_key(cfg.metric_for_best_model)[len("eval_"):]) if cfg.metric_for_best_model else None
+        if value is None or step == 0:
+            return
+        if state.best_metric is None or (value > state.best_metric if cfg.greater_is_better else value < state.best_metric):
+            state.best_metric = value
+            if cfg.save_steps > 0:  # Trainer's save_strategy steps; with no checkpoints it records no step
+                state.best_global_step = step
 
     def logged(self, row: dict[str, Any]) -> None:
         """A metrics row was written: it joins ``log_history`` (with its step), and ``on_log`` gets it (without)."""

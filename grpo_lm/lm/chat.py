@@ -4,11 +4,14 @@ Such a prompt is rendered to text with the tokenizer's chat template, with
 ``add_generation_prompt=True`` (the template writes the opening of the assistant's turn), plus the
 config's ``chat_template_kwargs``, and the text is tokenized without special tokens, since the
 template wrote them. These are the ids TRL 1.20 makes with ``apply_chat_template(tokenize=True)``.
+A plain-text prompt is tokenized with them (:func:`adds_special_tokens`), as TRL's
+``processing_class(text=prompts)``: a Llama, Mistral or Gemma tokenizer puts its BOS first.
 
 Rewards of a conversational batch get ``prompts`` as the message lists and ``completions`` as
-``[{"role": "assistant", "content": text}]`` per sample. Plain-text prompts are passed through
-untouched, and their rewards get strings, as before. Training, ``eval`` and ``generate`` all render
-through :func:`render_prompts`.
+``[{"role": "assistant", "content": text}]`` per sample, or, for a tokenizer with a
+``response_template``, the message its ``parse_response`` makes (:func:`parsed_responses`), as TRL's.
+Plain-text prompts are passed through untouched, and their rewards get strings, as before.
+Training, ``eval`` and ``generate`` all render through :func:`render_prompts`.
 """
 
 from __future__ import annotations
@@ -101,13 +104,66 @@ def render_prompts(tokenizer: PreTrainedTokenizerBase, prompts: Sequence[Prompt]
     return out
 
 
-def reward_completions(prompts: Sequence[Prompt], texts: Sequence[str]) -> list[Any]:
-    """What rewards get as ``completions``: the texts for plain prompts; for conversations TRL's ``[{"role": "assistant", "content": text}]``.
+def adds_special_tokens(prompts: Sequence[Prompt]) -> bool:
+    """Whether the prompts are tokenized with the tokenizer's special tokens, as TRL 1.20 decides for a batch from its first
+    prompt: text yes (``processing_class(text=prompts)``, a BOS for Llama, Mistral, Gemma), a conversation no (its chat
+    template writes them). A dataset never mixes the two (:func:`grpo_lm.lm.tasks.prepare_splits` refuses it).
+
+    >>> adds_special_tokens(["2+2="]), adds_special_tokens([[{"role": "user", "content": "2+2="}]])
+    (True, False)
+    """
+    return not (prompts and is_conversational(prompts[0]))
+
+
+def reward_completions(prompts: Sequence[Prompt], texts: Sequence[str], responses: Sequence[dict[str, Any]] | None = None) -> list[Any]:
+    """What rewards get as ``completions``: the texts for plain prompts; for conversations TRL's ``[{"role": "assistant", "content": text}]``,
+    or ``[response]`` where ``responses`` (:func:`parsed_responses`) are given.
 
     >>> reward_completions([[{"role": "user", "content": "2+2="}], "3+3="], ["4", "6"])
     [[{'role': 'assistant', 'content': '4'}], '6']
     """
-    return [[{"role": "assistant", "content": text}] if is_conversational(p) else text for p, text in zip(prompts, texts)]
+    messages = responses if responses is not None else [{"role": "assistant", "content": text} for text in texts]
+    return [[m] if is_conversational(p) else text for p, text, m in zip(prompts, texts, messages)]
+
+
+def has_response_parser(tokenizer: PreTrainedTokenizerBase) -> bool:
+    """Whether TRL 1.20 parses this tokenizer's chat completions with ``parse_response``: it has a ``response_template``
+    (transformers 5.13's; a hub tokenizer may ship one, or a script sets it). TRL also tests the legacy ``response_schema``,
+    which transformers 5.13+ drops on loading, and whose parse without a template falls back to the decoded text anyway."""
+    return getattr(tokenizer, "response_template", None) is not None
+
+
+def parsed_responses(tokenizer: PreTrainedTokenizerBase, prompt_ids: Sequence[list[int]],
+                     completion_ids: Sequence[list[int]]) -> list[dict[str, Any]]:
+    """Each completion as the assistant message ``tokenizer.parse_response`` reads from its ids after its prompt's (TRL 1.20's
+    completions for a tokenizer with a ``response_template``): reasoning and tool calls split out of ``content``.
+
+    As TRL: a trailing EOS is cut from ``content``, which is "" where the parser left none; a parse that fails, returns
+    nothing, or gives a tool call without a string name (``ValueError`` / ``TypeError``) falls back to
+    ``{"role": "assistant", "content": <the decoded text>}``, and a call without arguments gets ``{}``.
+    """
+    out = []
+    for prefix, ids in zip(prompt_ids, completion_ids):
+        try:
+            message = tokenizer.parse_response(list(ids), prefix=list(prefix))
+            if message is None:
+                raise ValueError("nothing parsed")
+            content = message.get("content")
+            message["content"] = (content.removesuffix(tokenizer.eos_token) if isinstance(content, str) and tokenizer.eos_token
+                                  else content) or ""
+            calls = message.get("tool_calls")
+            if calls is not None and not isinstance(calls, list):
+                raise ValueError("tool_calls is not a list")
+            for call in calls or []:
+                function = call.get("function", call) if isinstance(call, dict) else None
+                if not isinstance(function, dict) or not isinstance(function.get("name"), str):
+                    raise ValueError("a tool call without a name")
+                if function.get("arguments") is None:
+                    function["arguments"] = {}
+        except (ValueError, TypeError):
+            message = {"role": "assistant", "content": tokenizer.decode(list(ids), skip_special_tokens=True)}
+        out.append(message)
+    return out
 
 
 # ------------------------------------------------------------------------- chat episodes ----

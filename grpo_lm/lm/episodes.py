@@ -119,8 +119,8 @@ def run_episodes(
         return EnvironmentFailure(f"environment '{env_name}' raised {type(exc).__name__} in {where} on row {row_ids[i]!r} at turn {turn}: "
                                  f"{exc}; fix the environment (the run's checkpoints are intact)")
 
-    def encode(text: str) -> list[int]:
-        return tokenizer(text, add_special_tokens=False)["input_ids"] if text else []
+    def encode(text: str, special: bool = False) -> list[int]:
+        return tokenizer(text, add_special_tokens=special)["input_ids"] if text else []
 
     envs, prompts = [], []
     conversations: list[list[dict[str, Any]]] = []  # a chat run's messages so far, the prompt's included
@@ -134,7 +134,7 @@ def run_episodes(
             raise fail(exc, i, 0, "reset") from None
         envs.append(env)
         if chat is None:
-            prompts.append(encode(str(row["prompt"]) + (first or "")))
+            prompts.append(encode(str(row["prompt"]) + (first or ""), special=True))  # a text prompt's BOS, as sample() adds it
             continue
         conversations.append(with_first_observation(row["prompt"], first or ""))
         prompts.append(encode(render_conversation(tokenizer, conversations[i], chat.tools, chat.chat_template_kwargs, add_generation_prompt=True)))

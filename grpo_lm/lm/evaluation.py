@@ -52,8 +52,8 @@ def evaluate(
             correct += sum(is_correct(c, r["answer"]) for c, r in zip(rollout.texts, chunk))
         if rewards is not None:
             columns = {k: [r[k] for r in chunk] for k in chunk[0] if k != "prompt"}
-            total, values = rewards.score(prompts, reward_completions(prompts, rollout.texts), rollout.completion_id_lists(), columns,
-                                          {"step": -1})
+            total, values = rewards.score(prompts, reward_completions(prompts, rollout.texts, rollout.responses),
+                                          rollout.completion_id_lists(), columns, {"step": -1})
             reward_sum += float(total.nansum())
             for name, scored in values.items():
                 per_func[name] += [v for v in scored if v is not None]

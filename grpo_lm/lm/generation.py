@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from transformers import DynamicCache, PreTrainedModel, PreTrainedTokenizerBase
 
 from grpo_lm.lm import fast_decoder
-from grpo_lm.lm.chat import Prompt, render_prompts
+from grpo_lm.lm.chat import Prompt, adds_special_tokens, has_response_parser, parsed_responses, render_prompts
 from grpo_lm.lm.fast_weights import generation_reason
 
 
@@ -47,6 +47,9 @@ class Rollout:
     attention_mask: torch.Tensor | None = None
     """[B, T] 1 on every real completion-side token, where that is more than ``completion_mask``: an episode's transcript, whose
     environment and tool tokens are attended to but not trained (:mod:`grpo_lm.lm.environments`). None: ``completion_mask``."""
+    responses: list[dict[str, Any]] | None = None
+    """Conversational prompts and a tokenizer with a ``response_template``: each completion as ``parse_response``'s assistant
+    message (:func:`grpo_lm.lm.chat.parsed_responses`), what rewards get, as TRL's; None: ``texts`` are."""
 
     @property
     def attend_mask(self) -> torch.Tensor:
@@ -89,6 +92,8 @@ def select_rollouts(parts: list[tuple[Rollout, list[int]]], pad_token_id: int) -
         texts=[r.texts[j] for r, idx in parts for j in idx],
         clipped=torch.cat([r.clipped[i] for r, i in pick]),
         attention_mask=attention,
+        responses=([r.responses[j] for r, idx in parts for j in idx]  # type: ignore[index]
+                   if all(r.responses is not None for r, _ in parts) else None),
     )
 
 
@@ -188,7 +193,9 @@ def sample(
 
     EOS is forbidden before ``min_new_tokens`` tokens (0: a completion may be EOS alone, as TRL samples; the loss then
     still learns from that one token). A conversational prompt (a list of messages) is rendered with the tokenizer's chat template
-    (:func:`grpo_lm.lm.chat.render_prompts`, with ``chat_template_kwargs``); text is used as it is.
+    (:func:`grpo_lm.lm.chat.render_prompts`, with ``chat_template_kwargs``) and tokenized without special tokens; text is
+    tokenized with them, as TRL does (a BOS where the tokenizer adds one). For conversations and a tokenizer with a
+    ``response_template`` the rollout's ``responses`` are its ``parse_response`` messages.
     With ``group_size`` G > 1 and the prompts in runs of G equal ones, each distinct prompt is
     prefilled once (see :func:`shared_prompt_cache`); the samples are drawn as without it. With
     ``fast`` (the caller checks ``fast_weights.unsupported_reason`` and ``fast_weights.generation_reason``) the tokens
@@ -197,18 +204,23 @@ def sample(
     """
     device = next(model.parameters()).device
     tokenizer.padding_side = "left"
-    prompts = render_prompts(tokenizer, prompts, chat_template_kwargs)
-    grouped = (group_size > 1 and len(prompts) % group_size == 0
-               and all(p == prompts[i - i % group_size] for i, p in enumerate(prompts)))
+    special = adds_special_tokens(prompts)
+    texts = render_prompts(tokenizer, prompts, chat_template_kwargs)
+    grouped = (group_size > 1 and len(texts) % group_size == 0
+               and all(p == texts[i - i % group_size] for i, p in enumerate(texts)))
     if grouped:
         # Runs of G equal prompts: tokenize each once (1.0 against 2.2 ms for a 16 x 8 round of addition prompts).
-        distinct = tokenizer(prompts[::group_size], return_tensors="pt", padding=True, add_special_tokens=False)
+        distinct = tokenizer(texts[::group_size], return_tensors="pt", padding=True, add_special_tokens=special)
         enc = {key: distinct[key].repeat_interleave(group_size, dim=0).to(device) for key in ("input_ids", "attention_mask")}
     else:
-        enc = tokenizer(prompts, return_tensors="pt", padding=True, add_special_tokens=False).to(device)
-    return sample_encoded(model, tokenizer, enc, max_completion_length=max_completion_length, greedy=greedy, temperature=temperature,
-                          top_p=top_p, top_k=top_k, group_size=group_size if grouped else 1, fast=fast, min_new_tokens=min_new_tokens,
-                          repetition_penalty=repetition_penalty, min_p=min_p, generation_kwargs=generation_kwargs)
+        enc = tokenizer(texts, return_tensors="pt", padding=True, add_special_tokens=special).to(device)
+    rollout = sample_encoded(model, tokenizer, enc, max_completion_length=max_completion_length, greedy=greedy, temperature=temperature,
+                             top_p=top_p, top_k=top_k, group_size=group_size if grouped else 1, fast=fast, min_new_tokens=min_new_tokens,
+                             repetition_penalty=repetition_penalty, min_p=min_p, generation_kwargs=generation_kwargs)
+    if not special and has_response_parser(tokenizer):
+        prompt_ids = [ids[m.bool()].tolist() for ids, m in zip(rollout.prompt_ids, rollout.prompt_mask)]
+        rollout.responses = parsed_responses(tokenizer, prompt_ids, rollout.completion_id_lists())
+    return rollout
 
 
 @torch.no_grad()

@@ -16,10 +16,12 @@ from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
 from grpo_lm.errors import ConfigError
 from grpo_lm.lm import fast_weights
-from grpo_lm.lm.chat import check_chat_template, check_chat_tools, end_of_turn_token_id, is_conversational, render_prompts
+from grpo_lm.lm.chat import adds_special_tokens, check_chat_template, check_chat_tools, end_of_turn_token_id, is_conversational, render_prompts
 from grpo_lm.lm.episodes import ChatEpisodes
 from grpo_lm.lm.generation import generate_keywords, stop_token_ids
 from grpo_lm.lm.models import load_model_and_tokenizer, load_tokenizer, ready_tokenizer, resolve_model_path
+from grpo_lm.lm.reward_models import check_reward_templates
+from grpo_lm.lm.scoring import RewardSet
 from grpo_lm.lm.tasks import builtin_task_data, get_task, has_answers, load_user_data, prepare_splits
 from grpo_lm.lm.tiny_model import BUILTIN_TINY
 
@@ -111,9 +113,10 @@ def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prom
     for split in ("train", "test"):
         if not len(data[split]):  # no held-out split: a run without evaluation trains on all its data
             continue
-        prompts = render_prompts(tokenizer, list(data[split]["prompt"]), chat_template_kwargs)
-        # verbose=False: the tokenizer's own warning about long inputs would be a second, vaguer message.
-        lengths = [len(ids) for ids in tokenizer(prompts, add_special_tokens=False, verbose=False)["input_ids"]]
+        rows = list(data[split]["prompt"])
+        prompts = render_prompts(tokenizer, rows, chat_template_kwargs)
+        # verbose=False: the tokenizer's own warning about long inputs would be a second, vaguer message. A BOS counts, as sampled.
+        lengths = [len(ids) for ids in tokenizer(prompts, add_special_tokens=adds_special_tokens(rows), verbose=False)["input_ids"]]
         longest = max(lengths)
         i = lengths.index(longest)
         if max_prompt_length is not None and longest > max_prompt_length:
@@ -139,10 +142,13 @@ def check_parallel_layout(cfg: Any, num_processes: int, sharded: bool) -> int:
 
 
 def check_episodes_and_prompts(cfg: Any, model: Any, tokenizer: Any, model_path: str, data: DatasetDict, *, episodes: bool,
-                               env_tools: list[dict[str, Any]] | None) -> ChatEpisodes | None:
+                               env_tools: list[dict[str, Any]] | None, rewards: RewardSet | None = None) -> ChatEpisodes | None:
     """The chat rendering of conversational episodes (None otherwise), and the prompt-length checks, before anything is
     written. The template is probed with the environment's tools: it must render them, call them in a format implemented
-    here, and extend a conversation token for token."""
+    here, and extend a conversation token for token. ``rewards``' reward models must render the prompts too
+    (:func:`grpo_lm.lm.reward_models.check_reward_templates`)."""
+    if rewards is not None:
+        check_reward_templates(rewards, data["train"][0]["prompt"])
     chat = None
     if episodes and is_conversational(data["train"][0]["prompt"]):
         tool_format = check_chat_tools(tokenizer, model_path, env_tools, cfg.chat_template_kwargs)

@@ -24,7 +24,8 @@ Departures, on purpose:
 - Refused in one line, before anything is written, where TRL would train on noise or fail later: a model with
   ``num_labels`` other than 1 (TRL passes ``num_labels=1`` to ``from_pretrained``, which gives a base LM a random head); a
   checkpoint without the head's weights (a causal LM's, say); a model with no tokenizer; a tokenizer given for a reward
-  function (TRL ignores it). Weights load from safetensors only, as the policy's (:mod:`grpo_lm.lm.models`).
+  function (TRL ignores it); for conversational prompts, a tokenizer with no chat template (:func:`check_reward_templates`,
+  once the data is known; TRL fails at the first step). Weights load from safetensors only, as the policy's (:mod:`grpo_lm.lm.models`).
 - It is frozen (``eval()``, no gradients) and moved to the run's device, but not wrapped by accelerate: under data parallel
   or ``fsdp`` each process holds a whole copy and scores its own rows.
 """
@@ -125,6 +126,18 @@ def _one_per_entry(processing_classes: Any, n: int) -> list[Any]:
         raise ConfigError(f"reward_processing_classes: {len(given)} given for {n} reward functions; give one per entry of "
                           "reward_funcs, None for a function")
     return given
+
+
+def check_reward_templates(rewards: RewardSet, prompt: Any) -> None:
+    """Refuse, before anything is written, a reward model whose tokenizer has no chat template when the prompts (``prompt``: the
+    first train prompt) are conversations, which it could not render: the run would stop at its first step."""
+    if not is_conversational(prompt):
+        return
+    for fn in rewards.funcs:
+        if isinstance(fn, RewardModel) and not getattr(fn.tokenizer, "chat_template", None):
+            raise ConfigError(f"reward_processing_classes: the tokenizer of reward model '{fn.__name__}' has no chat template, so the "
+                              "conversational prompts cannot be rendered for it; pass one with a chat template in "
+                              "reward_processing_classes (or set its chat_template), or give the prompts as plain text")
 
 
 class RewardModel:

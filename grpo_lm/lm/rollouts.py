@@ -107,8 +107,8 @@ class Sampler:
         if episodes is not None:
             total, per_func = self.episode_rewards(episodes, prompts, columns, state)
         else:
-            total, per_func = self.rewards.score(prompts, reward_completions(prompts, rollout.texts), rollout.completion_id_lists(), columns,
-                                                 state)
+            total, per_func = self.rewards.score(prompts, reward_completions(prompts, rollout.texts, rollout.responses),
+                                                 rollout.completion_id_lists(), columns, state)
         # Without answers there is no correctness; zeros keep the batch's shape and no accuracy is reported.
         correct = (torch.tensor([is_correct(c, a) for c, a in zip(rollout.texts, columns["answer"])], dtype=torch.float32)
                    if self.has_answers else torch.zeros(len(prompts)))

@@ -50,6 +50,24 @@ def frac_reward_zero_std(rewards: torch.Tensor, group_size: int, *, per_group: b
     return sum(zero) / len(zero)
 
 
+def terminated_lengths(lengths: torch.Tensor, clipped: torch.Tensor) -> dict[str, float]:
+    """TRL's ``completions/{mean,min,max}_terminated_length``: over the completions that ended with an EOS (not ``clipped``);
+    0 for each where none did, as TRL.
+
+    >>> terminated_lengths(torch.tensor([3, 8, 5]), torch.tensor([False, True, False]))["completions/max_terminated_length"]
+    5.0
+    """
+    ended = lengths[~clipped.to(lengths.device)].float()
+    ended = ended if len(ended) else torch.zeros(1)
+    return {"completions/mean_terminated_length": float(ended.mean()), "completions/min_terminated_length": float(ended.min()),
+            "completions/max_terminated_length": float(ended.max())}
+
+
+LAST_VALUE = ("step", "completions_sampled", "num_tokens", "epoch", "learning_rate", "grad_norm")
+"""Metrics a row spanning several steps (logging_steps) gives at its last step instead of averaging: counters, and what
+Trainer logs of the last update alone."""
+
+
 def fmt(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.3f}"
 
@@ -78,10 +96,12 @@ class RunLog:
         self._unlogged: list[dict[str, Any]] = []  # metrics rows of the steps since the last written one (logging_steps)
         self.on_write: Callable[[dict[str, Any]], Any] = lambda row: None  # told each row written, on every process (callbacks' on_log)
 
-    def step_metrics(self, batch: dict[str, Any], losses: dict[str, float], *, step: int, completions_sampled: int, num_tokens: int,
-                     learning_rate: float, step_time: float, peak_mb: float) -> dict[str, Any]:
-        """The per-step row of metrics.jsonl (names as TRL's where the concept is the same), over the whole step; ``peak_mb`` is
-        the step's peak memory over the processes."""
+    def step_metrics(self, batch: dict[str, Any], losses: dict[str, Any], *, step: int, completions_sampled: int, num_tokens: int,
+                     epoch: float, step_time: float, peak_mb: float) -> dict[str, Any]:
+        """The per-step row of metrics.jsonl (names as TRL's where the concept is the same), over the whole step; ``losses`` are
+        the update's (:meth:`grpo_lm.lm.update.Updater.optimize`: its ``learning_rate`` and ``grad_norm`` too), ``epoch`` the
+        train prompts drawn so far over the train split's (Trainer's fractional ``state.epoch``), and ``peak_mb`` the step's
+        peak memory over the processes."""
         rewards = batch["rewards"]  # [B], NaN where every function abstained
         scored = rewards[~rewards.isnan()]
         lengths = batch["lengths"]  # before mask_truncated_completions, so they describe what was sampled
@@ -104,9 +124,10 @@ class RunLog:
             "completions/min_length": float(lengths.min()),
             "completions/max_length": float(lengths.max()),
             "completions/clipped_ratio": float(batch["clipped"].float().mean()),
+            **terminated_lengths(lengths, batch["clipped"]),
             **batch["sampling_stats"],
             **losses,
-            "learning_rate": learning_rate,
+            "epoch": epoch,
             "step_time": step_time,
             "memory/peak_mb": peak_mb,
         })
@@ -126,7 +147,8 @@ class RunLog:
 
     def write_metrics(self, step: int) -> None:
         """Write the steps since the last row as one row of metrics.jsonl (and the tracker): each metric's mean over them,
-        the counters and held-out scores as they stand at the last one, and memory's peak. Only the main process writes; every
+        the counters, held-out scores, learning rate and gradient norm as they stand at the last one (:data:`LAST_VALUE`, as
+        Trainer logs the last update's), and memory's peak. Only the main process writes; every
         process's ``on_write`` is told the row."""
         rows, self._unlogged = self._unlogged, []
         if not rows:
@@ -134,7 +156,7 @@ class RunLog:
         row = dict(rows[-1])
         for key in row:
             values = [r[key] for r in rows if isinstance(r.get(key), (int, float))]
-            if key in ("step", "completions_sampled", "num_tokens") or key.startswith("eval/") or len(values) < 2:
+            if key in LAST_VALUE or key.startswith("eval/") or len(values) < 2:
                 continue
             row[key] = max(values) if key == "memory/peak_mb" else sum(values) / len(values)
         if self.is_main:

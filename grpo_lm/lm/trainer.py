@@ -45,7 +45,7 @@ from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
 from grpo_lm.launch import process_state
 from grpo_lm.lm import distributed as dist
 from grpo_lm.lm import fsdp
-from grpo_lm.lm.callbacks import Callbacks, check_callbacks
+from grpo_lm.lm.callbacks import Callbacks, check_best_metric, check_callbacks, held_out_metrics
 from grpo_lm.lm.episodes import ChatEpisodes
 from grpo_lm.lm.evaluation import evaluate, evaluate_episodes
 from grpo_lm.lm.generation import Rollout
@@ -133,6 +133,7 @@ class GRPOTrainer:
         self.data, data_key = load_data(cfg, train_dataset, eval_dataset, hold_out=cfg.evaluates)
         self.env_name, self.env, env_tools = build_environment(cfg, self.rewards.names, tools, environment_factory)
         self.has_answers = has_answers(self.data)
+        check_best_metric(cfg, self.given_callbacks, held_out_metrics(self.has_answers, self.rewards.names, self.env is not None))
         cfg.resolve_max_steps(len(self.data["train"]))
         self.output_dir = output_dir(cfg, lambda: run_name(cfg, self.builtin_data, self.rewards.names, self.env_name))
         if cfg.resume:  # certain now; whether the directory may hold a run is known at train(), which may be told to resume
@@ -141,7 +142,7 @@ class GRPOTrainer:
             model, self.tokenizer, self.model_path = prepare_model(cfg, self.data, data_key, self.log, model=given_model,
                                                                    tokenizer=processing_class)
         chat = check_episodes_and_prompts(cfg, model, self.tokenizer, self.model_path, self.data, episodes=self.env is not None,
-                                          env_tools=env_tools)
+                                          env_tools=env_tools, rewards=self.rewards)
         state.wait_for_everyone()  # every process has checked the directory before the main one writes to it
         if self.is_main:
             prepare_run_dir(self.output_dir, own=OWN_FILES, overwrite=cfg.overwrite)
@@ -176,7 +177,7 @@ class GRPOTrainer:
                 ref_model = fsdp.shard(ref_model, device, self.reshard)
         # Only the trainable parameters: all of them, or under LoRA the adapter's.
         trainable = [p for p in model.parameters() if p.requires_grad]
-        optimizer, scheduler = build_optimizer(cfg, trainable, fused=not self.sharded and device.type in ("cpu", "cuda"), given=self.given_optimizers)
+        optimizer, scheduler = build_optimizer(cfg, model, fused=not self.sharded and device.type in ("cpu", "cuda"), given=self.given_optimizers)
         # Data parallel without a DDP wrapper: gradients are summed by dist.all_reduce_gradients, or by FSDP2's reduce-scatter.
         self.model = model.to(device)
         autocast = functools.partial(torch.autocast, device.type, dtype=torch.bfloat16, enabled=cfg.bf16)  # bf16: TRL's mixed precision
@@ -184,7 +185,7 @@ class GRPOTrainer:
                                env=self.env, env_name=self.env_name, chat=chat, has_answers=self.has_answers, fast=fast_sampling,
                                prompt_group_size=prompt_group_size, num_shards=num_shards)
         self.updater = Updater(cfg, self.accelerator, self.model, ref_model, optimizer, scheduler, trainable, autocast,
-                               sharded=self.sharded, fast=fast, prompt_group_size=prompt_group_size)
+                               sharded=self.sharded, fast=fast, prompt_group_size=prompt_group_size, episodes=self.env is not None)
         self.eval_rows = (self.data["test"].select(range(min(cfg.eval_size, len(self.data["test"])))).to_list() if cfg.evaluates else [])
         overlap = overlapping_prompts(self.data)
         if overlap:
@@ -334,7 +335,7 @@ class GRPOTrainer:
         self.step += 1
         self.num_tokens += int(batch["num_tokens"])
         row = run_log.step_metrics(batch, losses, step=self.step, completions_sampled=self.sampler.completions_sampled,
-                                   num_tokens=self.num_tokens, learning_rate=float(self.updater.scheduler.get_last_lr()[0]),
+                                   num_tokens=self.num_tokens, epoch=self.sampler.prompts_consumed / len(self.data["train"]),
                                    step_time=time.time() - t0,
                                    peak_mb=dist.max_over_processes(self.accelerator, peak_memory_mb(device)))
         # What to do after the step (evaluate, log, save, stop): the schedule, then what the callbacks make of it.

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import re
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -53,14 +54,17 @@ class Updater:
         sharded: whether FSDP2 shards the model.
         fast: whether scoring runs through fast_decoder.
         prompt_group_size: rows that share one prompt forward.
+        episodes: whether the rollouts are episodes, whose transcript ``max_transcript_length`` caps (TRL's multi-turn
+            ``max_completion_length``): then it is dr_grpo's constant, else ``max_completion_length``.
     """
 
     def __init__(self, cfg: GRPOConfig, accelerator: Accelerator, model: Any, ref_model: Any, optimizer: torch.optim.Optimizer,
                  scheduler: Any, trainable: list[torch.nn.Parameter], autocast: Callable[[], contextlib.AbstractContextManager[Any]],
-                 *, sharded: bool, fast: bool, prompt_group_size: int) -> None:
+                 *, sharded: bool, fast: bool, prompt_group_size: int, episodes: bool = False) -> None:
         self.cfg, self.accelerator, self.model, self.ref_model = cfg, accelerator, model, ref_model
         self.optimizer, self.scheduler, self.trainable, self.autocast = optimizer, scheduler, trainable, autocast
         self.sharded, self.fast, self.prompt_group_size = sharded, fast, prompt_group_size
+        self.completion_cap = cfg.max_transcript_length if episodes else cfg.max_completion_length  # the completion's length cap
         self.nonfinite_streak = 0  # optimizer updates skipped in a row for a NaN or inf loss or gradient
         self.entropy_coef = cfg.entropy_coef  # moves after each update under use_adaptive_entropy
         self.last_entropy = math.inf  # the mean entropy the adaptive control last measured; inf: none yet, so no bonus
@@ -113,10 +117,10 @@ class Updater:
             # so there is nothing to recompute. Off-policy, the old log-probs are taken once, before any update.
             old = torch.cat([logps(policy, sl)[0] for sl in slices]) if cfg.num_iterations > 1 else None
             ref = self.reference_logprobs(rollout, slices) if cfg.beta > 0 else None
-        totals: dict[str, float] = {"loss": 0.0, "approx_kl": 0.0, "clip_ratio/low_mean": 0.0, "clip_ratio/high_mean": 0.0,
-                                    "clip_ratio/region_mean": 0.0, "kl": 0.0, "entropy": 0.0, "grad_norm": 0.0,
-                                    "nonfinite_skipped": 0.0}
-        variant: dict[str, float] = {}  # the loss types' own statistics, (sum, count) as "name" and "name#n"
+        totals: dict[str, float] = {"loss": 0.0, "approx_kl": 0.0, "kl": 0.0, "entropy": 0.0, "nonfinite_skipped": 0.0}
+        # The clip fractions and the loss types' own statistics, (sum, count) as "name" and "name#n", pooled over the step.
+        variant: dict[str, float] = {}
+        extremes: list[tuple[float, float]] = []  # per update: (clip_ratio/low_min, clip_ratio/high_max) over the step's sequences
         if bonus:
             totals.update({"policy_loss": 0.0, "entropy_coef": 0.0})
         if not self.model.training:  # transformers' train() walks every module and its kernel hooks: 2 ms a call on the tiny model
@@ -128,13 +132,14 @@ class Updater:
             n_acting = dist.sum_over_processes(acc, {"n": float(acting.sum())})["n"] if bonus else 0.0
             coef = applied_entropy_coef(self.entropy_coef, self.last_entropy, cfg.entropy_target, cfg.use_adaptive_entropy)
             window = [0.0, 0.0]  # sum of entropy over the acting tokens, and their count, of this update
+            seq_low, seq_high = [], []  # each sequence's clipped fractions [b_sl], this update
             for sl in slices:
                 logp, entropy = logps(policy, sl, entropy=it == 0 or bonus)
                 out = policy_loss(
                     logp, old[sl] if old is not None else logp.detach(), advantages[sl], rollout.completion_mask[sl],
                     loss_type=cfg.loss_type, epsilon=cfg.epsilon, epsilon_high=cfg.epsilon_high, beta=cfg.beta,
                     importance_sampling_level=cfg.importance_sampling_level, group_size=cfg.num_generations,
-                    ref_logp=ref[sl] if ref is not None else None, max_completion_length=cfg.max_completion_length,
+                    ref_logp=ref[sl] if ref is not None else None, max_completion_length=self.completion_cap,
                     num_sequences=b, num_tokens=n_tokens, bias_correction_kl=cfg.use_bias_correction_kl, delta=cfg.delta,
                     sapo_temperatures=(cfg.sapo_temperature_pos, cfg.sapo_temperature_neg),
                     vespo_shape=(cfg.vespo_k_pos, cfg.vespo_lambda_pos, cfg.vespo_k_neg, cfg.vespo_lambda_neg),
@@ -149,16 +154,18 @@ class Updater:
                     totals["policy_loss"] += float(out.loss.detach()) / cfg.num_iterations
                 finite_loss = finite_loss and bool(torch.isfinite(loss.detach()))
                 acc.backward(loss)
-                for name, (total, count) in out.extra.items():
+                clips = {"clip_ratio/low_mean": (out.clip_low * out.clip_count, out.clip_count),
+                         "clip_ratio/high_mean": (out.clip_high * out.clip_count, out.clip_count),
+                         "clip_ratio/region_mean": (out.clip_region * out.clip_count, out.clip_count)}
+                for name, (total, count) in {**clips, **out.extra}.items():
                     variant[name] = variant.get(name, 0.0) + total / cfg.num_iterations
                     variant[name + "#n"] = variant.get(name + "#n", 0.0) + count / cfg.num_iterations
+                seq_low.append(out.seq_clip_low)
+                seq_high.append(out.seq_clip_high)
                 # Token-weighted means over the whole batch and all iterations.
                 w = float(rollout.completion_mask[sl].sum()) / max(n_tokens, 1) / cfg.num_iterations
                 totals["loss"] += float(loss.detach()) / cfg.num_iterations
                 totals["approx_kl"] += out.approx_kl * w
-                totals["clip_ratio/low_mean"] += out.clip_low * w
-                totals["clip_ratio/high_mean"] += out.clip_high * w
-                totals["clip_ratio/region_mean"] += out.clip_region * w
                 totals["kl"] += (out.kl or 0.0) * w
                 if entropy is not None and it == 0:
                     m = rollout.completion_mask[sl].float()
@@ -171,7 +178,9 @@ class Updater:
             if finite_loss:
                 grad_norm = fsdp.clip_grad_norm(self.trainable, max_norm) if self.sharded else acc.clip_grad_norm_(self.model.parameters(), max_norm)
             grad_norm = float("nan") if grad_norm is None else float(grad_norm)
-            totals["grad_norm"] += grad_norm / cfg.num_iterations
+            extremes.append(clip_extremes(acc, torch.cat(seq_low), torch.cat(seq_high)))
+            # As Trainer logs them: the last update's pre-clip norm, and the learning rate it was taken at (before the schedule steps).
+            totals["grad_norm"], totals["learning_rate"] = grad_norm, float(self.scheduler.get_last_lr()[0])
             if finite_loss and math.isfinite(grad_norm):
                 self.optimizer.step()
                 self.scheduler.step()
@@ -191,11 +200,13 @@ class Updater:
             if bonus:
                 totals["entropy_coef"] += self.entropy_coef / cfg.num_iterations
         # Each process summed its rows' shares of the step's token means; the step's are their sums.
-        shared = {k: totals.pop(k) for k in ("loss", "approx_kl", "clip_ratio/low_mean", "clip_ratio/high_mean",
-                                              "clip_ratio/region_mean", "kl", "entropy", "policy_loss") if k in totals}
+        shared = {k: totals.pop(k) for k in ("loss", "approx_kl", "kl", "entropy", "policy_loss") if k in totals}
         totals.update(dist.sum_over_processes(acc, shared))
         variant = dist.sum_over_processes(acc, variant)
         totals.update({k: variant[k] / max(variant[k + "#n"], 1.0) for k in variant if not k.endswith("#n")})
+        for i, key in enumerate(("clip_ratio/low_min", "clip_ratio/high_max")):  # the mean over the updates, as TRL's window
+            values = [e[i] for e in extremes if math.isfinite(e[i])]
+            totals[key] = sum(values) / len(values) if values else None  # type: ignore[assignment]
         if cfg.beta == 0:
             del totals["kl"]
         return totals
@@ -241,19 +252,55 @@ class Updater:
             policy.train(was_training)
 
 
-def build_optimizer(cfg: GRPOConfig, trainable: list[torch.nn.Parameter], *, fused: bool,
-                    given: tuple[torch.optim.Optimizer | None, Any] = (None, None)) -> tuple[torch.optim.Optimizer, Any]:
-    """AdamW over ``trainable`` and its learning-rate schedule, which counts optimizer updates (max_steps x num_iterations).
+def clip_extremes(accelerator: Accelerator, seq_low: torch.Tensor, seq_high: torch.Tensor) -> tuple[float, float]:
+    """TRL's ``clip_ratio/low_min`` and ``clip_ratio/high_max`` of one update: the least of the sequences' low-clipped
+    fractions and the greatest of their high-clipped ones ([b] each, NaN for a sequence with no tokens, which is left out),
+    over every process; inf and -inf where no sequence has a value."""
+    low, high = seq_low[~seq_low.isnan()], seq_high[~seq_high.isnan()]
+    local = torch.tensor([-float(low.min()) if len(low) else -math.inf, float(high.max()) if len(high) else -math.inf], dtype=torch.float64)
+    both = dist.gather_tensor(accelerator, local).view(-1, 2).max(dim=0).values  # max of -low_min and of high_max
+    return -float(both[0]), float(both[1])
 
-    torch's fused AdamW (TRL's default too) is one kernel for all tensors: 0.8 ms against 4.3 ms for the built-in model's 38
-    on this 2-core CPU. FSDP2 keeps the for-each kernel (``fused`` False), whose path over its sharded parameters is the
-    tested one. The scheduler stays ours, not accelerate's: its wrapper steps once per process per update.
-    ``given`` is Trainer's ``optimizers`` (:func:`grpo_lm.lm.trl_arguments.optimizers_argument`): the user's optimizer in place
-    of AdamW, and their schedule, or without one this schedule over their optimizer.
+
+NO_DECAY_PATTERNS = tuple(re.compile(p) for p in (r"bias", r"layernorm", r"rmsnorm", r"(?:^|\.)norm(?:$|\.)", r"_norm(?:$|\.)"))
+"""transformers 5's Trainer (``get_decay_parameter_names``): a parameter whose lowercased name matches one of these takes no weight decay."""
+
+
+def decay_exempt(model: torch.nn.Module) -> set[str]:
+    """Names (as ``named_parameters`` gives them) of the parameters that transformers' Trainer leaves out of weight decay:
+    those inside an ``nn.LayerNorm`` below ``model``, and those whose lowercased name matches :data:`NO_DECAY_PATTERNS` (a bias,
+    a norm's weight: ``input_layernorm``, ``model.norm``, ``q_norm``, ...)."""
+    exempt = set()
+    for name, _ in model.named_parameters():
+        parts = name.split(".")
+        in_layer_norm = any(isinstance(model.get_submodule(".".join(parts[:i])), torch.nn.LayerNorm) for i in range(1, len(parts)))
+        if in_layer_norm or any(p.search(name.lower()) for p in NO_DECAY_PATTERNS):
+            exempt.add(name)
+    return exempt
+
+
+def build_optimizer(cfg: GRPOConfig, model: torch.nn.Module, *, fused: bool,
+                    given: tuple[torch.optim.Optimizer | None, Any] = (None, None)) -> tuple[torch.optim.Optimizer, Any]:
+    """AdamW over ``model``'s trainable parameters and its learning-rate schedule, which counts optimizer updates (max_steps x
+    num_iterations).
+
+    With ``weight_decay`` > 0 the parameters are in Trainer's two groups: ``weight_decay`` for all but :func:`decay_exempt`'s
+    (biases and norm weights), which take none (with 0, one group: the same update). torch's fused AdamW (TRL's default too)
+    is one kernel for all tensors: 0.8 ms against 4.3 ms for the built-in model's 38 on this 2-core CPU. FSDP2 keeps the
+    for-each kernel (``fused`` False), whose path over its sharded parameters is the tested one. The scheduler stays ours, not
+    accelerate's: its wrapper steps once per process per update. ``given`` is Trainer's ``optimizers``
+    (:func:`grpo_lm.lm.trl_arguments.optimizers_argument`): the user's optimizer in place of AdamW, and their schedule, or
+    without one this schedule over their optimizer.
     """
     optimizer, scheduler = given
     if optimizer is None:
-        optimizer = torch.optim.AdamW(trainable, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, betas=(cfg.adam_beta1, cfg.adam_beta2),
+        named = [(name, p) for name, p in model.named_parameters() if p.requires_grad]
+        groups: list[dict[str, Any]] = [{"params": [p for _, p in named]}]
+        if cfg.weight_decay > 0:
+            exempt = decay_exempt(model)
+            groups = [g for g in ({"params": [p for n, p in named if n not in exempt]},
+                                  {"params": [p for n, p in named if n in exempt], "weight_decay": 0.0}) if g["params"]]
+        optimizer = torch.optim.AdamW(groups, lr=cfg.learning_rate, weight_decay=cfg.weight_decay, betas=(cfg.adam_beta1, cfg.adam_beta2),
                                       eps=cfg.adam_epsilon, fused=fused or None)
     if scheduler is None:
         scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.num_warmup_updates(),
