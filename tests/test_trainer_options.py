@@ -67,13 +67,13 @@ def test_an_optimizer_or_schedule_that_refuses_its_arguments_is_one_line():
     with pytest.raises(ConfigError, match="optim_args: sgd does not take them"):
         make_optimizer(GRPOConfig(optim="sgd", optim_args="betas=2"), params(), fused=False)
     with pytest.raises(ConfigError, match="lr_scheduler_kwargs: linear does not take them"):
-        build_optimizer(GRPOConfig(max_steps=4, lr_scheduler_kwargs={"num_cycles": 1}), params(), fused=False)
+        build_optimizer(GRPOConfig(max_steps=4, lr_scheduler_kwargs={"num_cycles": 1}), torch.nn.Linear(1, 1), fused=False)
 
 
 def test_lr_scheduler_kwargs_reach_the_schedule():
     # transformers' cosine: lr x 0.5 (1 + cos(2 pi num_cycles progress)); one whole cycle is back at the peak at the end.
     cfg = GRPOConfig(max_steps=4, lr_scheduler_type="cosine", learning_rate=1.0, lr_scheduler_kwargs={"num_cycles": 1.0})
-    optimizer, scheduler = build_optimizer(cfg, params(), fused=False)
+    optimizer, scheduler = build_optimizer(cfg, torch.nn.Linear(1, 1), fused=False)
     lrs = []
     for _ in range(4):
         lrs.append(scheduler.get_last_lr()[0])
