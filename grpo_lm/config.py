@@ -100,7 +100,7 @@ class TaskConfig:
 
     # --- data ---
     task: str = "addition"
-    """Built-in toy task (addition, addition_chat, reversal, sorting; multi-turn: tool_addition, guess_number). Its data, correctness check and default rewards are used unless dataset_name is set; a multi-turn task also sets max_turns, max_completion_length and max_transcript_length unless they are given (guess_number also warmstart_target_accuracy 0.45 and beta 0.04)."""
+    """Built-in toy task (addition, addition_chat, reversal, sorting, sums_chat, code: a Python expression run against test cases; multi-turn: tool_addition, guess_number). Its data, correctness check and default rewards are used unless dataset_name is set; a multi-turn task also sets max_turns, max_completion_length and max_transcript_length unless they are given (guess_number also warmstart_target_accuracy 0.45 and beta 0.04)."""
     dataset_name: str | None = None
     """A local .jsonl/.json/.csv/.parquet file, a local dataset directory, or a hub dataset id, with prompt and answer columns. Overrides the built-in task's data."""
     dataset_train_split: str = "train"

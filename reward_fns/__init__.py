@@ -18,7 +18,7 @@ With conversational data, ``prompts`` are the message lists and ``completions`` 
 forms, and :func:`completion_text` gives a completion's text in either.
 """
 
-from reward_fns import correctness, partial_credit, shaping  # noqa: F401  (importing registers the built-ins)
+from reward_fns import code_execution, correctness, partial_credit, shaping  # noqa: F401  (importing registers the built-ins)
 from reward_fns.conversation import completion_text
 from reward_fns.registry import REWARD_FUNCS, RewardFunc, RewardSpecError, load_reward_func, register
 

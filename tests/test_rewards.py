@@ -98,7 +98,7 @@ def test_module_function_spec_and_factory_params():
 @pytest.mark.parametrize(
     "specs, params, message",
     [
-        (["nope"], None, "unknown reward function 'nope'; known: char_credit, exact_match"),
+        (["nope"], None, "unknown reward function 'nope'; known: char_credit, code_tests, exact_match"),
         (["missing_file.py:fn"], None, "no such file 'missing_file.py'"),
         (["no_such_module_xyz:fn"], None, "cannot import module 'no_such_module_xyz'"),
         (["reward_fns.partial_credit:nothing"], None, "has no 'nothing'"),

@@ -129,6 +129,34 @@ def _tool_addition_rows(rng: random.Random) -> tuple[list[dict], list[dict]]:
     return [row(a, b, rng.random() < 1 / 3) for a, b in ordered[1000:]], [row(a, b, False) for a, b in ordered[:1000]]
 
 
+CODE_TEMPLATE = "def f(x):\n    return {completion}\n"
+"""The code task's program: the completion is the body of ``f``'s return (code_tests' ``code_template`` column)."""
+
+
+def code_expression(a: int, b: int) -> str:
+    """The shortest way to write a*x + b in Python, the code task's answer.
+
+    >>> code_expression(2, 1), code_expression(-1, 0), code_expression(0, -5), code_expression(0, 0), code_expression(1, -3)
+    ('2*x+1', '-x', '-5', '0', 'x-3')
+    """
+    terms = ([{1: "x", -1: "-x"}.get(a, f"{a}*x")] if a else []) + ([str(b)] if b else [])
+    return "+".join(terms).replace("+-", "-") or "0"
+
+
+def _code_rows(rng: random.Random) -> tuple[list[dict], list[dict]]:
+    # f(x) = a*x + b for -9 <= a <= 9, -20 <= b <= 20: 779 functions, 200 held out whole. The prompt shows f(0) and f(1),
+    # which fix the line; the tests also ask for f where the prompt does not show it. (With quadratics x*x+a*x+b and a third
+    # point the warm start was at 0.04 validation accuracy after 400 steps; this reached 0.2 at step 220.)
+    funcs = [(a, b) for a in range(-9, 10) for b in range(-20, 21)]
+    rng.shuffle(funcs)
+
+    def row(a: int, b: int) -> dict:
+        return {"prompt": f"f(0)={b} f(1)={a + b} f(x)=", "answer": code_expression(a, b),
+                "tests": [[f"f({x})", str(a * x + b)] for x in (-3, -1, 0, 1, 2, 4, 7)], "code_template": CODE_TEMPLATE}
+
+    return [row(*f) for f in funcs[200:]], [row(*f) for f in funcs[:200]]
+
+
 def _guess_number_rows(rng: random.Random) -> tuple[list[dict], list[dict]]:
     # Ranges lo..hi (8-16 numbers), each secret in it a row; 40 ranges are held out whole, so no held-out prompt is trained on.
     ranges = [(lo, lo + w) for lo in range(1, 41) for w in range(7, 16)]
@@ -166,6 +194,8 @@ TASKS: dict[str, Task] = {
              "chat model (configs/smollm2_sums.yaml); 50 pairs held out whole", _sums_chat_rows, ("numeric_match", "format_regex")),
         Task("tool_addition", "a+b= for 3-4 digit a, b, with an add tool (<tool>add(a,b)</tool>); warm-started on a third of tool-use "
              "demonstrations", _tool_addition_rows, (), environment="tool_addition"),
+        Task("code", "f(0)=1 f(1)=3 f(x)= answered as a Python expression in x (2*x+1), run in a sandbox against 7 test points "
+             "(code_tests); 200 held-out lines", _code_rows, ("code_tests",)),
         Task("guess_number", "guess lo-hi: a hidden number in 8-16, told higher; or lower; after each guess; reward falls with the turns",
              _guess_number_rows, (), environment="guess_number"),
     )
