@@ -46,8 +46,8 @@ TASK_SETTINGS: dict[str, tuple[tuple[str, Any], ...]] = {
     "sorting": (),
     # format_regex's own default asks for <answer> tags; this task asks for the bare number.
     "sums_chat": (("reward_kwargs", {"format_regex": {"pattern": r"\s*-?\d+\s*", "full_match": True}}), ("max_completion_length", 16)),
-    # 100 steps: each scores its 128 completions in sandboxed processes (some 40 a second on 2 cores), so 800 would take
-    # some 20 minutes.
+    # 100 steps: a step scores its 128 completions in sandboxed processes (70 distinct ones a second on 2 cores) and took
+    # 1.3 s, so 800 would take some 17 minutes; the first run, warm start included, took 173 s.
     "code": (("max_steps", 100),),
     # 100 steps, as configs/tool_addition.yaml: a step plays 128 episodes of up to 3 turns, so 800 would take ~20 minutes.
     # Warm start at 3e-4: at 1e-3 it had not reached its target after 610 steps (4.6 min); 3e-4 did at step 260.

@@ -148,13 +148,17 @@ def _wait(proc: subprocess.Popen, timeout: float) -> bool:
 def _remove_tree(path: str) -> None:
     """Remove the working directory, also where the program took its permissions away (all its processes are dead by now)."""
     shutil.rmtree(path, ignore_errors=True)
-    if os.path.lexists(path):
+    if not os.path.lexists(path):
+        return
+    try:
         os.chmod(path, 0o700)
-        for root, dirs, _ in os.walk(path):
+        for root, dirs, _ in os.walk(path):  # top-down: each folder is opened up before the walk goes into it
             for d in dirs:
-                if not os.path.islink(os.path.join(root, d)):  # chmod follows a symlink: never outside the directory
+                if not os.path.islink(os.path.join(root, d)):  # chmod follows a link, and it may point outside
                     os.chmod(os.path.join(root, d), 0o700)
-        shutil.rmtree(path, ignore_errors=True)
+    except OSError:
+        pass
+    shutil.rmtree(path, ignore_errors=True)
 
 
 def _result(raw: bytes, n_tests: int) -> tuple[list[str | None], tuple[str, ...]] | None:
@@ -251,10 +255,10 @@ def _warn_missing_layers(done: Sequence[Checked]) -> None:
 @register("code_tests", factory=True)
 def code_tests(*, timeout: float = 5.0, memory_mb: int = 256, max_output_bytes: int = 65536, workers: int | None = None) -> RewardFunc:
     """The fraction of the row's ``tests`` that the completion passes, run in a sandbox per completion (0 on a timeout or
-    crash; None, abstaining, for a row without tests or data without the column). ``timeout`` is wall seconds per completion, ``workers`` how many run at once
-    (default: one per CPU).
+    crash; None, abstaining, for a row without tests or data without the column). ``timeout`` is wall seconds per
+    completion, ``workers`` how many run at once (default: one per CPU).
 
-    >>> reward = code_tests(timeout=1.0)
+    >>> reward = code_tests(timeout=0.5)
     >>> tests = [["f(1)", "2"], ["f(2)", "4"]]
     >>> reward(completions=["def f(x):\\n    return 2 * x", "def f(x): return x + 1", "while True: pass"], tests=[tests] * 3)
     [1.0, 0.5, 0.0]

@@ -2,10 +2,11 @@
 
     PYTHONPATH=. .venv/bin/python scripts/code_reward_throughput.py [--completions 256] [--workers 1 2 4] [--repeats 3]
 
-Each completion is a distinct program (the reference answer plus a different constant, so most fail some tests), run in a
-process of its own against the row's 7 tests: the worst case for the reward, since a training step's duplicates run once
-(a step of the built-in model has many). Prints, per worker count, the best of ``--repeats`` calls in completions per
-second, and the sandbox layers the machine gave.
+Each completion is a distinct program, run in a process of its own against its row's 7 tests: the reference answers of
+the 200 held-out rows, then those answers plus 1, 2, ... (which fail every test) for the rest. Distinct programs are the
+worst case for the reward, since a call runs identical ones once (a training step of the built-in model has many).
+Prints, per worker count, the best of ``--repeats`` calls in completions per second, and the sandbox layers the machine
+gave.
 """
 
 from __future__ import annotations

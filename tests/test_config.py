@@ -130,7 +130,7 @@ def test_cli_prints_one_line_and_exits_2(capsys, tmp_path):
     assert main(["nonsense"]) == 2
     out = tmp_path / "run"
     assert main(["train", "--reward_funcs", "no_such_reward", "--output_dir", str(out)]) == 2
-    assert ("unknown reward function 'no_such_reward'; accepted: a registered reward function (char_credit, exact_match, format_regex"
+    assert ("unknown reward function 'no_such_reward'; accepted: a registered reward function (char_credit, code_tests, exact_match, format_regex"
             in capsys.readouterr().err)
     assert not out.exists()  # refused before anything was written
 
