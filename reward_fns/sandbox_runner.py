@@ -48,14 +48,15 @@ _SECCOMP_TABLES = {
 
 
 def _libc() -> ctypes.CDLL:
-    libc = ctypes.CDLL(None, use_errno=True)
+    libc = ctypes.CDLL(None)
     libc.syscall.restype = ctypes.c_long
     return libc
 
 
 def landlock(workdir: str, read_dirs: list[str]) -> int:
     """Restrict this process (and anything it could start) to reading ``read_dirs`` and working in ``workdir``; returns
-    the Landlock ABI applied, 0 where the kernel has none (nothing is restricted then)."""
+    the Landlock ABI applied, 0 where the kernel has none or refuses a step (nothing is restricted then, and the parent
+    warns that the layer is missing)."""
     libc = _libc()
     abi = libc.syscall(_CREATE_RULESET, None, ctypes.c_size_t(0), ctypes.c_uint32(1))  # LANDLOCK_CREATE_RULESET_VERSION
     if abi < 1:
@@ -65,7 +66,7 @@ def landlock(workdir: str, read_dirs: list[str]) -> int:
     size = 8 if abi < 4 else 16 if abi < 6 else 24  # the struct grew with the ABI; an older kernel refuses the longer one
     ruleset = libc.syscall(_CREATE_RULESET, ctypes.c_char_p(attr), ctypes.c_size_t(size), ctypes.c_uint32(0))
     if ruleset < 0:
-        raise OSError(ctypes.get_errno(), "landlock_create_ruleset")
+        return 0
     rules = [(d, _READ) for d in read_dirs] + [(workdir, _WORKDIR & fs), ("/dev/null", (1 << 1) | (1 << 2))]
     for path, access in rules:
         try:
@@ -75,18 +76,18 @@ def landlock(workdir: str, read_dirs: list[str]) -> int:
         if not os.path.isdir(path):
             access &= (1 << 0) | (1 << 1) | (1 << 2) | (1 << 14)  # a file takes only the rights of a file
         rule = struct.pack("=Qi", access, fd)  # struct landlock_path_beneath_attr is packed
-        if libc.syscall(_ADD_RULE, ctypes.c_int(ruleset), ctypes.c_int(1), ctypes.c_char_p(rule), ctypes.c_uint32(0)) < 0:
-            raise OSError(ctypes.get_errno(), f"landlock_add_rule {path}")
+        added = libc.syscall(_ADD_RULE, ctypes.c_int(ruleset), ctypes.c_int(1), ctypes.c_char_p(rule), ctypes.c_uint32(0))
         os.close(fd)
-    if libc.prctl(_PR_SET_NO_NEW_PRIVS, 1, 0, 0, 0) != 0 or libc.syscall(_RESTRICT_SELF, ctypes.c_int(ruleset), ctypes.c_uint32(0)) < 0:
-        raise OSError(ctypes.get_errno(), "landlock_restrict_self")
+        if added < 0:
+            return 0
+    restricted = libc.prctl(_PR_SET_NO_NEW_PRIVS, 1, 0, 0, 0) == 0 and libc.syscall(_RESTRICT_SELF, ctypes.c_int(ruleset), ctypes.c_uint32(0)) == 0
     os.close(ruleset)
-    return abi
+    return abi if restricted else 0
 
 
 def seccomp() -> bool:
     """Make process creation, exec and sockets fail with EPERM for the rest of this process's life; False on a machine
-    whose syscall numbers are not in the table (nothing is filtered then)."""
+    whose syscall numbers are not in the table, or whose kernel refuses the filter (nothing is filtered then)."""
     table = _SECCOMP_TABLES.get(os.uname().machine)
     if table is None:
         return False
@@ -101,9 +102,7 @@ def seccomp() -> bool:
     buf = ctypes.create_string_buffer(b"".join(struct.pack("=HBBI", *ins) for ins in prog))
     fprog = struct.pack("HP", len(prog), ctypes.addressof(buf))  # struct sock_fprog {unsigned short len; filter *}, native layout
     libc = _libc()
-    if libc.prctl(_PR_SET_NO_NEW_PRIVS, 1, 0, 0, 0) != 0 or libc.prctl(_PR_SET_SECCOMP, _SECCOMP_MODE_FILTER, ctypes.c_char_p(fprog), 0, 0) != 0:
-        raise OSError(ctypes.get_errno(), "seccomp")
-    return True
+    return libc.prctl(_PR_SET_NO_NEW_PRIVS, 1, 0, 0, 0) == 0 and libc.prctl(_PR_SET_SECCOMP, _SECCOMP_MODE_FILTER, ctypes.c_char_p(fprog), 0, 0) == 0
 
 
 def set_limits(limits: dict[str, int]) -> None:

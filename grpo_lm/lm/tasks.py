@@ -145,8 +145,8 @@ def code_expression(a: int, b: int) -> str:
 
 def _code_rows(rng: random.Random) -> tuple[list[dict], list[dict]]:
     # f(x) = a*x + b for -9 <= a <= 9, -20 <= b <= 20: 779 functions, 200 held out whole. The prompt shows f(0) and f(1),
-    # which fix the line; the tests also ask for f where the prompt does not show it. (With quadratics x*x+a*x+b and a third
-    # point the warm start was at 0.04 validation accuracy after 400 steps; this reached 0.2 at step 220.)
+    # which fix the line; the tests also ask for f where the prompt does not show it. (With quadratics x*x+a*x+b too and a
+    # third point, the warm start took 970 steps, some 6 minutes, to reach 0.2; these lines reached it at step 220.)
     funcs = [(a, b) for a in range(-9, 10) for b in range(-20, 21)]
     rng.shuffle(funcs)
 
