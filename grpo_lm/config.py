@@ -87,8 +87,6 @@ class ModelConfig:
         check_model_options(self)
 
 
-
-
 @dataclass
 class TaskConfig:
     """What the model is asked, and how long its answers may be."""
@@ -179,9 +177,13 @@ class GRPOConfig(ObjectiveConfig, SamplingConfig, RewardConfig, TaskConfig, Mode
     num_generations: int = 8
     """G: completions sampled per prompt, the group whose rewards are normalised together."""
     prompts_per_step: int | None = None
-    """Distinct prompts per generation step; the step's batch is prompts_per_step * num_generations completions. Default: from per_device_train_batch_size (the built-in tasks' preset: 16)."""
+    """Distinct prompts per generation round; the round's batch is prompts_per_step * num_generations completions (generation_batch_size). Default: from per_device_train_batch_size (the built-in tasks' preset: 16)."""
     per_device_train_batch_size: int = 8
-    """TRL's batch size: completions per process per accumulation step. Each step samples per_device_train_batch_size x processes x gradient_accumulation_steps / num_generations prompts (it sets prompts_per_step, unless prompts_per_step is given and this is not; TRL's default 8 is one prompt of 8 generations)."""
+    """TRL's batch size: completions per process per accumulation step. Each generation round samples per_device_train_batch_size x processes x steps_per_generation / num_generations prompts (it sets prompts_per_step, unless prompts_per_step is given and this is not; TRL's default 8 is one prompt of 8 generations)."""
+    steps_per_generation: int | None = None
+    """TRL's: accumulation steps of per_device_train_batch_size completions that one generation round samples for; each optimizer step takes gradient_accumulation_steps of them, so a round is split into steps_per_generation / gradient_accumulation_steps optimizer steps (each passed over num_iterations times). Default gradient_accumulation_steps: one optimizer step per pass. Set it or generation_batch_size, not both."""
+    generation_batch_size: int | None = None
+    """TRL's: completions one generation round samples over all processes, per_device_train_batch_size x processes x steps_per_generation (it sets steps_per_generation). Default: that product."""
 
     # --- multi-turn environments ---
     environment: str | None = None
@@ -226,7 +228,7 @@ class GRPOConfig(ObjectiveConfig, SamplingConfig, RewardConfig, TaskConfig, Mode
     use_bias_correction_kl: bool = True
     """TRL's bias-corrected KL (DeepSeek-V3.2): each token's k3 term is multiplied by its ratio exp(logp - old_logp), gradient included, so its gradient is the unbiased reverse-KL gradient; it changes the gradient whenever beta > 0, on-policy too. The built-in tasks' preset turns it off (their KL recipes were tuned without it)."""
     num_iterations: int = 1
-    """mu: optimizer updates on each generated batch. Above 1 the old log-probs are computed once before the first update."""
+    """mu: passes over each generation round's completions, each pass one optimizer step per steps_per_generation / gradient_accumulation_steps part of them. When a round takes more than one optimizer step, the old log-probs are computed once, before its first."""
 
     # --- memory and speed ---
     micro_batch_size: int = 0
@@ -267,7 +269,7 @@ class GRPOConfig(ObjectiveConfig, SamplingConfig, RewardConfig, TaskConfig, Mode
     learning_rate: float = 1e-6
     """AdamW peak learning rate (TRL's 1e-6; the built-in tasks' preset 1e-4)."""
     lr_scheduler_type: Literal["constant", "constant_with_warmup", "linear", "cosine"] = "linear"
-    """Learning-rate schedule over max_steps * num_iterations optimizer updates (TRL's linear decay; the built-in tasks' preset constant_with_warmup)."""
+    """Learning-rate schedule over max_steps optimizer steps (TRL's linear decay; the built-in tasks' preset constant_with_warmup)."""
     warmup_steps: float = 0
     """Optimizer updates of linear warm-up from 0 to learning_rate; a value in (0, 1) is a fraction of all updates, as in transformers 5."""
     warmup_ratio: float | None = None
@@ -287,11 +289,11 @@ class GRPOConfig(ObjectiveConfig, SamplingConfig, RewardConfig, TaskConfig, Mode
 
     # --- training length ---
     max_steps: int = -1
-    """Generation steps to train for (with num_iterations 1, also TRL's optimizer steps); -1 (TRL's default) trains for num_train_epochs. The built-in tasks' preset: 800."""
+    """Optimizer steps to train for, as TRL's (a generation round takes steps_per_generation / gradient_accumulation_steps x num_iterations of them; logging_steps, save_steps and eval_steps count them too); -1 (TRL's default) trains for num_train_epochs. The built-in tasks' preset: 800."""
     num_train_epochs: float = 3.0
-    """Passes over the train prompts when max_steps is -1: max_steps becomes ceil(epochs x train prompts / prompts_per_step). A max_steps you set overrides it, as in TRL."""
+    """Passes over the train prompts when max_steps is -1: max_steps becomes ceil(epochs x train prompts / prompts_per_step) rounds' optimizer steps. A max_steps you set overrides it, as in TRL."""
     max_completions: int = 0
-    """Also stop after the step in which this many completions have been sampled, dropped ones included; 0 = no limit. With dynamic_sampling it puts arms on the same budget of completions."""
+    """Also stop once this many completions have been sampled, dropped ones included, at the end of that generation round; 0 = no limit. With dynamic_sampling it puts arms on the same budget of completions."""
 
     # --- outputs, evaluation and logging ---
     output_dir: str | None = None
@@ -302,8 +304,10 @@ class GRPOConfig(ObjectiveConfig, SamplingConfig, RewardConfig, TaskConfig, Mode
     """With eval_strategy steps, evaluate every N steps; a value in (0, 1) is a fraction of max_steps; unset or 0 takes logging_steps, as in TRL. Ignored with eval_strategy no. The built-in tasks' preset: 100."""
     num_eval_prompts: int | None = None
     """Held-out prompts scored, greedily, at each evaluation (the first N of the held-out split); default 500. Given with eval_strategy no, it turns on the evaluation before the first step and after the last."""
+    num_generations_eval: int | None = None
+    """TRL's: also sample this many completions per held-out prompt at each evaluation, with the training sampling options, and log their rewards as eval/sampled/* (TRL's eval_reward, eval_rewards/<f>/mean, ...) beside the greedy scores; default none (greedy only)."""
     save_steps: int = 500
-    """Save a checkpoint every N steps; 0 saves only the final model."""
+    """Save a checkpoint every N steps, at the end of the generation round that reaches it (and at the last step); 0 saves only the final model."""
     save_total_limit: int | None = None
     """Checkpoints kept; older ones are deleted. Null (TRL's default) keeps them all; the built-in tasks' preset keeps 2."""
     logging_steps: int = 10
@@ -365,19 +369,29 @@ class GRPOConfig(ObjectiveConfig, SamplingConfig, RewardConfig, TaskConfig, Mode
         return int(self.eval_steps)
 
     def resolve_max_steps(self, num_train_prompts: int) -> None:
-        """max_steps from num_train_epochs when it is -1, once the train split's size is known (TRL's rule: a max_steps you set wins)."""
+        """max_steps from num_train_epochs when it is -1 (TRL's rule: a max_steps you set wins): ceil(epochs x prompts / prompts_per_step) rounds' steps."""
         assert self.prompts_per_step is not None
         if self.max_steps == -1:
-            self.max_steps = max(1, math.ceil(self.num_train_epochs * num_train_prompts / self.prompts_per_step))
+            self.max_steps = max(1, math.ceil(self.num_train_epochs * num_train_prompts / self.prompts_per_step)) * self.steps_per_round
+
+    @property
+    def parts_per_round(self) -> int:
+        """Optimizer steps of one pass over a generation round, each on that share of it (steps_per_generation / accumulation)."""
+        return (self.steps_per_generation or self.gradient_accumulation_steps) // self.gradient_accumulation_steps
+
+    @property
+    def steps_per_round(self) -> int:
+        """Optimizer steps one generation round is trained for: parts_per_round x num_iterations."""
+        return self.parts_per_round * self.num_iterations
 
     def num_warmup_updates(self) -> int:
-        """Warm-up in optimizer updates: warmup_steps, or its fraction of all max_steps * num_iterations updates."""
+        """Warm-up in optimizer steps: warmup_steps, or its fraction of all max_steps."""
         if 0 < self.warmup_steps < 1:
-            return math.ceil(self.warmup_steps * self.max_steps * self.num_iterations)
+            return math.ceil(self.warmup_steps * self.max_steps)
         return int(self.warmup_steps)
 
     @property
     def batch_size(self) -> int:
-        """Completions per generation step, N * G."""
+        """Completions per generation round, N * G."""
         assert self.prompts_per_step is not None
         return self.prompts_per_step * self.num_generations

@@ -130,6 +130,11 @@ def check_grpo_options(cfg: Any) -> None:
                           f"got {cfg.gradient_accumulation_steps}")
     if cfg.dynamic_sampling and cfg.gradient_accumulation_steps > 1:
         raise ConfigError("dynamic_sampling: refills the whole batch in rounds, so it needs gradient_accumulation_steps: 1")
+    if cfg.dynamic_sampling and cfg.parts_per_round > 1:
+        raise ConfigError("dynamic_sampling: may keep fewer groups than a round holds, which would not split into "
+                          f"{cfg.parts_per_round} optimizer steps; leave steps_per_generation and generation_batch_size out")
+    if cfg.num_generations_eval is not None and cfg.num_generations_eval < 1:
+        raise ConfigError(f"num_generations_eval: must be >= 1 or null (no sampled evaluation), got {cfg.num_generations_eval}")
     if cfg.resume and cfg.overwrite:
         raise ConfigError("resume and overwrite: choose one")
     check_fsdp(cfg)

@@ -61,7 +61,7 @@ call; guess_number needs a KL term), as ``(name, value)`` pairs. Every built-in 
 
 
 PRESET_ALIASES: dict[str, tuple[str, ...]] = {
-    "prompts_per_step": ("per_device_train_batch_size",),
+    "prompts_per_step": ("per_device_train_batch_size", "generation_batch_size"),
     "max_steps": ("num_train_epochs",),
     "warmup_steps": ("warmup_ratio",),
 }

@@ -114,12 +114,9 @@ UNIMPLEMENTED: dict[str, Any] = {
     'router_aux_loss_coef': None,
     'disable_dropout': False,
     'cast_lm_head_to_fp32': False,
-    'num_generations_eval': None,
     'ds3_gather_for_generation': True,
     'shuffle_dataset': True,
     'pad_to_multiple_of': 'auto',
-    'generation_batch_size': None,
-    'steps_per_generation': None,
     'cache_implementation': None,
     'use_vllm': False,
     'vllm_mode': 'colocate',
@@ -221,23 +218,65 @@ def resolve_trl_names(cfg: Any) -> None:
         cfg.warmup_steps = cfg.warmup_ratio
     if cfg.num_train_epochs is not None and cfg.num_train_epochs <= 0:
         raise ConfigError(f"num_train_epochs: must be > 0, got {cfg.num_train_epochs}")
+    resolve_batch(cfg)
+
+
+def resolve_batch(cfg: Any) -> None:
+    """TRL's batch arithmetic into ours: a generation round samples generation_batch_size = per_device_train_batch_size x
+    processes x steps_per_generation completions (steps_per_generation defaulting to gradient_accumulation_steps, or set by
+    generation_batch_size), which is prompts_per_step x num_generations; given prompts_per_step alone, the batch size follows
+    from it. Both fields are left resolved, as TRL leaves them; a second check (after the built-in preset) derives them again
+    from the one the user gave, or from the defaults."""
     given = getattr(cfg, "_given", None)
-    processes = cfg.world_size * cfg.gradient_accumulation_steps
+
+    def named(name: str) -> bool:  # set by the user (null, as TRL's None, is not a value); a resolved value of a first check is not
+        return getattr(cfg, name) is not None and (given is None or name in given)
+
+    if named("generation_batch_size") and named("steps_per_generation"):
+        raise ConfigError("generation_batch_size and steps_per_generation: set one of them (each sets the other, as in TRL)")
+    world, accumulation, g = cfg.world_size, cfg.gradient_accumulation_steps, cfg.num_generations
+    source = "generation_batch_size" if named("generation_batch_size") else "steps_per_generation"
+    if source == "generation_batch_size":
+        total, per_step = cfg.generation_batch_size, cfg.per_device_train_batch_size * world
+        if total < 1 or per_step < 1 or total % per_step:
+            raise ConfigError(f"generation_batch_size: {total} completions is not a multiple of per_device_train_batch_size "
+                              f"({cfg.per_device_train_batch_size}) x {world} process(es); make it one")
+        if total % g:
+            raise ConfigError(f"generation_batch_size: {total} completions are not whole groups of num_generations ({g}); "
+                              f"make it a multiple of {g}")
+        steps = total // per_step
+    else:
+        steps = cfg.steps_per_generation if named("steps_per_generation") else accumulation
+        if steps < 1:
+            raise ConfigError(f"steps_per_generation: must be >= 1, got {steps}")
+    if steps % accumulation:
+        raise ConfigError(f"{source}: makes {steps} accumulation step(s) per generation round, not a multiple of "
+                          f"gradient_accumulation_steps ({accumulation}), so an optimizer step would span two rounds; make it one")
+    # What the message calls the round's accumulation steps: as before rounds existed, unless a round has several optimizer steps.
+    round_steps = f"{accumulation} accumulation step(s)" if steps == accumulation else f"{steps} steps_per_generation"
+    processes = world * steps
     if cfg.prompts_per_step is None or given is None or "per_device_train_batch_size" in given:
-        # prompts per step = completions per process and accumulation step x processes x steps / G, as TRL's generation batch
+        # prompts per round = completions per process and accumulation step x processes x steps / G, as TRL's generation batch
         completions = cfg.per_device_train_batch_size * processes
-        if cfg.per_device_train_batch_size < 1 or completions % cfg.num_generations:
-            raise ConfigError(f"per_device_train_batch_size: {cfg.per_device_train_batch_size} completions x {cfg.world_size} process(es) "
-                              f"x {cfg.gradient_accumulation_steps} accumulation step(s) is not a multiple of num_generations "
-                              f"({cfg.num_generations}); make it one")
-        prompts = completions // cfg.num_generations
+        if cfg.per_device_train_batch_size < 1 or completions % g:
+            raise ConfigError(f"per_device_train_batch_size: {cfg.per_device_train_batch_size} completions x {world} process(es) "
+                              f"x {round_steps} is not a multiple of num_generations ({g}); make it one")
+        prompts = completions // g
         if cfg.prompts_per_step not in (None, prompts) and (given is None or "prompts_per_step" in given):
             raise ConfigError(f"per_device_train_batch_size: it makes {prompts} prompts per step, but prompts_per_step is "
                               f"{cfg.prompts_per_step}; set one of them")
         cfg.prompts_per_step = prompts
-    elif (cfg.prompts_per_step * cfg.num_generations) % processes == 0:
-        # prompts_per_step given, the batch size not: the batch size it makes, so that the config reads consistently
-        cfg.per_device_train_batch_size = cfg.prompts_per_step * cfg.num_generations // processes
+    else:
+        if source == "generation_batch_size" and cfg.generation_batch_size != cfg.prompts_per_step * g:
+            raise ConfigError(f"generation_batch_size: {cfg.generation_batch_size} completions, but prompts_per_step {cfg.prompts_per_step} "
+                              f"x num_generations {g} makes {cfg.prompts_per_step * g} per round; set one of them")
+        if (cfg.prompts_per_step * g) % processes == 0:
+            # prompts_per_step given, the batch size not: the batch size it makes, so that the config reads consistently
+            cfg.per_device_train_batch_size = cfg.prompts_per_step * g // processes
+    if steps != accumulation and cfg.prompts_per_step % steps:
+        raise ConfigError(f"{source}: the round's {cfg.prompts_per_step} prompts do not split into {steps} accumulation steps of "
+                          f"whole groups; make prompts_per_step a multiple of {steps}")
+    cfg.steps_per_generation, cfg.generation_batch_size = steps, cfg.prompts_per_step * g
 
 
 def take_trl_model_options(cfg: Any) -> None:

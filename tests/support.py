@@ -59,8 +59,9 @@ if "test_crash_at_step_3" not in REWARD_FUNCS:
 
     @register("test_crash_at_step_3")
     def crash_at_step_3(prompts, completions, completion_ids=None, *, trainer_state, **kwargs):
-        """Zero reward, but raises the first time it sees step 3 after CRASHED was cleared: a run that dies mid-way."""
-        if trainer_state["step"] == 3 and not CRASHED:
+        """Zero reward, but raises the first time a round is sampled at step 3 or later after CRASHED was cleared: a run that dies
+        mid-way (at step 3 when every step samples; with num_iterations 2, at step 4)."""
+        if trainer_state["step"] >= 3 and not CRASHED:
             CRASHED.append(True)
             raise RuntimeError("simulated crash")
         return [0.0] * len(completions)

@@ -29,9 +29,10 @@ def test_flops_per_token_of_the_builtin_tiny_model_is_the_hand_count():
     assert bench_lm.flops_per_token(n, d_model=128, n_layers=4, vocab=98, context=10) == 2_099_456 + 25_088 + 20_480
 
 
-def test_round_seconds_groups_trl_updates_into_generation_rounds():
+def test_round_seconds_groups_optimizer_steps_into_generation_rounds():
+    # Both sides log one step per optimizer update, num_iterations of them per round.
     assert bench_lm.round_seconds({"side": "trl", "step_seconds": [1.0, 2.0, 3.0, 4.0]}, num_iterations=2) == [3.0, 7.0]
-    assert bench_lm.round_seconds({"side": "ours", "step_seconds": [1.0, 2.0]}, num_iterations=2) == [1.0, 2.0]
+    assert bench_lm.round_seconds({"side": "ours", "step_seconds": [1.0, 2.0, 3.0]}, num_iterations=1) == [1.0, 2.0, 3.0]
 
 
 def test_bench_options_parse_the_project_way_and_each_is_documented():

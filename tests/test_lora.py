@@ -94,7 +94,8 @@ def test_merged_final_loads_plainly_and_matches_the_adapter(adapter_run, tiny_mo
 
 
 def test_killed_lora_run_resumes_to_the_same_result(tiny_model_dir, sevens_jsonl, tmp_path):
-    kw = dict(max_steps=6, lora_dropout=0.1, beta=0.0, num_iterations=2)  # dropout and mu = 2: the RNG and optimizer state matter
+    # Dropout and mu = 2: the RNG and optimizer state matter. Three rounds of two steps; the third, sampled at step 4, dies.
+    kw = dict(max_steps=6, lora_dropout=0.1, beta=0.0, num_iterations=2)
     GRPOTrainer(args=lora_config(tiny_model_dir, sevens_jsonl, tmp_path / "ref", **kw), log=quiet).train()
     out = tmp_path / "resumed"
     crash_at_step_3_then_resume(lora_config(tiny_model_dir, sevens_jsonl, out, reward_funcs=["length_penalty", "test_crash_at_step_3"],
@@ -104,7 +105,8 @@ def test_killed_lora_run_resumes_to_the_same_result(tiny_model_dir, sevens_jsonl
     assert [r["step"] for r in b] == [1, 2, 3, 4, 5, 6]
     for ra, rb in zip(a, b):
         for key in ("reward", "loss", "entropy", "approx_kl", "grad_norm"):
-            assert ra[key] == pytest.approx(rb[key], rel=1e-5, abs=1e-6), (ra["step"], key)
+            assert (key in ra) == (key in rb), (ra["step"], key)  # a round's reward is in its first step's row
+            assert ra.get(key, 0.0) == pytest.approx(rb.get(key, 0.0), rel=1e-5, abs=1e-6), (ra["step"], key)
     wa = AutoModelForCausalLM.from_pretrained(tmp_path / "ref" / "final").state_dict()
     wb = AutoModelForCausalLM.from_pretrained(out / "final").state_dict()
     assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)

@@ -89,7 +89,7 @@ def test_memory_options_leave_the_run_unchanged_and_peak_memory_is_logged(tiny_m
         cfg = GRPOConfig(**{**OLD_DEFAULTS, **dict(
                 model_name_or_path=str(tiny_model_dir), dataset_name=str(sevens_jsonl), output_dir=str(tmp_path / name),
                          reward_funcs=["length_penalty"], reward_kwargs={"length_penalty": {"target": 2}}, num_generations=4,
-                         prompts_per_step=4, max_completion_length=4, max_steps=3, num_eval_prompts=4, eval_strategy="no", save_steps=0,
+                         prompts_per_step=4, max_completion_length=4, max_steps=6, num_eval_prompts=4, eval_strategy="no", save_steps=0,
                          log_completions_steps=0, learning_rate=1e-3, warmup_steps=0, beta=0.04, num_iterations=2,
                          fast_decoder=False, **kw)})  # the slim options take the model's own forward; so does plain here, for like with like
         GRPOTrainer(args=cfg, log=lambda *_: None).train()
@@ -97,5 +97,7 @@ def test_memory_options_leave_the_run_unchanged_and_peak_memory_is_logged(tiny_m
     for a, b in zip(rows["plain"], rows["slim"]):
         assert a.keys() == b.keys()
         for key in ("reward", "loss", "entropy", "approx_kl", "kl", "grad_norm", "completions/mean_length"):
+            if key not in a:  # 3 rounds of 2 steps (num_iterations 2): a round's reward and lengths are in its first step's row
+                continue
             assert b[key] == pytest.approx(a[key], rel=1e-4, abs=1e-6), (a["step"], key)
         assert 10 < b["memory/peak_mb"] < 1e6  # process peak RSS on this CPU, in MiB

@@ -107,7 +107,7 @@ def test_same_seed_same_run_and_kl_and_off_policy_paths(tiny_model_dir, sevens_j
 
     assert measured(runs[0]) == measured(runs[1])
     assert runs[0][0]["kl"] >= 0 and runs[0][1]["kl"] > 0  # the policy moved away from the reference
-    assert runs[0][0]["approx_kl"] > 0  # the second iteration is off-policy
+    assert runs[0][0]["approx_kl"] == 0 and runs[0][1]["approx_kl"] > 0  # max_steps 2 is one round's two passes: the second is off-policy
 
 
 def test_builtin_tiny_is_warm_started_once_then_cached(tmp_path, capsys):

@@ -27,7 +27,8 @@ def test_every_shared_option_has_trls_default():
     assert set(different) == set(TRL_DEFAULT_EXCEPTIONS), different
     for name in ("learning_rate", "max_completion_length", "loss_type", "lr_scheduler_type", "warmup_steps", "seed", "max_steps",
                  "num_train_epochs", "num_generations", "per_device_train_batch_size", "logging_steps", "save_steps",
-                 "save_total_limit", "temperature", "eval_strategy", "eval_steps", "use_bias_correction_kl"):
+                 "save_total_limit", "temperature", "eval_strategy", "eval_steps", "use_bias_correction_kl",
+                 "steps_per_generation", "generation_batch_size", "num_generations_eval"):
         assert name in shared and name not in different, name
     # The options grpo-lm does not implement are listed at TRL's defaults, and none of them is also a field here.
     assert not set(UNIMPLEMENTED) & set(ours)

@@ -10,7 +10,8 @@ once the final outputs are written. Evaluating before logging is ours: a step's 
 
 The trainer plays Trainer's ``DefaultFlowCallback``: before ``on_step_end`` it sets ``should_log``, ``should_evaluate``,
 ``should_save`` and ``should_training_stop`` to its own schedule (logging_steps, eval_strategy, save_steps, the last step), so a
-callback sees the plan and may add to it or cancel it; the trainer then does what the flags say. A stop asked for by a callback
+callback sees the plan and may add to it or cancel it; the trainer then does what the flags say (a save asked for inside a
+generation round of several optimizer steps is taken, and ``on_save`` called, at the round's end). A stop asked for by a callback
 makes that step the last: it is evaluated, logged and saved as a last step is, and final/ and summary.json are written. No
 other default callback is added: the progress bar, the printed lines and the tracker are the trainer's own, and TRL's
 ``ProgressCallback`` / ``PrinterCallback`` or report_to's integrations would show every row a second time.
@@ -130,11 +131,13 @@ class Callbacks:
         assert cfg.prompts_per_step is not None
         self.state = TrainerState(
             max_steps=cfg.max_steps, logging_steps=cfg.logging_steps, eval_steps=cfg.eval_interval(), save_steps=cfg.save_steps,
-            train_batch_size=cfg.per_device_train_batch_size, num_train_epochs=math.ceil(cfg.max_steps * cfg.prompts_per_step / train_prompts),
+            train_batch_size=cfg.per_device_train_batch_size,
+            num_train_epochs=math.ceil(math.ceil(cfg.max_steps / cfg.steps_per_round) * cfg.prompts_per_step / train_prompts),
             is_local_process_zero=accelerator.is_local_main_process, is_world_process_zero=accelerator.is_main_process)
         self.control = TrainerControl()
         self.stopped_early = False  # a callback's should_training_stop ended the run before its last step
         self.last = False  # whether the step in progress is the run's last (max_steps, or the max_completions budget)
+        self.prompts_consumed = 0  # train prompts sampled so far, as at() was last told
 
     def train_end(self, model: Any) -> None:
         """``on_train_end``, given the trained model as the run's final/ holds it (with merge_adapter_on_save, the merged one)."""
@@ -148,17 +151,28 @@ class Callbacks:
     def at(self, step: int, prompts_consumed: int, num_tokens: int) -> None:
         """The state after ``step``: global_step, the fractional epoch and the tokens seen (TRL's num_tokens)."""
         self.state.global_step, self.state.epoch = step, prompts_consumed / self.train_prompts
-        self.state.num_input_tokens_seen = num_tokens
+        self.state.num_input_tokens_seen, self.prompts_consumed = num_tokens, prompts_consumed
+
+    def eval_point(self, epoch_before: int) -> bool:
+        """Whether eval_strategy evaluates after this step: every eval_interval() steps, or when the step finished an epoch
+        (``epoch_before``: whole epochs of prompts consumed before it)."""
+        if self.cfg.eval_strategy == "steps":
+            return self.state.global_step % self.cfg.eval_interval() == 0
+        if self.cfg.eval_strategy == "epoch":
+            return self.prompts_consumed // self.train_prompts > epoch_before
+        return False
 
     def train_begin(self, history: list[dict[str, Any]]) -> None:
         """``on_train_begin``, with ``log_history`` the rows already logged (a resumed run's, up to its checkpoint)."""
         self.state.log_history = history
         self.event("on_train_begin")
 
-    def step_end(self, *, evaluate: bool, last: bool) -> None:
-        """The schedule into the flags, as Trainer's DefaultFlowCallback sets them, then ``on_step_end``. ``evaluate``: eval_strategy's
-        point; ``last``: the run's last step, which is saved too (so that resuming with a larger max_steps trains the run further).
-        A row is written every logging_steps and at each evaluation and checkpoint."""
+    def step_end(self, *, epoch_before: int, last: bool) -> None:
+        """The schedule into the flags, as Trainer's DefaultFlowCallback sets them, then ``on_step_end``. ``epoch_before``: whole
+        epochs consumed before the step (for eval_strategy epoch); ``last``: the run's last step, which is evaluated and saved too
+        (so that resuming with a larger max_steps trains the run further). A row is written every logging_steps and at each
+        evaluation and save point."""
+        evaluate = self.cfg.evaluates and (last or self.eval_point(epoch_before))
         self.last, step, every = last, self.state.global_step, self.cfg.save_steps
         saves = every > 0 and (step % every == 0 or last)
         plan = dict(should_log=step % self.cfg.logging_steps == 0 or evaluate or (every > 0 and step % every == 0), should_evaluate=evaluate,

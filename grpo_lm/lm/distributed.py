@@ -1,10 +1,11 @@
 """Data parallel for the LM trainer: which process samples which prompts, and what the processes share.
 
-A step's ``prompts_per_step`` prompts are cut into S = num_processes x gradient_accumulation_steps
-*shards* of whole groups, in order; process p samples, scores and backpropagates shards
+A generation round's ``prompts_per_step`` prompts are cut, in order, into its K = steps_per_generation /
+gradient_accumulation_steps optimizer steps' blocks (1 by default), and each block into num_processes x
+gradient_accumulation_steps *shards* of whole groups; of each block, process p samples, scores and backpropagates shards
 p*A ... p*A + A - 1 (A = gradient_accumulation_steps), one forward/backward per shard. So a group
 never spans two processes, and a shard is the same set of prompts whether one process takes all
-S of them in turn or S processes take one each.
+of a block's shards in turn or each process takes one.
 
 What the processes exchange, and why:
 
@@ -35,18 +36,22 @@ from accelerate import Accelerator, PartialState
 from accelerate.utils import broadcast_object_list, gather_object
 
 
-def local_shards(rows: list[Any], num_processes: int, process_index: int, accumulation_steps: int) -> list[tuple[int, list[Any]]]:
-    """This process's shards of one step's ``rows``, as (global shard index, rows) pairs.
+def local_shards(rows: list[Any], num_processes: int, process_index: int, accumulation_steps: int,
+                 parts: int = 1) -> list[tuple[int, list[Any]]]:
+    """This process's shards of one generation round's ``rows``, as (global shard index, rows) pairs, its ``parts`` optimizer
+    steps' shards one after the other.
 
     >>> local_shards(list("abcdefgh"), num_processes=2, process_index=1, accumulation_steps=2)
     [(2, ['e', 'f']), (3, ['g', 'h'])]
+    >>> local_shards(list("abcdefgh"), num_processes=2, process_index=1, accumulation_steps=1, parts=2)
+    [(1, ['c', 'd']), (3, ['g', 'h'])]
     """
-    num_shards = num_processes * accumulation_steps
-    if len(rows) % num_shards:
-        raise ValueError(f"{len(rows)} rows do not split into {num_shards} shards")
-    size = len(rows) // num_shards
+    per_part = num_processes * accumulation_steps
+    if len(rows) % (per_part * parts):
+        raise ValueError(f"{len(rows)} rows do not split into {per_part * parts} shards")
+    size = len(rows) // (per_part * parts)
     first = process_index * accumulation_steps
-    return [(k, rows[k * size:(k + 1) * size]) for k in range(first, first + accumulation_steps)]
+    return [(k, rows[k * size:(k + 1) * size]) for j in range(parts) for k in range(j * per_part + first, j * per_part + first + accumulation_steps)]
 
 
 def shard_seed(seed: int, step: int, shard: int, round_: int = 0) -> int:

@@ -1,4 +1,5 @@
-"""Held-out evaluation: greedy completions (or episodes), exact-match accuracy and mean reward."""
+"""Held-out evaluation: greedy completions (or episodes), exact-match accuracy and mean reward; and with
+``num_generations_eval``, sampled groups scored as TRL's evaluation logs them (:func:`evaluate_sampled`)."""
 
 from __future__ import annotations
 
@@ -8,8 +9,10 @@ from typing import TYPE_CHECKING, Any
 import torch
 from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
+from grpo_lm.lm import distributed as dist
 from grpo_lm.lm.chat import reward_completions
 from grpo_lm.lm.generation import sample
+from grpo_lm.lm.run_log import group_metrics
 from grpo_lm.lm.scoring import RewardSet
 from grpo_lm.lm.tasks import is_correct
 
@@ -87,3 +90,25 @@ def evaluate_episodes(sampler: Sampler, policy: Any, rows: Sequence[dict], batch
     out.update({"reward_mean": reward / n, "turns/mean": means[0], "tool_calls/mean": means[1], "tool_errors/mean": means[2]})
     out.update({f"rewards/{name}/mean": sum(v) / len(v) if v else None for name, v in scored.items()})
     return out
+
+
+def evaluate_sampled(sampler: Sampler, rows: Sequence[dict], num_generations: int, step: int) -> dict[str, Any]:
+    """``num_generations`` completions (or episodes) per held-out row, sampled as in training (its temperature, top_p, ...), and
+    their statistics as TRL's sampled evaluation logs them (``eval_reward``, ``eval_reward_std``, ``eval_rewards/<f>/mean``, ...),
+    named ``sampled/reward``, ``sampled/reward_std``, ``sampled/rewards/<f>/mean`` ... here, beside the greedy scores.
+
+    Each chunk (as many completions as a training round) samples under its own seed, from the run's seed, ``step`` and the chunk,
+    so the evaluation is the same wherever it runs and leaves the training's RNG stream as it was."""
+    cfg = sampler.cfg
+    per_chunk = max(1, cfg.batch_size // num_generations)
+    parts = [sampler.sample_groups(list(rows[start:start + per_chunk]), -1, dist.shard_seed(cfg.seed, step, sampler.num_shards + i),
+                                   held_out=num_generations) for i, start in enumerate(range(0, len(rows), per_chunk))]
+    batch: dict[str, Any] = {
+        "rewards": torch.cat([b["total"] for _, b in parts]), "correct": torch.cat([b["correct"] for _, b in parts]),
+        "per_func": {k: [v for _, b in parts for v in b["per_func"][k]] for k in parts[0][1]["per_func"]},
+        "lengths": torch.cat([r.lengths.float().cpu() for r, _ in parts]), "clipped": torch.cat([r.clipped.cpu() for r, _ in parts]),
+    }
+    if "episode_stats" in parts[0][1]:
+        batch["episode_stats"] = torch.cat([b["episode_stats"] for _, b in parts])
+    scores = group_metrics(batch, cfg, has_answers=sampler.has_answers, group_size=num_generations)
+    return {f"sampled/{k}": v for k, v in scores.items()}

@@ -62,6 +62,11 @@ class Rollout:
         """[B] number of completion tokens that count (EOS included)."""
         return self.completion_mask.sum(dim=1)
 
+    def rows(self, sl: slice) -> Rollout:
+        """Rows ``sl`` of the batch (an optimizer step's share of a generation round), their padding as it is."""
+        return Rollout(self.prompt_ids[sl], self.prompt_mask[sl], self.completion_ids[sl], self.completion_mask[sl], self.texts[sl],
+                       self.clipped[sl], None if self.attention_mask is None else self.attention_mask[sl])
+
 
 def select_rollouts(parts: list[tuple[Rollout, list[int]]], pad_token_id: int) -> Rollout:
     """Rows ``idx`` of each rollout, stacked; prompts are re-left-padded to the widest one.

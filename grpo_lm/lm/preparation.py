@@ -124,12 +124,14 @@ def check_prompt_lengths(model: Any, tokenizer: Any, data: DatasetDict, max_prom
 
 
 def check_parallel_layout(cfg: Any, num_processes: int, sharded: bool) -> int:
-    """The step's shards (processes x gradient accumulation steps), refused where the prompts do not split evenly into them,
+    """A generation round's shards (processes x steps_per_generation), refused where the prompts do not split evenly into them,
     where an option needs a single process, or LoRA under FSDP2 (``sharded``)."""
-    num_shards = num_processes * cfg.gradient_accumulation_steps
+    num_shards = num_processes * cfg.steps_per_generation
     if cfg.prompts_per_step % num_shards:
+        steps = (f"{cfg.gradient_accumulation_steps} accumulation steps" if cfg.parts_per_round == 1
+                 else f"{cfg.steps_per_generation} steps_per_generation")
         raise ConfigError(f"prompts_per_step: {cfg.prompts_per_step} prompts do not split evenly into {num_processes} processes "
-                          f"x {cfg.gradient_accumulation_steps} accumulation steps; make it a multiple of {num_shards}")
+                          f"x {steps}; make it a multiple of {num_shards}")
     if cfg.dynamic_sampling and num_processes > 1:
         raise ConfigError("dynamic_sampling: refills the whole batch in rounds on one process; run it with a single process")
     if sharded and cfg.use_peft:

@@ -1,9 +1,10 @@
-"""The rollout of one GRPO step: the prompt stream, G completions (or episodes) per prompt, their rewards, dynamic
-sampling, this process's shards and their merge, and the group advantages of the whole step.
+"""The rollout of one GRPO generation round: the prompt stream, G completions (or episodes) per prompt, their rewards,
+dynamic sampling, this process's shards and their merge, and the group advantages of the whole round.
 
 :class:`Sampler` owns what a checkpoint must restore of it (``prompts_consumed``, ``completions_sampled``, the EMA
-baseline) and is told the step. It sees the policy only through ``policy_view``, which yields the model as generation
-needs it (whole, under FSDP2), so it knows nothing of optimisers or of how the model is sharded.
+baseline) and is told the step (the optimizer steps taken before the round). It sees the policy only through
+``policy_view``, which yields the model as generation needs it (whole, under FSDP2), so it knows nothing of optimisers or
+of how the model is sharded.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from grpo_lm.lm.tasks import is_correct
 
 
 class Sampler:
-    """Samples and scores one step's batch for :class:`grpo_lm.lm.trainer.GRPOTrainer` (``generate_and_score``).
+    """Samples and scores one generation round's batch for :class:`grpo_lm.lm.trainer.GRPOTrainer` (``generate_and_score``).
 
     Args:
         cfg: the run's config (group size, prompts per step, sampling and advantage options).
@@ -45,7 +46,7 @@ class Sampler:
         has_answers: whether the data has answers (else correctness is zeros).
         fast: whether sampling runs through fast_decoder (the trainer checks the forward and the sampling options).
         prompt_group_size: rows that share one prompt forward (G with share_prompt_forward, else 1).
-        num_shards: processes x gradient accumulation steps.
+        num_shards: processes x steps_per_generation (a round's shards).
     """
 
     def __init__(self, cfg: GRPOConfig, tokenizer: PreTrainedTokenizerBase, accelerator: Accelerator, rewards: RewardSet,
@@ -85,9 +86,11 @@ class Sampler:
         self.prompts_consumed += n
         return rows
 
-    def sample_groups(self, rows: list[dict[str, Any]], step: int, seed: int | None = None) -> tuple[Rollout, dict[str, Any]]:
-        """Sample G completions per row (under ``seed``, if given) and score them (no advantages yet)."""
-        cfg, g = self.cfg, self.cfg.num_generations
+    def sample_groups(self, rows: list[dict[str, Any]], step: int, seed: int | None = None,
+                      held_out: int | None = None) -> tuple[Rollout, dict[str, Any]]:
+        """Sample G completions per row (under ``seed``, if given) and score them (no advantages yet). ``held_out``: a held-out
+        evaluation's completions per row instead of G, not counted in ``completions_sampled``."""
+        cfg, g = self.cfg, held_out or self.cfg.num_generations
         prompts = [r["prompt"] for r in rows for _ in range(g)]  # groups are contiguous: [p0]*G + [p1]*G ...
         columns = {k: [r[k] for r in rows for _ in range(g)] for k in rows[0] if k != "prompt"}
         episodes = None
@@ -98,11 +101,12 @@ class Sampler:
                 rollout = episodes.rollout
             else:
                 rollout = sample(policy, self.tokenizer, prompts, max_completion_length=cfg.max_completion_length,
-                                 temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k, group_size=self.prompt_group_size,
+                                 temperature=cfg.temperature, top_p=cfg.top_p, top_k=cfg.top_k, group_size=g if self.prompt_group_size > 1 else 1,
                                  fast=self.fast, chat_template_kwargs=cfg.chat_template_kwargs, min_new_tokens=cfg.min_completion_length,
                                  repetition_penalty=cfg.repetition_penalty, min_p=cfg.min_p, generation_kwargs=cfg.generation_kwargs)
         # Every sampled completion counts, also those dynamic sampling drops; the processes sample equal shares.
-        self.completions_sampled += len(prompts) * self.accelerator.num_processes
+        if held_out is None:
+            self.completions_sampled += len(prompts) * self.accelerator.num_processes
         state = {"step": step, "epoch": self.prompts_consumed / len(self.train_rows)}
         if episodes is not None:
             total, per_func = self.episode_rewards(episodes, prompts, columns, state)
@@ -162,13 +166,13 @@ class Sampler:
                                       "dynamic_sampling/kept_groups": float(kept)}
 
     def sample_local_shards(self, step: int) -> tuple[Rollout, dict[str, Any], list[slice]]:
-        """This process's shards of the step's prompts, sampled and scored, as one batch; and each shard's rows in it.
+        """This process's shards of the round's prompts, sampled and scored, as one batch; and each shard's rows in it.
 
         A reward function's error is raised on every process, so none is left waiting for the others' rewards.
         """
         cfg = self.cfg
         shards = dist.local_shards(self.next_prompts(cfg.prompts_per_step), self.accelerator.num_processes,
-                                   self.accelerator.process_index, cfg.gradient_accumulation_steps)
+                                   self.accelerator.process_index, cfg.gradient_accumulation_steps, cfg.parts_per_round)
         parts: list[tuple[Rollout, dict[str, Any]]] = []
         error: RewardFunctionError | None = None
         try:
@@ -204,10 +208,10 @@ class Sampler:
         return rollout, batch
 
     def generate_and_score(self, step: int) -> tuple[Rollout, dict[str, Any]]:
-        """One step's batch: sample and score (dynamically, if asked), gather the rewards, then attach advantages.
+        """One round's batch: sample and score (dynamically, if asked), gather the rewards, then attach advantages.
 
         ``batch`` then holds this process's rows (``prompts``, ``columns``, the rollout) and the whole
-        step's statistics, gathered in shard order: ``rewards``, ``advantages``, ``correct``,
+        round's statistics, gathered in process order: ``rewards``, ``advantages``, ``correct``,
         ``per_func``, ``lengths``, ``clipped``, ``num_tokens`` (prompt and completion). ``local`` is this process's rows among those, and
         ``shards`` its shards' rows in its own batch.
         """
@@ -230,7 +234,7 @@ class Sampler:
         )
         if "episode_stats" in batch:
             batch["episode_stats"] = dist.gather_tensor(acc, batch["episode_stats"])
-        rewards = batch["total"]  # [B], the whole step; NaN where every function abstained (left out of the statistics)
+        rewards = batch["total"]  # [B], the whole round; NaN where every function abstained (left out of the statistics)
         if cfg.multi_objective_aggregation == "normalize_then_sum":
             names = list(batch["per_func"])
             per_func = torch.tensor([[math.nan if v is None else v for v in batch["per_func"][n]] for n in names]).T  # [B, K]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 from transformers import PreTrainedTokenizerBase
@@ -20,6 +20,9 @@ from grpo_lm.lm.chat import render_prompts
 from grpo_lm.lm.generation import Rollout
 from grpo_lm.outputs import JsonlWriter, plot_training_curves, write_json
 from grpo_lm.trackers import Tracker
+
+if TYPE_CHECKING:  # for the type alone: the round is the trainer's, and evaluation (below the rounds) imports this module
+    from grpo_lm.lm.rounds import Round
 
 
 def frac_pos_adv_incorrect(advantages: torch.Tensor, correct: torch.Tensor) -> float | None:
@@ -50,6 +53,37 @@ def frac_reward_zero_std(rewards: torch.Tensor, group_size: int, *, per_group: b
     return sum(zero) / len(zero)
 
 
+def group_metrics(batch: Mapping[str, Any], cfg: GRPOConfig, *, has_answers: bool, group_size: int | None = None) -> dict[str, Any]:
+    """Sampled groups' statistics as TRL logs them, names TRL's: the mean and sample std of the scored rewards, accuracy and
+    (given advantages) frac_pos_adv_incorrect, episodes' turns, each function's mean and std, frac_reward_zero_std and the
+    completions' lengths. ``batch``: ``rewards`` [B] (NaN: every function abstained), ``per_func``, ``correct``, ``lengths``,
+    ``clipped``, and maybe ``advantages`` and ``episode_stats``; ``group_size`` defaults to num_generations."""
+    rewards = batch["rewards"]
+    scored = rewards[~rewards.isnan()]
+    lengths = batch["lengths"]  # before mask_truncated_completions, so they describe what was sampled
+    row: dict[str, Any] = {"reward": float(scored.mean()) if len(scored) else None, "reward_std": sample_std(scored)}
+    if has_answers:
+        row["accuracy"] = float(batch["correct"].mean())
+        if "advantages" in batch:
+            row["frac_pos_adv_incorrect"] = frac_pos_adv_incorrect(batch["advantages"], batch["correct"])
+    if "episode_stats" in batch:
+        means = batch["episode_stats"].mean(dim=0).tolist()
+        row.update({"turns/mean": means[0], "tool_calls/mean": means[1], "tool_errors/mean": means[2]})
+    for name, values in batch["per_func"].items():
+        v = torch.tensor([x for x in values if x is not None], dtype=torch.float32)
+        row[f"rewards/{name}/mean"] = float(v.mean()) if len(v) else None
+        row[f"rewards/{name}/std"] = sample_std(v)
+    per_group = cfg.scale_rewards != "batch" and cfg.multi_objective_aggregation == "sum_then_normalize"
+    row.update({
+        "frac_reward_zero_std": frac_reward_zero_std(rewards, group_size or cfg.num_generations, per_group=per_group),
+        "completions/mean_length": float(lengths.mean()),
+        "completions/min_length": float(lengths.min()),
+        "completions/max_length": float(lengths.max()),
+        "completions/clipped_ratio": float(batch["clipped"].float().mean()),
+    })
+    return row
+
+
 def fmt(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.3f}"
 
@@ -76,44 +110,25 @@ class RunLog:
         self.completions_log = JsonlWriter(output_dir / "completions.jsonl")
         self.tracker = Tracker()  # report_to's, started by the trainer's train()
         self._unlogged: list[dict[str, Any]] = []  # metrics rows of the steps since the last written one (logging_steps)
+        self.round_row: dict[str, Any] = {}  # the row of the latest round's first step, which holds its rewards
         self.on_write: Callable[[dict[str, Any]], Any] = lambda row: None  # told each row written, on every process (callbacks' on_log)
 
-    def step_metrics(self, batch: dict[str, Any], losses: dict[str, float], *, step: int, completions_sampled: int, num_tokens: int,
-                     learning_rate: float, step_time: float, peak_mb: float) -> dict[str, Any]:
-        """The per-step row of metrics.jsonl (names as TRL's where the concept is the same), over the whole step; ``peak_mb`` is
-        the step's peak memory over the processes."""
-        rewards = batch["rewards"]  # [B], NaN where every function abstained
-        scored = rewards[~rewards.isnan()]
-        lengths = batch["lengths"]  # before mask_truncated_completions, so they describe what was sampled
-        row: dict[str, Any] = {"step": step, "completions_sampled": completions_sampled, "num_tokens": num_tokens,
-                               "reward": float(scored.mean()) if len(scored) else None, "reward_std": sample_std(scored)}
-        if self.has_answers:
-            row.update(accuracy=float(batch["correct"].mean()),
-                       frac_pos_adv_incorrect=frac_pos_adv_incorrect(batch["advantages"], batch["correct"]))
-        if "episode_stats" in batch:
-            means = batch["episode_stats"].mean(dim=0).tolist()
-            row.update({"turns/mean": means[0], "tool_calls/mean": means[1], "tool_errors/mean": means[2]})
-        for name, values in batch["per_func"].items():
-            v = torch.tensor([x for x in values if x is not None], dtype=torch.float32)
-            row[f"rewards/{name}/mean"] = float(v.mean()) if len(v) else None
-            row[f"rewards/{name}/std"] = sample_std(v)
-        row.update({
-            "frac_reward_zero_std": frac_reward_zero_std(rewards, self.cfg.num_generations, per_group=self.cfg.scale_rewards != "batch"
-                                                         and self.cfg.multi_objective_aggregation == "sum_then_normalize"),
-            "completions/mean_length": float(lengths.mean()),
-            "completions/min_length": float(lengths.min()),
-            "completions/max_length": float(lengths.max()),
-            "completions/clipped_ratio": float(batch["clipped"].float().mean()),
-            **batch["sampling_stats"],
-            **losses,
-            "learning_rate": learning_rate,
-            "step_time": step_time,
-            "memory/peak_mb": peak_mb,
-        })
+    def step_metrics(self, batch: dict[str, Any] | None, losses: dict[str, float], *, step: int, completions_sampled: int,
+                     num_tokens: int, learning_rate: float, step_time: float, peak_mb: float) -> dict[str, Any]:
+        """The per-step row of metrics.jsonl (names as TRL's where the concept is the same): the optimizer step's and, given the
+        gathered ``batch`` of the round it sampled (the round's first step), the round's; ``peak_mb`` is the step's peak memory
+        over the processes."""
+        row: dict[str, Any] = {"step": step, "completions_sampled": completions_sampled, "num_tokens": num_tokens}
+        if batch is not None:
+            row.update(group_metrics(batch, self.cfg, has_answers=self.has_answers), **batch["sampling_stats"])
+            self.round_row = dict(row)
+        row.update({**losses, "learning_rate": learning_rate, "step_time": step_time, "memory/peak_mb": peak_mb})
         return row
 
     def progress(self, row: Mapping[str, Any], last_eval: Mapping[str, Any]) -> dict[str, str]:
-        """The progress bar's figures after a step: its reward, and its accuracy and the latest held-out score where there are."""
+        """The progress bar's figures after a step: its round's reward, and its accuracy and the latest held-out score where there
+        are."""
+        row = {**self.round_row, **row}
         if not self.cfg.evaluates:
             return {"reward": f"{row['reward']:.3f}"}
         if self.has_answers:
@@ -126,12 +141,14 @@ class RunLog:
 
     def write_metrics(self, step: int) -> None:
         """Write the steps since the last row as one row of metrics.jsonl (and the tracker): each metric's mean over them,
-        the counters and held-out scores as they stand at the last one, and memory's peak. Only the main process writes; every
-        process's ``on_write`` is told the row."""
+        the counters and held-out scores as they stand at the last one, and memory's peak; a round's metrics are in the row of its
+        first step alone. Only the main process writes; every process's ``on_write`` is told the row."""
         rows, self._unlogged = self._unlogged, []
         if not rows:
             return
-        row = dict(rows[-1])
+        row: dict[str, Any] = {}
+        for r in rows:  # every key of the steps (a round's rewards are in its first step's row only), its last value
+            row.update(r)
         for key in row:
             values = [r[key] for r in rows if isinstance(r.get(key), (int, float))]
             if key in ("step", "completions_sampled", "num_tokens") or key.startswith("eval/") or len(values) < 2:
@@ -163,6 +180,17 @@ class RunLog:
                 row["correct"] = bool(batch["correct"][i])
             rows.append(row)
         return rows
+
+    def round_completions(self, rnd: Round, step: int, *, printing: bool, finished: bool) -> None:
+        """A round's completions after one of its steps, each at most once: printed (log_completions) at a logging step, and
+        written to completions.jsonl at the first step, every log_completions_steps-th step and the last."""
+        cfg = self.cfg
+        if cfg.log_completions and printing and not rnd.completions_printed:
+            self.print_completions(rnd.batch, rnd.rollout, step)
+            rnd.completions_printed = True
+        if cfg.log_completions_steps and not rnd.completions_logged and (step % cfg.log_completions_steps == 0 or step == 1 or finished):
+            self.log_completions(rnd.batch, rnd.rollout, step)  # the main process's rows: the round's first shard
+            rnd.completions_logged = True
 
     def log_completions(self, batch: dict[str, Any], rollout: Rollout, step: int) -> None:
         """completions.jsonl and the tracker's table: ``num_completions_to_log`` rows of this process's batch."""
@@ -214,7 +242,8 @@ class RunLog:
         """The run's last log line: the held-out scores before and after (what the run optimises first, as scores_text),
         or, without a held-out evaluation, the training batch's first and last metrics rows; ``done`` ends it."""
         if initial_eval is None or final_eval is None:
-            first, last = (rows[0], rows[-1]) if rows else ({}, {})
+            rounds = [r for r in rows if "reward" in r]  # the rows that hold a round's rewards
+            first, last = (rounds[0], rounds[-1]) if rounds else ({}, {})
             batch = ", ".join(f"{name} {fmt(first.get(f'rewards/{name}/mean'))} -> {fmt(last.get(f'rewards/{name}/mean'))}"
                               for name in self.reward_names) or f"reward {fmt(first.get('reward'))} -> {fmt(last.get('reward'))}"
             return (f"No held-out evaluation (eval_strategy no; set eval_strategy or num_eval_prompts for one); training batch "

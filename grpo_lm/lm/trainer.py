@@ -9,15 +9,16 @@ The maths is shared with classic-control mode: :mod:`grpo_lm.advantages` and :mo
 ``callbacks`` are called at each event of the loop (:mod:`~grpo_lm.lm.callbacks`), and the run's directory is
 :mod:`~grpo_lm.lm.run_dir`'s.
 
-One *step* is one generation round over ``prompts_per_step`` prompts (N*G completions), followed by ``num_iterations``
-optimizer updates on that batch. Departures from TRL's GRPOTrainer, on purpose: ``max_steps`` counts generation rounds,
-not optimizer updates; micro-batching splits only the forward/backward, with the whole round's loss normalisers, so it
-never changes the update. Under data parallel the processes split each step's prompts into shards of whole groups and
-gather the rewards before any group statistic (:mod:`grpo_lm.lm.distributed`); the main process alone evaluates and
-writes. With ``use_peft`` the policy is a LoRA adapter on the frozen model, and the KL reference is the same model with
-the adapter off. Faults stop the run with its checkpoints intact: a reward function that misbehaves, a callback that raises,
-or ``max_nonfinite_steps`` updates in a row with a non-finite loss or gradient (each one skipped). SIGINT and SIGTERM save
-a checkpoint at the end of the step in progress, then stop.
+One *step* is one optimizer step, as TRL's: a generation round samples ``prompts_per_step`` prompts (N*G completions) and
+is trained for ``steps_per_round`` steps, ``num_iterations`` passes over its parts (:mod:`~grpo_lm.lm.rounds`; one by
+default). ``max_steps``, ``logging_steps``, ``save_steps`` and ``eval_steps`` count steps; checkpoints are taken at a round's
+end (a save asked for inside one waits for it) or at the last step. Micro-batching splits only the forward/backward, with
+the optimizer step's loss normalisers, so it never changes the update. Under data parallel the processes split each
+round's prompts into shards of whole groups and gather the rewards before any group statistic (:mod:`grpo_lm.lm.distributed`);
+the main process alone evaluates and writes. With ``use_peft`` the policy is a LoRA adapter on the frozen model, and the KL
+reference is the same model with the adapter off. Faults stop the run with its checkpoints intact: a reward function that
+misbehaves, a callback that raises, or ``max_nonfinite_steps`` updates in a row with a non-finite loss or gradient (each one
+skipped). SIGINT and SIGTERM save a checkpoint at the end of the round in progress, then stop.
 """
 
 from __future__ import annotations
@@ -39,19 +40,20 @@ from peft import LoraConfig
 from tqdm.auto import tqdm
 from transformers import PreTrainedModel, PreTrainedTokenizerBase
 
-from grpo_lm.checkpoints import StopSignals, check_run_dir, last_checkpoint_note, prepare_run_dir, save_checkpoint, set_rng_state
+from grpo_lm.checkpoints import StopSignals, check_run_dir, prepare_run_dir, save_checkpoint, set_rng_state
 from grpo_lm.config import GRPOConfig
-from grpo_lm.errors import ConfigError, NonFiniteLossError, TrainingInterrupted
+from grpo_lm.errors import ConfigError, TrainingInterrupted
 from grpo_lm.launch import process_state
 from grpo_lm.lm import distributed as dist
 from grpo_lm.lm import fsdp
 from grpo_lm.lm.callbacks import Callbacks, check_callbacks
 from grpo_lm.lm.episodes import ChatEpisodes
-from grpo_lm.lm.evaluation import evaluate, evaluate_episodes
+from grpo_lm.lm.evaluation import evaluate, evaluate_episodes, evaluate_sampled
 from grpo_lm.lm.generation import Rollout
 from grpo_lm.lm.models import add_lora_adapter, enable_gradient_checkpointing, save_policy
 from grpo_lm.lm.preparation import check_episodes_and_prompts, check_parallel_layout, choose_forward, load_data, prepare_model
 from grpo_lm.lm.rollouts import Sampler
+from grpo_lm.lm.rounds import Round
 from grpo_lm.lm.run_dir import OWN_FILES, PYTHON_NAMES, RUN_MARKERS, nothing_to_do, output_dir, resume_point, run_config, run_name
 from grpo_lm.lm.run_log import RunLog
 from grpo_lm.lm.tasks import has_answers, overlapping_prompts
@@ -197,6 +199,7 @@ class GRPOTrainer:
         self.state, self.run_log.on_write = self.callbacks.state, self.callbacks.logged  # Trainer's state; each row written is logged
         self.step = self.num_tokens = 0
         self.initial_eval: dict[str, float] | None = None
+        self.round: Round | None = None  # the generation round being trained on; a resumed run starts a new one
         self.callbacks.event("on_init_end")
 
     def _generation_view(self) -> contextlib.AbstractContextManager[Any]:
@@ -242,38 +245,44 @@ class GRPOTrainer:
 
     # ------------------------------------------------------------------------------ the loop ----
     def generate_and_score(self) -> tuple[Rollout, dict[str, Any]]:
-        """This step's batch, sampled, scored and given its advantages (:meth:`grpo_lm.lm.rollouts.Sampler.generate_and_score`)."""
+        """A round's batch, sampled, scored and given its advantages (:meth:`grpo_lm.lm.rollouts.Sampler.generate_and_score`)."""
         return self.sampler.generate_and_score(self.step)
 
-    def optimize(self, rollout: Rollout, advantages: torch.Tensor, shards: list[slice] | None = None) -> dict[str, float]:
-        """The step's optimizer updates on this process's rows (:meth:`grpo_lm.lm.update.Updater.optimize`)."""
-        return self.updater.optimize(rollout, advantages, shards)
+    def optimize(self, rollout: Rollout, advantages: torch.Tensor, shards: list[slice] | None = None, *, old: torch.Tensor | None = None,
+                 ref: torch.Tensor | None = None) -> dict[str, float]:
+        """One optimizer step on this process's rows (:meth:`grpo_lm.lm.update.Updater.optimize`; ``old`` None: on-policy)."""
+        return self.updater.optimize(rollout, advantages, shards, old=old, ref=ref)
 
     def evaluate(self) -> dict[str, float]:
-        """Held-out greedy scores. On the main process only (the others get {}), unless an engine shards the model."""
+        """Held-out greedy scores, and with num_generations_eval the sampled groups' (``sampled/*``). On the main process only (the
+        others get {}), unless an engine shards the model."""
         if not (self.is_main or self.sharded):
             return {}
         with self._generation_view() as policy, self.sampler.autocast():
             if self.env is not None:
-                return evaluate_episodes(self.sampler, policy, self.eval_rows) if self.is_main else {}
-            scores = evaluate(policy, self.tokenizer, self.eval_rows, max_completion_length=self.cfg.max_completion_length, rewards=self.rewards,
-                              chat_template_kwargs=self.cfg.chat_template_kwargs, min_new_tokens=self.cfg.min_completion_length,
-                              repetition_penalty=self.cfg.repetition_penalty, generation_kwargs=self.cfg.generation_kwargs)
+                scores = evaluate_episodes(self.sampler, policy, self.eval_rows) if self.is_main else {}
+            else:
+                scores = evaluate(policy, self.tokenizer, self.eval_rows, max_completion_length=self.cfg.max_completion_length,
+                                  rewards=self.rewards, chat_template_kwargs=self.cfg.chat_template_kwargs,
+                                  min_new_tokens=self.cfg.min_completion_length, repetition_penalty=self.cfg.repetition_penalty,
+                                  generation_kwargs=self.cfg.generation_kwargs)
+        if self.cfg.num_generations_eval:  # outside the view: sampling takes it itself
+            scores.update(evaluate_sampled(self.sampler, self.eval_rows, self.cfg.num_generations_eval, self.step))
         return scores if self.is_main else {}
 
     @property
     def finished(self) -> bool:
-        """max_steps done, or the budget of max_completions sampled."""
-        budget = self.cfg.max_completions
-        return self.step >= self.cfg.max_steps or (budget > 0 and self.sampler.completions_sampled >= budget)
+        """max_steps done, or at the end of a round the budget of max_completions sampled."""
+        budget, between_rounds = self.cfg.max_completions, self.round is None or self.round.done
+        return self.step >= self.cfg.max_steps or (budget > 0 and between_rounds and self.sampler.completions_sampled >= budget)
 
     def train(self, resume_from_checkpoint: bool | str | None = None) -> dict[str, Any]:
         """Train, write the final outputs and return the summary. ``resume_from_checkpoint`` is Trainer's: True continues the run
         in output_dir from its newest checkpoint that reads (as ``GRPOConfig(resume=True)``), a path from that checkpoint of it."""
         cfg, run_log, cb = self.cfg, self.run_log, self.callbacks
         start = time.time()
-        plan = (f"{cfg.prompts_per_step} prompts x {cfg.num_generations} completions on {self.accelerator.num_processes} process(es) "
-                f"-> {self.output_dir}")
+        plan = (f"{cfg.prompts_per_step} prompts x {cfg.num_generations} completions on {self.accelerator.num_processes} process(es)"
+                f"{f', {cfg.steps_per_round} steps a round' if cfg.steps_per_round > 1 else ''} -> {self.output_dir}")
         given = resume_from_checkpoint not in (None, False)  # Trainer's False means None. Known now: does the run resume output_dir?
         check_run_dir(self.output_dir, markers=RUN_MARKERS, resume=given or cfg.resume, overwrite=cfg.overwrite, names=self.option_names)
         if given:
@@ -305,13 +314,17 @@ class GRPOTrainer:
         bar = tqdm(total=cfg.max_steps, initial=self.step, desc="grpo", unit="step", dynamic_ncols=True, disable=not self.is_main)
         try:
             with StopSignals() as stop:
+                signum, save = None, False
                 while not (self.finished or cb.control.should_training_stop):
                     last_eval = self._train_step(last_eval, bar)
-                    # Read once: a signal arriving during the save below waits for the next step. Any process's
-                    # signal stops them all at the same step.
-                    signum = int(dist.max_over_processes(self.accelerator, float(stop.requested or 0))) or None
-                    if signum is not None or cb.control.should_save:
-                        checkpoint = self._checkpoint()
+                    # Read once a step: a signal arriving during the save below waits for the next one. Any process's
+                    # signal stops them all at the same step. A save (or stop) asked for inside a round waits for its end, so
+                    # that a resumed run starts a round as this one does; the last step is saved wherever it falls.
+                    signum = signum or int(dist.max_over_processes(self.accelerator, float(stop.requested or 0))) or None
+                    save = save or cb.control.should_save
+                    assert self.round is not None
+                    if (signum is not None or save) and (self.round.done or self.finished or cb.control.should_training_stop):
+                        checkpoint, save = self._checkpoint(), False
                         cb.event("on_save")
                         if signum is not None:
                             raise TrainingInterrupted(signum, self.step, checkpoint)
@@ -322,24 +335,26 @@ class GRPOTrainer:
         return self._finish(time.time() - start)
 
     def _train_step(self, last_eval: dict[str, float], bar: Any) -> dict[str, float]:
-        """One generation step and its updates, metrics and logs; returns the latest held-out scores."""
+        """One optimizer step (a new round sampled first where the last is done), its metrics and logs; the latest held-out scores."""
         cfg, run_log, device, cb = self.cfg, self.run_log, self.accelerator.device, self.callbacks
         t0 = time.time()
         cb.event("on_step_begin")
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)  # so memory/peak_mb is this step's
         epoch_before = self.sampler.prompts_consumed // len(self.data["train"])
-        rollout, batch = self.generate_and_score()
-        losses = self.optimize(rollout, batch["advantages"][batch["local"]].to(rollout.completion_ids.device), batch["shards"])
+        if self.round is None or self.round.done:
+            rollout, batch = self.generate_and_score()
+            self.round = Round(rollout, batch, self.updater, parts=cfg.parts_per_round, iterations=cfg.num_iterations)
+            self.num_tokens += int(batch["num_tokens"])
+        rnd, part = self.round, self.round.next()
+        losses = self.optimize(part.rollout, part.advantages, part.shards, old=part.old, ref=part.ref)
         self.step += 1
-        self.num_tokens += int(batch["num_tokens"])
-        row = run_log.step_metrics(batch, losses, step=self.step, completions_sampled=self.sampler.completions_sampled,
+        row = run_log.step_metrics(rnd.batch if rnd.first else None, losses, step=self.step, completions_sampled=self.sampler.completions_sampled,
                                    num_tokens=self.num_tokens, learning_rate=float(self.updater.scheduler.get_last_lr()[0]),
-                                   step_time=time.time() - t0,
-                                   peak_mb=dist.max_over_processes(self.accelerator, peak_memory_mb(device)))
+                                   step_time=time.time() - t0, peak_mb=dist.max_over_processes(self.accelerator, peak_memory_mb(device)))
         # What to do after the step (evaluate, log, save, stop): the schedule, then what the callbacks make of it.
         cb.at(self.step, self.sampler.prompts_consumed, self.num_tokens)
-        cb.step_end(evaluate=cfg.evaluates and (self.finished or self._eval_point(epoch_before)), last=self.finished)
+        cb.step_end(epoch_before=epoch_before, last=self.finished)
         if cb.control.should_evaluate:
             last_eval = self.evaluate()
             row.update({f"eval/{k}": v for k, v in last_eval.items()})
@@ -347,27 +362,12 @@ class GRPOTrainer:
         run_log.add(row)
         if cb.control.should_log:
             run_log.write_metrics(self.step)  # on_log, through run_log.on_write
-            if cfg.log_completions and self.is_main:
-                run_log.print_completions(batch, rollout, self.step)
-        if self.is_main and cfg.log_completions_steps and (self.step % cfg.log_completions_steps == 0 or self.step == 1 or self.finished):
-            run_log.log_completions(batch, rollout, self.step)  # the main process's rows: the step's first shard
-        if self.updater.nonfinite_streak >= cfg.max_nonfinite_steps:
-            # No checkpoint of this state: the last one written is the one to go back to.
-            raise NonFiniteLossError(
-                f"max_nonfinite_steps: {self.updater.nonfinite_streak} optimizer updates in a row (through step {self.step}) had a NaN "
-                f"or inf loss or gradient and were skipped, so the run stopped; {last_checkpoint_note(self.output_dir)}. Lower "
-                "learning_rate, use dtype float32, or raise max_nonfinite_steps")
+        if self.is_main:  # a round's completions once each: printed at a logging step, logged every log_completions_steps
+            run_log.round_completions(rnd, self.step, printing=cb.control.should_log, finished=self.finished)
+        self.updater.check_nonfinite(self.step, self.output_dir)
         bar.update(1)
         bar.set_postfix(**run_log.progress(row, last_eval))
         return last_eval
-
-    def _eval_point(self, epoch_before: int) -> bool:
-        """Whether eval_strategy evaluates after this step: every eval_interval() steps, or when the step finished an epoch."""
-        if self.cfg.eval_strategy == "steps":
-            return self.step % self.cfg.eval_interval() == 0
-        if self.cfg.eval_strategy == "epoch":
-            return self.sampler.prompts_consumed // len(self.data["train"]) > epoch_before
-        return False
 
     def _finish(self, wall_seconds: float) -> dict[str, Any]:
         """Save final/, summary.json and the plot, end the tracker's run, and call on_train_end (the others return {})."""

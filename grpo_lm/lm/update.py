@@ -1,13 +1,14 @@
-"""The update of one GRPO step: per-token log-probs under the policy and the reference, then ``num_iterations``
-optimizer updates over micro-batches, through the shared loss (:func:`grpo_lm.losses.policy_loss`).
+"""The optimizer steps of GRPO: per-token log-probs under the policy and the reference, and one optimizer update over
+micro-batches, through the shared loss (:func:`grpo_lm.losses.policy_loss`).
 
 :class:`Updater` owns the optimizer, the scheduler and the run of skipped non-finite updates (``nonfinite_streak``);
-it is handed one step's rollout and advantages and returns the loss statistics. It never samples.
+it takes a generation round's old and reference log-probs once (``prepare``), is then handed each optimizer step's rows
+of the round and their advantages (:mod:`grpo_lm.lm.rounds` cuts them) and returns the loss statistics. It never samples.
 
 It also holds the objective variants' run state: the entropy coefficient of ``use_adaptive_entropy`` and the entropy its
 control last measured (both checkpointed), and, with ``sync_ref_model``, the reference it mixes the policy into (saved
 whole in the trainer state, since a resumed run could not rebuild it). ``top_entropy_quantile`` takes its threshold from a
-no-grad scoring pass over the step's rows before each update, over every process's completion tokens, so it is the same
+no-grad scoring pass over the optimizer step's rows before its update, over every process's completion tokens, so it is the same
 whatever ``micro_batch_size``, ``gradient_accumulation_steps`` and the number of processes (TRL takes it over one
 accumulation step's rows of all processes: the same on one process without accumulation).
 """
@@ -17,14 +18,16 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any
 
 import torch
 from accelerate import Accelerator
 from transformers import get_scheduler
 
-from grpo_lm.checkpoints import load_scheduler_state
+from grpo_lm.checkpoints import last_checkpoint_note, load_scheduler_state
 from grpo_lm.config import GRPOConfig
+from grpo_lm.errors import NonFiniteLossError
 from grpo_lm.lm import distributed as dist
 from grpo_lm.lm import fsdp
 from grpo_lm.lm.generation import Rollout
@@ -83,113 +86,117 @@ class Updater:
         if self.cfg.sync_ref_model and "ref_model" in state:
             self.ref_model.load_state_dict(state["ref_model"])
 
-    def optimize(self, rollout: Rollout, advantages: torch.Tensor, shards: list[slice] | None = None) -> dict[str, float]:
-        """``num_iterations`` optimizer updates on this process's rows of one step; returns the loss statistics.
+    def micro_batches(self, rollout: Rollout, shards: list[slice] | None = None) -> list[slice]:
+        """The forward/backward passes over ``shards`` (default: all rows as one): each shard, in pieces of ``micro_batch_size``."""
+        b_local = rollout.completion_ids.shape[0]
+        mb = self.cfg.micro_batch_size or b_local
+        return [slice(s, min(s + mb, sh.stop)) for sh in (shards or [slice(0, b_local)]) for s in range(sh.start, sh.stop, mb)]
+
+    @torch.no_grad()
+    def prepare(self, rollout: Rollout, shards: list[slice] | None = None, *,
+                off_policy: bool) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """A generation round's log-probs [b, T] of this process's rows, taken before its first update: the old policy's where the
+        round takes more than one optimizer step (``off_policy``; on-policy the old policy *is* the current one, ratio
+        exp(logp - logp.detach()) = 1, so there is nothing to take), and the reference's where beta > 0."""
+        slices = self.micro_batches(rollout, shards)
+        old = torch.cat([self.logprobs(self.model, rollout, sl)[0] for sl in slices]) if off_policy else None
+        return old, self.reference_logprobs(rollout, slices) if self.cfg.beta > 0 else None
+
+    def optimize(self, rollout: Rollout, advantages: torch.Tensor, shards: list[slice] | None = None, *, old: torch.Tensor | None = None,
+                 ref: torch.Tensor | None = None) -> dict[str, float]:
+        """One optimizer step on this process's rows of it (one part of a generation round); returns the loss statistics.
 
         ``advantages`` [b] are this process's rows; ``shards`` (default: one) its accumulation
         steps, each one forward/backward (or several, of ``micro_batch_size``). The loss is
-        normalised by the whole step's sequences and tokens, over all processes, so the shards'
-        losses sum to the step's and the gradients are summed, not averaged.
+        normalised by the whole optimizer step's sequences and tokens, over all processes, so the shards'
+        losses sum to the step's and the gradients are summed, not averaged. ``old`` [b, T] are the round's
+        old log-probs of these rows (:meth:`prepare`; None: on-policy) and ``ref`` the reference's (None: taken here where beta > 0).
 
         An update whose loss or gradient norm is NaN or inf is skipped, scheduler included, as
         with a mixed-precision overflow: one bad batch must not write NaN into every parameter.
         ``nonfinite_skipped`` counts the skipped updates and ``nonfinite_streak`` the run of them.
         """
         cfg, acc = self.cfg, self.accelerator
-        b_local = rollout.completion_ids.shape[0]
-        b = b_local * acc.num_processes
-        mb = cfg.micro_batch_size or b_local
-        slices = [slice(s, min(s + mb, sh.stop)) for sh in (shards or [slice(0, b_local)]) for s in range(sh.start, sh.stop, mb)]
+        b = rollout.completion_ids.shape[0] * acc.num_processes
+        slices = self.micro_batches(rollout, shards)
         n_tokens = int(dist.sum_over_processes(acc, {"n": float(rollout.completion_mask.sum())})["n"])
-
+        if ref is None and cfg.beta > 0:
+            ref = self.prepare(rollout, shards, off_policy=False)[1]
         bonus = cfg.entropy_coef != 0 or cfg.use_adaptive_entropy  # TRL's: adaptive keeps the bonus on at coefficient 0 too
-
-        def logps(model: Any, sl: slice, entropy: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
-            return self.logprobs(model, rollout, sl, with_entropy=entropy, entropy_grad=bonus and torch.is_grad_enabled())
-
-        policy = self.model
-        with torch.no_grad():
-            # On-policy (mu = 1) the old policy *is* the current one: ratio = exp(logp - logp.detach()) = 1,
-            # so there is nothing to recompute. Off-policy, the old log-probs are taken once, before any update.
-            old = torch.cat([logps(policy, sl)[0] for sl in slices]) if cfg.num_iterations > 1 else None
-            ref = self.reference_logprobs(rollout, slices) if cfg.beta > 0 else None
         totals: dict[str, float] = {"loss": 0.0, "approx_kl": 0.0, "clip_ratio/low_mean": 0.0, "clip_ratio/high_mean": 0.0,
                                     "clip_ratio/region_mean": 0.0, "kl": 0.0, "entropy": 0.0, "grad_norm": 0.0,
                                     "nonfinite_skipped": 0.0}
         variant: dict[str, float] = {}  # the loss types' own statistics, (sum, count) as "name" and "name#n"
         if bonus:
             totals.update({"policy_loss": 0.0, "entropy_coef": 0.0})
-        if not self.model.training:  # transformers' train() walks every module and its kernel hooks: 2 ms a call on the tiny model
-            self.model.train()
-        for it in range(cfg.num_iterations):
-            finite_loss = True
-            entropy_mask = self.high_entropy_masks(rollout, slices) if cfg.top_entropy_quantile < 1 else None  # [b, T] bool
-            acting = rollout.completion_mask if entropy_mask is None else rollout.completion_mask * entropy_mask  # the bonus's tokens
-            n_acting = dist.sum_over_processes(acc, {"n": float(acting.sum())})["n"] if bonus else 0.0
-            coef = applied_entropy_coef(self.entropy_coef, self.last_entropy, cfg.entropy_target, cfg.use_adaptive_entropy)
-            window = [0.0, 0.0]  # sum of entropy over the acting tokens, and their count, of this update
-            for sl in slices:
-                logp, entropy = logps(policy, sl, entropy=it == 0 or bonus)
-                out = policy_loss(
-                    logp, old[sl] if old is not None else logp.detach(), advantages[sl], rollout.completion_mask[sl],
-                    loss_type=cfg.loss_type, epsilon=cfg.epsilon, epsilon_high=cfg.epsilon_high, beta=cfg.beta,
-                    importance_sampling_level=cfg.importance_sampling_level, group_size=cfg.num_generations,
-                    ref_logp=ref[sl] if ref is not None else None, max_completion_length=cfg.max_completion_length,
-                    num_sequences=b, num_tokens=n_tokens, bias_correction_kl=cfg.use_bias_correction_kl, delta=cfg.delta,
-                    sapo_temperatures=(cfg.sapo_temperature_pos, cfg.sapo_temperature_neg),
-                    vespo_shape=(cfg.vespo_k_pos, cfg.vespo_lambda_pos, cfg.vespo_k_neg, cfg.vespo_lambda_neg),
-                    off_policy_threshold=cfg.off_policy_mask_threshold, entropy_mask=entropy_mask[sl] if entropy_mask is not None else None,
-                )
-                loss = out.loss
-                if bonus:
-                    assert entropy is not None
-                    loss = loss - coef * entropy_bonus(entropy, acting[sl], n_acting)  # TRL's L_policy - coef * H
-                    window[0] += float((entropy.detach() * acting[sl]).sum())
-                    window[1] += float(acting[sl].sum())
-                    totals["policy_loss"] += float(out.loss.detach()) / cfg.num_iterations
-                finite_loss = finite_loss and bool(torch.isfinite(loss.detach()))
-                acc.backward(loss)
-                for name, (total, count) in out.extra.items():
-                    variant[name] = variant.get(name, 0.0) + total / cfg.num_iterations
-                    variant[name + "#n"] = variant.get(name + "#n", 0.0) + count / cfg.num_iterations
-                # Token-weighted means over the whole batch and all iterations.
-                w = float(rollout.completion_mask[sl].sum()) / max(n_tokens, 1) / cfg.num_iterations
-                totals["loss"] += float(loss.detach()) / cfg.num_iterations
-                totals["approx_kl"] += out.approx_kl * w
-                totals["clip_ratio/low_mean"] += out.clip_low * w
-                totals["clip_ratio/high_mean"] += out.clip_high * w
-                totals["clip_ratio/region_mean"] += out.clip_region * w
-                totals["kl"] += (out.kl or 0.0) * w
-                if entropy is not None and it == 0:
-                    m = rollout.completion_mask[sl].float()
-                    totals["entropy"] += float((entropy.detach() * m).sum()) / max(n_tokens, 1)
-            if not self.sharded:
-                dist.all_reduce_gradients(acc, self.trainable)
-            finite_loss = not dist.any_process(acc, not finite_loss)
-            max_norm = cfg.max_grad_norm if cfg.max_grad_norm > 0 else float("inf")
-            grad_norm = None
-            if finite_loss:
-                grad_norm = fsdp.clip_grad_norm(self.trainable, max_norm) if self.sharded else acc.clip_grad_norm_(self.model.parameters(), max_norm)
-            grad_norm = float("nan") if grad_norm is None else float(grad_norm)
-            totals["grad_norm"] += grad_norm / cfg.num_iterations
-            if finite_loss and math.isfinite(grad_norm):
-                self.optimizer.step()
-                self.scheduler.step()
-                self.nonfinite_streak = 0
-                if cfg.sync_ref_model and self.scheduler.last_epoch % cfg.ref_model_sync_steps == 0:  # updates taken so far
-                    mix_reference_(self.ref_model.parameters(), acc.unwrap_model(self.model).parameters(), cfg.ref_model_mixup_alpha)
-            else:
-                totals["nonfinite_skipped"] += 1
-                self.nonfinite_streak += 1
-            self.optimizer.zero_grad(set_to_none=True)
-            if cfg.use_adaptive_entropy:  # the update's mean entropy over every process's acting tokens sets the next coefficient
-                measured = dist.sum_over_processes(acc, {"sum": window[0], "n": window[1]})
-                self.last_entropy = measured["sum"] / max(measured["n"], 1.0)
-                self.entropy_coef = adapted_entropy_coef(self.entropy_coef, self.last_entropy, target=cfg.entropy_target,
-                                                         delta=cfg.entropy_coef_delta, coef_min=cfg.entropy_coef_min,
-                                                         coef_max=cfg.entropy_coef_max)
+        policy = self.model
+        if not policy.training:  # transformers' train() walks every module and its kernel hooks: 2 ms a call on the tiny model
+            policy.train()
+        finite_loss = True
+        entropy_mask = self.high_entropy_masks(rollout, slices) if cfg.top_entropy_quantile < 1 else None  # [b, T] bool
+        acting = rollout.completion_mask if entropy_mask is None else rollout.completion_mask * entropy_mask  # the bonus's tokens
+        n_acting = dist.sum_over_processes(acc, {"n": float(acting.sum())})["n"] if bonus else 0.0
+        coef = applied_entropy_coef(self.entropy_coef, self.last_entropy, cfg.entropy_target, cfg.use_adaptive_entropy)
+        window = [0.0, 0.0]  # sum of entropy over the acting tokens, and their count, of this update
+        for sl in slices:
+            logp, entropy = self.logprobs(policy, rollout, sl, with_entropy=True, entropy_grad=bonus)
+            out = policy_loss(
+                logp, old[sl] if old is not None else logp.detach(), advantages[sl], rollout.completion_mask[sl],
+                loss_type=cfg.loss_type, epsilon=cfg.epsilon, epsilon_high=cfg.epsilon_high, beta=cfg.beta,
+                importance_sampling_level=cfg.importance_sampling_level, group_size=cfg.num_generations,
+                ref_logp=ref[sl] if ref is not None else None, max_completion_length=cfg.max_completion_length,
+                num_sequences=b, num_tokens=n_tokens, bias_correction_kl=cfg.use_bias_correction_kl, delta=cfg.delta,
+                sapo_temperatures=(cfg.sapo_temperature_pos, cfg.sapo_temperature_neg),
+                vespo_shape=(cfg.vespo_k_pos, cfg.vespo_lambda_pos, cfg.vespo_k_neg, cfg.vespo_lambda_neg),
+                off_policy_threshold=cfg.off_policy_mask_threshold, entropy_mask=entropy_mask[sl] if entropy_mask is not None else None,
+            )
+            loss = out.loss
+            assert entropy is not None
             if bonus:
-                totals["entropy_coef"] += self.entropy_coef / cfg.num_iterations
+                loss = loss - coef * entropy_bonus(entropy, acting[sl], n_acting)  # TRL's L_policy - coef * H
+                window[0] += float((entropy.detach() * acting[sl]).sum())
+                window[1] += float(acting[sl].sum())
+                totals["policy_loss"] += float(out.loss.detach())
+            finite_loss = finite_loss and bool(torch.isfinite(loss.detach()))
+            acc.backward(loss)
+            for name, (total, count) in out.extra.items():
+                variant[name] = variant.get(name, 0.0) + total
+                variant[name + "#n"] = variant.get(name + "#n", 0.0) + count
+            # Token-weighted means over the whole optimizer step.
+            w = float(rollout.completion_mask[sl].sum()) / max(n_tokens, 1)
+            totals["loss"] += float(loss.detach())
+            totals["approx_kl"] += out.approx_kl * w
+            totals["clip_ratio/low_mean"] += out.clip_low * w
+            totals["clip_ratio/high_mean"] += out.clip_high * w
+            totals["clip_ratio/region_mean"] += out.clip_region * w
+            totals["kl"] += (out.kl or 0.0) * w
+            totals["entropy"] += float((entropy.detach() * rollout.completion_mask[sl].float()).sum()) / max(n_tokens, 1)
+        if not self.sharded:
+            dist.all_reduce_gradients(acc, self.trainable)
+        finite_loss = not dist.any_process(acc, not finite_loss)
+        max_norm = cfg.max_grad_norm if cfg.max_grad_norm > 0 else float("inf")
+        grad_norm = None
+        if finite_loss:
+            grad_norm = fsdp.clip_grad_norm(self.trainable, max_norm) if self.sharded else acc.clip_grad_norm_(self.model.parameters(), max_norm)
+        totals["grad_norm"] = grad_norm = float("nan") if grad_norm is None else float(grad_norm)
+        if finite_loss and math.isfinite(grad_norm):
+            self.optimizer.step()
+            self.scheduler.step()
+            self.nonfinite_streak = 0
+            if cfg.sync_ref_model and self.scheduler.last_epoch % cfg.ref_model_sync_steps == 0:  # updates taken so far
+                mix_reference_(self.ref_model.parameters(), acc.unwrap_model(self.model).parameters(), cfg.ref_model_mixup_alpha)
+        else:
+            totals["nonfinite_skipped"] = 1.0
+            self.nonfinite_streak += 1
+        self.optimizer.zero_grad(set_to_none=True)
+        if cfg.use_adaptive_entropy:  # the update's mean entropy over every process's acting tokens sets the next coefficient
+            measured = dist.sum_over_processes(acc, {"sum": window[0], "n": window[1]})
+            self.last_entropy = measured["sum"] / max(measured["n"], 1.0)
+            self.entropy_coef = adapted_entropy_coef(self.entropy_coef, self.last_entropy, target=cfg.entropy_target,
+                                                     delta=cfg.entropy_coef_delta, coef_min=cfg.entropy_coef_min,
+                                                     coef_max=cfg.entropy_coef_max)
+        if bonus:
+            totals["entropy_coef"] = self.entropy_coef
         # Each process summed its rows' shares of the step's token means; the step's are their sums.
         shared = {k: totals.pop(k) for k in ("loss", "approx_kl", "clip_ratio/low_mean", "clip_ratio/high_mean",
                                               "clip_ratio/region_mean", "kl", "entropy", "policy_loss") if k in totals}
@@ -199,6 +206,15 @@ class Updater:
         if cfg.beta == 0:
             del totals["kl"]
         return totals
+
+    def check_nonfinite(self, step: int, output_dir: Path) -> None:
+        """Stop the run once ``max_nonfinite_steps`` updates in a row were skipped; no checkpoint of this state is written, the
+        last one is the one to go back to."""
+        if self.nonfinite_streak >= self.cfg.max_nonfinite_steps:
+            raise NonFiniteLossError(
+                f"max_nonfinite_steps: {self.nonfinite_streak} optimizer updates in a row (through step {step}) had a NaN "
+                f"or inf loss or gradient and were skipped, so the run stopped; {last_checkpoint_note(output_dir)}. Lower "
+                "learning_rate, use dtype float32, or raise max_nonfinite_steps")
 
     @torch.no_grad()
     def high_entropy_masks(self, rollout: Rollout, slices: list[slice]) -> torch.Tensor:
@@ -243,7 +259,7 @@ class Updater:
 
 def build_optimizer(cfg: GRPOConfig, trainable: list[torch.nn.Parameter], *, fused: bool,
                     given: tuple[torch.optim.Optimizer | None, Any] = (None, None)) -> tuple[torch.optim.Optimizer, Any]:
-    """AdamW over ``trainable`` and its learning-rate schedule, which counts optimizer updates (max_steps x num_iterations).
+    """AdamW over ``trainable`` and its learning-rate schedule over the run's max_steps optimizer steps.
 
     torch's fused AdamW (TRL's default too) is one kernel for all tensors: 0.8 ms against 4.3 ms for the built-in model's 38
     on this 2-core CPU. FSDP2 keeps the for-each kernel (``fused`` False), whose path over its sharded parameters is the
@@ -257,5 +273,5 @@ def build_optimizer(cfg: GRPOConfig, trainable: list[torch.nn.Parameter], *, fus
                                       eps=cfg.adam_epsilon, fused=fused or None)
     if scheduler is None:
         scheduler = get_scheduler(cfg.lr_scheduler_type, optimizer, num_warmup_steps=cfg.num_warmup_updates(),
-                                  num_training_steps=cfg.max_steps * cfg.num_iterations)
+                                  num_training_steps=cfg.max_steps)
     return optimizer, scheduler
