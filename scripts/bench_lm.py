@@ -66,7 +66,7 @@ class BenchArgs:
     """Options of scripts/bench_lm.py (shared by both sides unless a field says otherwise)."""
 
     steps: int = 300
-    """Generation rounds per run. Ours: max_steps. TRL: max_steps = steps * num_iterations optimizer updates, one round per num_iterations."""
+    """Generation rounds per run. Both sides: max_steps = steps * num_iterations optimizer steps, one round per num_iterations."""
     repeats: int = 3
     """Runs per side, alternating ours, TRL, ours, TRL, ..."""
     seed: int = 0
@@ -218,7 +218,7 @@ def ours_config(args: BenchArgs, seed: int, model_path: str, run_dir: Path, max_
         temperature=1.0, top_p=1.0, top_k=0, loss_type=args.loss_type, scale_rewards="group", unbiased_std=True,
         epsilon=0.2, beta=args.beta, num_iterations=args.num_iterations, learning_rate=args.learning_rate,
         lr_scheduler_type="constant_with_warmup", warmup_steps=args.warmup_steps, weight_decay=0.0, max_grad_norm=1.0,
-        max_steps=max_steps or args.steps, output_dir=str(run_dir), overwrite=True,
+        max_steps=max_steps or args.steps * args.num_iterations, output_dir=str(run_dir), overwrite=True,
         # The trainer's own evaluations run outside the timed steps; one prompt keeps them short, the
         # real held-out score is taken after training with the same function on both sides.
         num_eval_prompts=1, eval_strategy="no", save_steps=0, log_completions_steps=0,
@@ -261,12 +261,12 @@ def run_ours(spec: dict[str, Any]) -> dict[str, Any]:
         "train_seconds": sum(r["step_time"] for r in rows),
         "train_call_seconds": wall,  # trainer.train() whole: also its two 1-prompt evaluations, the final save and the plot
         "completions": summary["completions_sampled"],
-        "completion_tokens": round(sum(r["completions/mean_length"] * args.batch_size for r in rows)),
-        "optimizer_updates": len(rows) * args.num_iterations,
+        "completion_tokens": round(sum(r["completions/mean_length"] * args.batch_size for r in rows if "completions/mean_length" in r)),
+        "optimizer_updates": len(rows),
         "peak_rss_mb": rows[-1]["memory/peak_mb"],
         "rss_mb_after_imports": rss_imports,
         "heldout_accuracy": accuracy["accuracy"],
-        "train_reward_last10": statistics.mean(r["reward"] for r in rows[-10:]),
+        "train_reward_last10": statistics.mean([r["reward"] for r in rows if "reward" in r][-10:]),
         "generate_seconds": generate["seconds"],
         "step_seconds": [r["step_time"] for r in rows],
         "full_config": {f.name: getattr(trainer.cfg, f.name) for f in dataclasses.fields(trainer.cfg)},  # every option, as resolved
@@ -416,6 +416,17 @@ def time_generation(model: Any, fn: Callable[[], int], repeats: int) -> dict[str
             "tokens_per_s": tokens / sum(times), "fraction_in_model_forward": clock["inside"] / sum(times)}
 
 
+def train_round(trainer: Any, rollout: Any, batch: dict[str, Any]) -> dict[str, float]:
+    """Every optimizer step of one generation round, as the trainer's loop takes them; the last step's loss statistics."""
+    from grpo_lm.lm.rounds import Round
+
+    rnd = Round(rollout, batch, trainer.updater, parts=trainer.cfg.parts_per_round, iterations=trainer.cfg.num_iterations)
+    while not rnd.done:
+        part = rnd.next()
+        losses = trainer.optimize(part.rollout, part.advantages, part.shards, old=part.old, ref=part.ref)
+    return losses
+
+
 def run_profile(spec: dict[str, Any]) -> dict[str, Any]:
     import warnings
 
@@ -434,7 +445,7 @@ def run_profile(spec: dict[str, Any]) -> dict[str, Any]:
 
     # 1. The machine: best float32 matmul, and one shaped like a decode step's MLP matmul.
     by_size = {n: max(matmul_gflops(n) for _ in range(3)) for n in args.matmul_sizes}  # best of 3: the machine is shared
-    config = ours_config(args, args.seed, spec["model_path"], Path(spec["run_dir"]), max_steps=args.profile_steps + 2)
+    config = ours_config(args, args.seed, spec["model_path"], Path(spec["run_dir"]), max_steps=(args.profile_steps + 2) * args.num_iterations)
     trainer = trainer_module.GRPOTrainer(args=config)
     model, tokenizer = trainer.accelerator.unwrap_model(trainer.model), trainer.tokenizer
     cfg = model.config
@@ -461,7 +472,7 @@ def run_profile(spec: dict[str, Any]) -> dict[str, Any]:
         t0 = time.perf_counter()
         rollout, batch = trainer.generate_and_score()
         t1 = time.perf_counter()
-        losses = trainer.optimize(rollout, batch["advantages"])
+        losses = train_round(trainer, rollout, batch)
         t2 = time.perf_counter()
         trainer.step += 1
         trainer.run_log.step_metrics(batch, losses, step=trainer.step, completions_sampled=trainer.sampler.completions_sampled,
@@ -497,7 +508,7 @@ def run_profile(spec: dict[str, Any]) -> dict[str, Any]:
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         for _ in range(2):
             rollout, batch = trainer.generate_and_score()
-            trainer.optimize(rollout, batch["advantages"])
+            train_round(trainer, rollout, batch)
     ops = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)[:12]
     top_ops = [{"op": e.key, "self_cpu_ms_per_step": e.self_cpu_time_total / 1e3 / 2, "calls_per_step": e.count / 2} for e in ops]
 
@@ -572,10 +583,9 @@ def child(spec_path: Path) -> int:
 
 # ------------------------------------------------------------------------------- results ----
 def round_seconds(run: dict[str, Any], num_iterations: int) -> list[float]:
-    """Wall time of each generation round: ours logs one step per round, TRL one per optimizer update (mu per round)."""
+    """Wall time of each generation round: both sides log one step per optimizer update (mu per round)."""
     steps = run["step_seconds"]
-    per = 1 if run["side"] == "ours" else num_iterations
-    return [sum(steps[i:i + per]) for i in range(0, len(steps), per)]
+    return [sum(steps[i:i + num_iterations]) for i in range(0, len(steps), num_iterations)]
 
 
 def summarise(runs: list[dict[str, Any]], args: BenchArgs) -> dict[str, Any]:
@@ -615,7 +625,8 @@ def settings(args: BenchArgs) -> dict[str, Any]:
               "seeds": [args.seed + r for r in range(args.repeats)]}
     return {
         "shared": shared,
-        "ours": {"max_steps": args.steps, "micro_batch_size": "0 (whole round)", "unbiased_std": True, "gradient_checkpointing": False,
+        "ours": {"max_steps": args.steps * args.num_iterations, "micro_batch_size": "0 (whole round)", "unbiased_std": True,
+                 "gradient_checkpointing": False,
                  "logprob_chunk_size": "null (automatic: unchunked at this vocabulary)"},
         "trl": {"max_steps": args.steps * args.num_iterations, "per_device_train_batch_size": args.batch_size,
                 "gradient_accumulation_steps": 1, "steps_per_generation": 1, "generation_batch_size": args.batch_size,

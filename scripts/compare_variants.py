@@ -38,7 +38,7 @@ def sampled_completions(rows: list[dict], config: dict) -> int:
     """Completions sampled, dropped ones included (runs before that counter existed logged only kept ones)."""
     g, n = config["num_generations"], config["prompts_per_step"]
     return sum(int(r["dynamic_sampling/kept_groups"] + r["dynamic_sampling/dropped_groups"]) * g
-               if "dynamic_sampling/kept_groups" in r else n * g for r in rows)
+               if "dynamic_sampling/kept_groups" in r else n * g for r in rows if "reward" in r)  # a round's first step's row
 
 
 def curve(rows: list[dict], key: str, initial: float | None = None) -> dict[int, float]:
@@ -91,10 +91,11 @@ def plot(results: list[dict], path: Path) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="seeds; each runs every arm on every task")
-    parser.add_argument("--max_steps", type=int, default=300, help="generation steps per run, the same for every arm")
+    parser.add_argument("--max_steps", type=int, default=300,
+                        help="generation rounds per run, the same for every arm (each 2 optimizer steps: num_iterations 2)")
     parser.add_argument("--max_completions", type=int, default=None,
                         help="completions every arm may sample (dropped ones included); default max_steps x 16 prompts x 8")
-    parser.add_argument("--eval_steps", type=int, default=100, help="held-out evaluation interval")
+    parser.add_argument("--eval_steps", type=int, default=100, help="held-out evaluation interval, in generation rounds")
     parser.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS), help="which arms to run")
     parser.add_argument("--reuse", action="store_true", help="keep runs that already finished")
     parser.add_argument("--out", default="benchmarks/variants", help="where the table, the JSON and the plot go")
@@ -107,8 +108,8 @@ def main() -> int:
         for seed in args.seeds:
             for arm in args.arms:  # arms alternate within a seed, so machine noise hits them alike
                 flags = [*spec["flags"], *(f.format(corpo=spec["corpo"]) for f in ARMS[arm]), "--seed", str(seed),
-                         "--max_steps", str(args.max_steps), "--max_completions", str(budget),
-                         "--eval_steps", str(args.eval_steps), "--num_iterations", "2"]
+                         "--max_steps", str(2 * args.max_steps), "--max_completions", str(budget),  # optimizer steps: 2 a round
+                         "--eval_steps", str(2 * args.eval_steps), "--num_iterations", "2"]
                 print(f"{task} {arm} seed {seed}", flush=True)
                 summary, rows = train_run(flags, Path("runs") / "variants" / f"{task}-{arm}-seed-{seed}", reuse=args.reuse)
                 results.append({
