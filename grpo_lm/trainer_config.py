@@ -42,6 +42,14 @@ class TrainerConfig:
     """Trainer's: also write a metrics row after step 1, whatever logging_steps is."""
     run_name: str | None = None
     """The tracker's run name (report_to); null names it after output_dir."""
+    metric_for_best_model: str | None = None
+    """Trainer's: the held-out score that state.best_metric tracks from the first step's evaluation on, and transformers' EarlyStoppingCallback watches: accuracy, reward_mean or rewards/<fn>/mean (Trainer's eval_ prefix taken too)."""
+    greater_is_better: bool | None = None
+    """Whether a larger metric_for_best_model is better; null: true unless its name ends in loss, as Trainer."""
+    log_completions: bool = False
+    """TRL's console table: at each logging step also print num_completions_to_print completions with their rewards and advantages."""
+    num_completions_to_print: int | None = None
+    """Completions printed by log_completions; default all of the main process's batch."""
 
 
 def parse_optim_args(text: str | None) -> dict[str, Any]:

@@ -205,11 +205,11 @@ def test_dr_grpo_divides_an_episodes_loss_by_the_transcripts_cap(tiny_model_dir)
 
 
 def test_learning_rate_and_grad_norm_are_the_last_updates_as_trainer_logs_them(tiny_model_dir):
-    # mu = 2 updates on one step, linear decay over max_steps x mu = 2 updates: they run at 1e-2 and 0.5e-2.
-    up, rollout, norms = updater(tiny_model_dir, learning_rate=1e-2, num_iterations=2, lr_scheduler_type="linear")
-    losses = up.optimize(rollout, torch.tensor([1.0, -1.0]))
-    assert losses["learning_rate"] == pytest.approx(5e-3)  # the second update's own, read before the scheduler steps
-    assert len(norms) == 2 and norms[0] != norms[1] and losses["grad_norm"] == norms[1]  # the last update's, not their mean
+    # Two optimizer steps on one round (mu = 2), linear decay over max_steps = 2 steps: they run at 1e-2 and 0.5e-2.
+    up, rollout, norms = updater(tiny_model_dir, learning_rate=1e-2, num_iterations=2, lr_scheduler_type="linear", max_steps=2)
+    first, second = (up.optimize(rollout, torch.tensor([1.0, -1.0])) for _ in range(2))
+    assert (first["learning_rate"], second["learning_rate"]) == pytest.approx((1e-2, 5e-3))  # each read before the scheduler steps
+    assert len(norms) == 2 and norms[0] != norms[1] and (first["grad_norm"], second["grad_norm"]) == tuple(norms)  # each its own
 
 
 # ------------------------------------------------------------------------------ metrics rows ----
