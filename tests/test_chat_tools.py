@@ -319,5 +319,4 @@ def test_what_does_not_map_is_refused_in_one_line(tiny_tool_chat_model_dir, tmp_
     with pytest.raises(ConfigError, match=r"^environment: 'guess_number' is set, and tools= or environment_factory= is given too"):
         GRPOTrainer(model=str(tiny_tool_chat_model_dir), args=api_config(tmp_path / "c", environment="guess_number"), train_dataset=data,
                     environment_factory=Counter, log=lambda *a, **k: None)
-    with pytest.raises(ConfigError, match=r"max_tool_calling_iterations"):
-        GRPOConfig(max_tool_calling_iterations=3)
+    assert GRPOConfig(max_tool_calling_iterations=3).max_turns == 4  # TRL's tool-call limit maps: three calls, then the answer
